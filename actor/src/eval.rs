@@ -1,0 +1,179 @@
+//! Evaluation: N fixed episodes under a policy, summarised as mean ± 95% CI per metric.
+//! Episode `k` of seed `S` is always the world of seed `mix(S, k)`, so every policy is scored
+//! on the same episodes.
+
+use crate::policy::PolicySpec;
+use crate::progress::Progress;
+use crate::rng::mix;
+use crate::rollout::Rollout;
+use crate::vec_env::VecEnv;
+use crate::world::EpisodeStats;
+use proto::config::Config;
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+/// Worlds stepped side by side during evaluation (results do not depend on it).
+const EVAL_ENVS: u64 = 16;
+
+/// Mean and half-width of the normal-approximation 95% confidence interval, `1.96·s/√n`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MetricSummary {
+    pub mean: f64,
+    pub ci95: f64,
+}
+
+impl MetricSummary {
+    pub fn of(values: &[f64]) -> MetricSummary {
+        let n = values.len() as f64;
+        if values.is_empty() {
+            return MetricSummary { mean: f64::NAN, ci95: f64::NAN };
+        }
+        let mean = values.iter().sum::<f64>() / n;
+        if values.len() < 2 {
+            return MetricSummary { mean, ci95: 0.0 };
+        }
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
+        MetricSummary { mean, ci95: 1.96 * (var / n).sqrt() }
+    }
+}
+
+/// Per-episode figures of an evaluation (threats are cumulative sums over the episode).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSummary {
+    pub policy: String,
+    pub episodes: u64,
+    pub seed: u64,
+    pub residual_threat: MetricSummary,
+    pub total_threat: MetricSummary,
+    #[serde(rename = "return")]
+    pub return_: MetricSummary,
+    pub ring_violations: MetricSummary,
+    pub contacts: MetricSummary,
+    pub goal_reached: MetricSummary,
+}
+
+impl EvalSummary {
+    pub fn of(policy: &str, seed: u64, episodes: &[EpisodeStats]) -> EvalSummary {
+        let metric =
+            |f: fn(&EpisodeStats) -> f64| MetricSummary::of(&episodes.iter().map(f).collect::<Vec<_>>());
+        EvalSummary {
+            policy: policy.into(),
+            episodes: episodes.len() as u64,
+            seed,
+            residual_threat: metric(|e| e.residual_threat),
+            total_threat: metric(|e| e.total_threat),
+            return_: metric(|e| e.return_mean),
+            ring_violations: metric(|e| e.ring_violations as f64),
+            contacts: metric(|e| e.contacts as f64),
+            goal_reached: metric(|e| e.goal_reached as u8 as f64),
+        }
+    }
+
+    /// The rows of the human-readable table: name, summary.
+    pub fn rows(&self) -> [(&'static str, MetricSummary); 6] {
+        [
+            ("residual_threat", self.residual_threat),
+            ("total_threat", self.total_threat),
+            ("return", self.return_),
+            ("ring_violations", self.ring_violations),
+            ("contacts", self.contacts),
+            ("goal_reached", self.goal_reached),
+        ]
+    }
+
+    pub fn table(&self) -> String {
+        let mut out = format!("policy {}: {} episodes, seed {}\n", self.policy, self.episodes, self.seed);
+        out += &format!("{:<16} {:>10} {:>10}\n", "metric", "mean", "±95% CI");
+        for (name, m) in self.rows() {
+            out += &format!("{name:<16} {:>10.4} {:>10.4}\n", m.mean, m.ci95);
+        }
+        out
+    }
+}
+
+/// Plays episodes `0..episodes` of `seed` under `policy` and summarises them.
+pub fn evaluate(
+    config: &Config,
+    policy: &PolicySpec,
+    episodes: u64,
+    seed: u64,
+    show_progress: bool,
+) -> anyhow::Result<EvalSummary> {
+    let stats = play_episodes(config, policy, episodes, seed, show_progress)?;
+    Ok(EvalSummary::of(&policy.name(), seed, &stats))
+}
+
+/// The figures of episodes `0..episodes` of `seed`, in episode order.
+pub fn play_episodes(
+    config: &Config,
+    policy: &PolicySpec,
+    episodes: u64,
+    seed: u64,
+    show_progress: bool,
+) -> anyhow::Result<Vec<EpisodeStats>> {
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    let scenario = Arc::new(config.scenario.clone());
+    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
+        .with_episode_limit(episodes);
+    let mut rollout = Rollout::new(envs);
+    let mut acting = policy.build(config, mix(seed, u64::MAX))?;
+    let mut finished: Vec<(u64, EpisodeStats)> = Vec::with_capacity(episodes as usize);
+    let mut progress =
+        show_progress.then(|| Progress::new(&format!("eval {}", policy.name()), episodes, "episodes"));
+    while rollout.envs().any_active() {
+        rollout.step(acting.as_mut());
+        finished.extend(rollout.envs().finished().iter().map(|f| (f.index, f.stats)));
+        if let Some(p) = progress.as_mut() {
+            p.set(finished.len() as u64, String::new);
+        }
+    }
+    if let Some(p) = progress.as_mut() {
+        p.finish(finished.len() as u64, "done");
+    }
+    finished.sort_by_key(|(index, _)| *index);
+    Ok(finished.into_iter().map(|(_, s)| s).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn confidence_interval_of_known_values() {
+        let m = MetricSummary::of(&[1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(m.mean, 2.5);
+        // s = √(5/3), ci = 1.96·s/2
+        assert!((m.ci95 - 1.96 * (5.0f64 / 3.0).sqrt() / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn evaluation_is_reproducible_and_independent_of_batching() {
+        let config = Config::parse("").unwrap();
+        let a = evaluate(&config, &PolicySpec::Circle, 20, 3, false).unwrap();
+        let b = evaluate(&config, &PolicySpec::Circle, 20, 3, false).unwrap();
+        assert_eq!(a, b);
+        assert_eq!(a.episodes, 20);
+        // 5 episodes play side by side in 5 envs, 20 in 16 envs: the first 5 are the same.
+        let five = play_episodes(&config, &PolicySpec::Circle, 5, 3, false).unwrap();
+        let twenty = play_episodes(&config, &PolicySpec::Circle, 20, 3, false).unwrap();
+        assert_eq!(five[..], twenty[..5]);
+        assert_ne!(twenty[0], twenty[1]);
+    }
+
+    #[test]
+    fn protecting_beats_not_protecting() {
+        let config = Config::parse("").unwrap();
+        let none = evaluate(&config, &PolicySpec::None, 200, 1, false).unwrap();
+        let tv = evaluate(&config, &PolicySpec::ThreatVector, 200, 1, false).unwrap();
+        assert!(
+            tv.residual_threat.mean < none.residual_threat.mean,
+            "{} vs {}",
+            tv.residual_threat.mean,
+            none.residual_threat.mean
+        );
+        assert!(
+            (none.residual_threat.mean - none.total_threat.mean).abs() < 1e-9,
+            "nobody blocks for `none`"
+        );
+    }
+}

@@ -1,0 +1,227 @@
+//! The learned policy in plain Rust (nalgebra, no libtorch): every bodyguard's MLP applied to
+//! all envs at once as one matrix product per layer, then Gumbel-softmax exploration or the
+//! noiseless softmax of evaluation, separately over movement and utterance (SPEC §3.4).
+
+use super::{gumbel, softmax_in_place, Policy};
+use crate::rng::Rng;
+use crate::vec_env::VecEnv;
+use anyhow::Context as _;
+use nalgebra::{DMatrix, DVector};
+use proto::config::{Config, Scenario, MOVE_CHOICES};
+use proto::wire::PolicyWeights;
+use std::path::Path;
+
+/// How actions are drawn from the logits.
+pub enum Exploration {
+    /// `softmax(logits)`: evaluation.
+    Greedy,
+    /// `softmax(logits + Gumbel noise)` at temperature 1: training rollouts.
+    Gumbel(Rng),
+}
+
+struct Dense {
+    /// `outputs × inputs`.
+    weight: DMatrix<f32>,
+    bias: DVector<f32>,
+}
+
+pub struct MlpPolicy {
+    agents: Vec<Vec<Dense>>,
+    version: u64,
+    exploration: Exploration,
+    obs_dim: usize,
+    act_dim: usize,
+    /// Per layer, the activations of one agent over all envs (`width × envs`), reused.
+    activations: Vec<DMatrix<f32>>,
+    logits: Vec<f32>,
+}
+
+impl MlpPolicy {
+    /// A policy from exported weights, which must fit `scenario`'s observation and action sizes.
+    pub fn new(
+        weights: &PolicyWeights,
+        scenario: &Scenario,
+        exploration: Exploration,
+    ) -> anyhow::Result<MlpPolicy> {
+        let mut policy = MlpPolicy {
+            agents: Vec::new(),
+            version: 0,
+            exploration,
+            obs_dim: scenario.obs_dim(),
+            act_dim: scenario.act_dim(),
+            activations: Vec::new(),
+            logits: Vec::new(),
+        };
+        policy.set_weights(weights, scenario)?;
+        Ok(policy)
+    }
+
+    /// Replaces the weights (a new broadcast from the learner).
+    pub fn set_weights(&mut self, weights: &PolicyWeights, scenario: &Scenario) -> anyhow::Result<()> {
+        let hidden: Vec<usize> = weights
+            .agents
+            .first()
+            .map(|a| a.layers.iter().skip(1).map(|l| l.inputs as usize).collect())
+            .unwrap_or_default();
+        weights.validate(scenario.bodyguards, self.obs_dim, &hidden, self.act_dim)?;
+        self.agents = weights
+            .agents
+            .iter()
+            .map(|mlp| {
+                mlp.layers
+                    .iter()
+                    .map(|l| Dense {
+                        weight: DMatrix::from_row_slice(l.outputs as usize, l.inputs as usize, &l.weight),
+                        bias: DVector::from_column_slice(&l.bias),
+                    })
+                    .collect()
+            })
+            .collect();
+        self.version = weights.version;
+        self.activations.clear();
+        Ok(())
+    }
+
+    pub fn version(&self) -> u64 {
+        self.version
+    }
+
+    /// Logits of every bodyguard in every env: `obs` is `envs × guards × obs_dim`, the result
+    /// `envs × guards × act_dim` (held by the policy until the next call).
+    pub fn forward(&mut self, obs: &[f32]) -> &[f32] {
+        let guards = self.agents.len();
+        let envs = obs.len() / (guards * self.obs_dim);
+        if self.activations.first().is_none_or(|m| m.ncols() != envs) {
+            let widths = std::iter::once(self.obs_dim).chain(self.agents[0].iter().map(|l| l.weight.nrows()));
+            self.activations = widths.map(|w| DMatrix::zeros(w, envs)).collect();
+        }
+        self.logits.resize(envs * guards * self.act_dim, 0.0);
+        for (agent, layers) in self.agents.iter().enumerate() {
+            // Column e of the input is env e's observation for this agent.
+            let input = &mut self.activations[0];
+            for e in 0..envs {
+                let at = (e * guards + agent) * self.obs_dim;
+                input.column_mut(e).copy_from_slice(&obs[at..at + self.obs_dim]);
+            }
+            for (l, layer) in layers.iter().enumerate() {
+                let (before, after) = self.activations.split_at_mut(l + 1);
+                let (x, y) = (&before[l], &mut after[0]);
+                y.gemm(1.0, &layer.weight, x, 0.0);
+                let last = l + 1 == layers.len();
+                for mut column in y.column_iter_mut() {
+                    column += &layer.bias;
+                    if !last {
+                        column.iter_mut().for_each(|v| *v = v.max(0.0));
+                    }
+                }
+            }
+            let out = self.activations.last().expect("at least one layer");
+            for e in 0..envs {
+                let at = (e * guards + agent) * self.act_dim;
+                self.logits[at..at + self.act_dim].copy_from_slice(out.column(e).as_slice());
+            }
+        }
+        &self.logits
+    }
+}
+
+impl Policy for MlpPolicy {
+    fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
+        self.forward(envs.observations());
+        actions.copy_from_slice(&self.logits);
+        for a in actions.chunks_exact_mut(self.act_dim) {
+            if let Exploration::Gumbel(rng) = &mut self.exploration {
+                a.iter_mut().for_each(|x| *x += gumbel(rng));
+            }
+            let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
+            softmax_in_place(movement);
+            softmax_in_place(utterance);
+        }
+    }
+}
+
+/// Reads exported weights (`learner`'s `policy.bin`), checking they were trained for `config`.
+pub fn load_weights(path: &Path, config: &Config) -> anyhow::Result<PolicyWeights> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read weights {}", path.display()))?;
+    let weights: PolicyWeights = proto::envelope::decode(&bytes, config.fingerprint())
+        .with_context(|| format!("weights {} do not fit this config", path.display()))?;
+    weights
+        .validate(
+            config.scenario.bodyguards,
+            config.scenario.obs_dim(),
+            &config.policy.hidden,
+            config.scenario.act_dim(),
+        )
+        .with_context(|| format!("weights {} have the wrong shape", path.display()))?;
+    Ok(weights)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::wire::{Layer, MlpWeights};
+    use rand::{Rng as _, SeedableRng};
+
+    pub fn random_weights(agents: usize, widths: &[usize], seed: u64) -> PolicyWeights {
+        let mut rng = Rng::seed_from_u64(seed);
+        let mut uniform = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-0.5..0.5)).collect() };
+        PolicyWeights {
+            version: 1,
+            agents: (0..agents)
+                .map(|_| MlpWeights {
+                    layers: widths
+                        .windows(2)
+                        .map(|w| Layer {
+                            inputs: w[0] as u32,
+                            outputs: w[1] as u32,
+                            weight: uniform(w[0] * w[1]).into(),
+                            bias: uniform(w[1]).into(),
+                        })
+                        .collect(),
+                })
+                .collect(),
+        }
+    }
+
+    /// The batched forward equals a naive per-sample loop.
+    #[test]
+    fn batched_forward_equals_a_naive_loop() {
+        let scenario = Scenario::default();
+        let widths = [60, 64, 64, 9];
+        let weights = random_weights(3, &widths, 5);
+        let mut policy = MlpPolicy::new(&weights, &scenario, Exploration::Greedy).unwrap();
+        let mut rng = Rng::seed_from_u64(9);
+        let envs = 7;
+        let obs: Vec<f32> = (0..envs * 3 * 60).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let logits = policy.forward(&obs).to_vec();
+        for e in 0..envs {
+            for (a, mlp) in weights.agents.iter().enumerate() {
+                let mut x: Vec<f32> = obs[(e * 3 + a) * 60..(e * 3 + a + 1) * 60].to_vec();
+                for (l, layer) in mlp.layers.iter().enumerate() {
+                    let mut y: Vec<f32> = (0..layer.outputs as usize)
+                        .map(|o| {
+                            let row =
+                                &layer.weight[o * layer.inputs as usize..(o + 1) * layer.inputs as usize];
+                            row.iter().zip(&x).map(|(w, v)| w * v).sum::<f32>() + layer.bias[o]
+                        })
+                        .collect();
+                    if l + 1 < mlp.layers.len() {
+                        y.iter_mut().for_each(|v| *v = v.max(0.0));
+                    }
+                    x = y;
+                }
+                let got = &logits[(e * 3 + a) * 9..(e * 3 + a + 1) * 9];
+                for (g, w) in got.iter().zip(&x) {
+                    assert!((g - w).abs() <= 1e-5 * w.abs().max(1.0), "env {e} agent {a}: {g} vs {w}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn weights_of_the_wrong_shape_are_refused() {
+        let scenario = Scenario::default();
+        let weights = random_weights(3, &[59, 64, 9], 1);
+        assert!(MlpPolicy::new(&weights, &scenario, Exploration::Greedy).is_err());
+    }
+}

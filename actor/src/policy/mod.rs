@@ -1,0 +1,110 @@
+//! Bodyguard policies behind one interface, so that the same rollout loop serves training,
+//! evaluation and benchmarks: the scripted baselines (`scripted`) and the learned MLP (`mlp`).
+
+pub mod mlp;
+pub mod scripted;
+
+use crate::rng::Rng;
+use crate::vec_env::VecEnv;
+use proto::config::Config;
+use rand::Rng as _;
+use std::path::PathBuf;
+
+/// Chooses every bodyguard's action in every env.
+pub trait Policy {
+    /// Fills `actions` (`envs × guards × act_dim`) for the envs' current state.
+    fn act(&mut self, envs: &VecEnv, actions: &mut [f32]);
+}
+
+/// A policy named on the command line.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PolicySpec {
+    None,
+    Random,
+    Circle,
+    ThreatVector,
+    /// Exported learned weights (`PolicyWeights`, e.g. a run's `policy.bin`).
+    Weights(PathBuf),
+}
+
+impl PolicySpec {
+    pub const SCRIPTED: [PolicySpec; 4] =
+        [PolicySpec::None, PolicySpec::Random, PolicySpec::Circle, PolicySpec::ThreatVector];
+
+    /// `none`, `random`, `circle`, `threat-vector`, or the path of an existing weights file.
+    pub fn parse(text: &str) -> Result<PolicySpec, String> {
+        Ok(match text {
+            "none" => PolicySpec::None,
+            "random" => PolicySpec::Random,
+            "circle" => PolicySpec::Circle,
+            "threat-vector" => PolicySpec::ThreatVector,
+            path if std::path::Path::new(path).is_file() => PolicySpec::Weights(path.into()),
+            other => {
+                return Err(format!(
+                    "unknown policy {other:?}: expected none, random, circle, threat-vector or a weights file"
+                ))
+            }
+        })
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            PolicySpec::None => "none".into(),
+            PolicySpec::Random => "random".into(),
+            PolicySpec::Circle => "circle".into(),
+            PolicySpec::ThreatVector => "threat-vector".into(),
+            PolicySpec::Weights(path) => path.display().to_string(),
+        }
+    }
+
+    /// Whether the bodyguards exist physically under this policy (not for `none`).
+    pub fn guards_present(&self) -> bool {
+        *self != PolicySpec::None
+    }
+
+    /// Builds the policy. Learned weights act greedily (noiseless softmax), as in evaluation.
+    pub fn build(&self, config: &Config, seed: u64) -> anyhow::Result<Box<dyn Policy>> {
+        self.build_with(config, seed, false)
+    }
+
+    /// Builds the policy as training rollouts use it: learned weights explore with
+    /// Gumbel-softmax noise from a stream seeded by `seed`.
+    pub fn build_exploring(&self, config: &Config, seed: u64) -> anyhow::Result<Box<dyn Policy>> {
+        self.build_with(config, seed, true)
+    }
+
+    fn build_with(&self, config: &Config, seed: u64, explore: bool) -> anyhow::Result<Box<dyn Policy>> {
+        Ok(match self {
+            PolicySpec::None => Box::new(scripted::Absent),
+            PolicySpec::Random => Box::new(scripted::Random::new(seed)),
+            PolicySpec::Circle => Box::new(scripted::Circle::default()),
+            PolicySpec::ThreatVector => Box::new(scripted::ThreatVector::default()),
+            PolicySpec::Weights(path) => {
+                let weights = mlp::load_weights(path, config)?;
+                let exploration = if explore {
+                    mlp::Exploration::Gumbel(<Rng as rand::SeedableRng>::seed_from_u64(seed))
+                } else {
+                    mlp::Exploration::Greedy
+                };
+                Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, exploration)?)
+            }
+        })
+    }
+}
+
+/// A standard Gumbel sample, `−ln(−ln u)` with `u` uniform in (0, 1).
+pub fn gumbel(rng: &mut Rng) -> f32 {
+    let u: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
+    -(-u.ln()).ln()
+}
+
+/// Softmax over `x`, in place, stable for large logits.
+pub fn softmax_in_place(x: &mut [f32]) {
+    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0;
+    for v in x.iter_mut() {
+        *v = (*v - max).exp();
+        sum += *v;
+    }
+    x.iter_mut().for_each(|v| *v /= sum);
+}

@@ -1,0 +1,197 @@
+//! The bodyguards' observation (SPEC §3.3): fixed size, relative coordinates.
+//!
+//! Layout for bodyguard `i` (default sizes in brackets, total 60):
+//!
+//! | offset | what | size |
+//! | --- | --- | --- |
+//! | 0 | own velocity | 2 |
+//! | 2 | own position − VIP position | 2 |
+//! | 4 | VIP velocity | 2 |
+//! | 6 | VIP goal − VIP position | 2 |
+//! | 8 | each other bodyguard's position − own, in index order | 2·(N−1) [4] |
+//! | … | the K bystanders nearest the VIP, nearest first: position − own, then velocity | 4·K [40] |
+//! | … | each other bodyguard's last utterance, in index order | dim_c·(N−1) [8] |
+
+use super::Vec2;
+
+pub fn obs_dim(guards: usize, nearest: usize, dim_c: usize) -> usize {
+    8 + 2 * (guards - 1) + 4 * nearest + dim_c * (guards - 1)
+}
+
+/// The bystanders in order of distance to the VIP, kept from step to step: the crowd moves
+/// little in a step, so re-sorting last step's order is a near-no-op insertion sort, where a
+/// fresh sort would pay a mispredicted branch per comparison.
+#[derive(Debug, Clone, Default)]
+pub struct CrowdOrder {
+    /// `(distance² bits << 32) | index`: a non-negative f32's bits order like the float and the
+    /// index breaks ties, so the order is total and the result deterministic.
+    keys: Vec<u64>,
+}
+
+impl CrowdOrder {
+    /// Re-sorts for this step; afterwards `nearest()` lists indices nearest `vip` first.
+    pub fn update(&mut self, vip: Vec2, bystanders: &[Vec2]) {
+        if self.keys.len() != bystanders.len() {
+            self.keys = (0..bystanders.len() as u64).collect();
+        }
+        for key in &mut self.keys {
+            let i = (*key & 0xffff_ffff) as usize;
+            *key = ((bystanders[i] - vip).norm_squared().to_bits() as u64) << 32 | i as u64;
+        }
+        for i in 1..self.keys.len() {
+            let mut j = i;
+            while j > 0 && self.keys[j - 1] > self.keys[j] {
+                self.keys.swap(j - 1, j);
+                j -= 1;
+            }
+        }
+    }
+
+    pub fn nearest(&self) -> impl Iterator<Item = usize> + '_ {
+        self.keys.iter().map(|&key| (key & 0xffff_ffff) as usize)
+    }
+}
+
+/// Everything an observation is built from, borrowed from the world.
+pub struct ObservationInputs<'a> {
+    pub vip_pos: Vec2,
+    pub vip_vel: Vec2,
+    pub vip_goal: Vec2,
+    pub guard_pos: &'a [Vec2],
+    pub guard_vel: &'a [Vec2],
+    /// `guards × dim_c`.
+    pub utterances: &'a [f32],
+    pub dim_c: usize,
+    /// The observed bystanders, nearest the VIP first, as `[x, y, vx, vy]` in the world frame
+    /// (shared by every bodyguard; each subtracts its own position).
+    pub crowd: &'a [[f32; 4]],
+}
+
+/// Fills `crowd` with the first `k` bystanders of `order`, as `ObservationInputs::crowd`.
+pub fn crowd_block(order: &CrowdOrder, pos: &[Vec2], vel: &[Vec2], k: usize, crowd: &mut Vec<[f32; 4]>) {
+    crowd.clear();
+    crowd.extend(order.nearest().take(k).map(|b| [pos[b].x, pos[b].y, vel[b].x, vel[b].y]));
+}
+
+/// Writes bodyguard `me`'s observation into `out` (exactly `obs_dim` long).
+pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
+    let own = inputs.guard_pos[me];
+    let (v, vip, goal, vip_vel) = (inputs.guard_vel[me], inputs.vip_pos, inputs.vip_goal, inputs.vip_vel);
+    let (head, rest) = out.split_at_mut(8);
+    head.copy_from_slice(&[
+        v.x,
+        v.y,
+        own.x - vip.x,
+        own.y - vip.y,
+        vip_vel.x,
+        vip_vel.y,
+        goal.x - vip.x,
+        goal.y - vip.y,
+    ]);
+
+    let others = inputs.guard_pos.len() - 1;
+    let (teammates, rest) = rest.split_at_mut(2 * others);
+    let other_guards = inputs.guard_pos.iter().enumerate().filter(|&(j, _)| j != me);
+    for (slot, (_, p)) in teammates.chunks_exact_mut(2).zip(other_guards) {
+        slot.copy_from_slice(&[p.x - own.x, p.y - own.y]);
+    }
+
+    let (crowd, said) = rest.split_at_mut(4 * inputs.crowd.len());
+    let shift = [own.x, own.y, 0.0, 0.0];
+    for (slot, b) in crowd.chunks_exact_mut(4).zip(inputs.crowd) {
+        for k in 0..4 {
+            slot[k] = b[k] - shift[k];
+        }
+    }
+
+    let other_utterances = inputs.utterances.chunks_exact(inputs.dim_c).enumerate().filter(|&(j, _)| j != me);
+    for (slot, (_, u)) in said.chunks_exact_mut(inputs.dim_c).zip(other_utterances) {
+        slot.copy_from_slice(u);
+    }
+    debug_assert_eq!(said.len(), inputs.dim_c * others, "observation layout and obs_dim disagree");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crowd_order_is_nearest_first_with_ties_in_index_order() {
+        let mut order = CrowdOrder::default();
+        let crowd = [Vec2::new(0.1, 0.0), Vec2::new(0.0, 0.1), Vec2::new(0.05, 0.0)];
+        order.update(Vec2::zeros(), &crowd);
+        assert_eq!(order.nearest().collect::<Vec<_>>(), [2, 0, 1]);
+        // Whatever order it starts from, the result is the same.
+        let moved = [Vec2::new(0.9, 0.0), Vec2::new(0.0, 0.1), Vec2::new(0.0, -0.1)];
+        order.update(Vec2::zeros(), &moved);
+        assert_eq!(order.nearest().collect::<Vec<_>>(), [1, 2, 0]);
+        let mut fresh = CrowdOrder::default();
+        fresh.update(Vec2::zeros(), &moved);
+        assert_eq!(fresh.nearest().collect::<Vec<_>>(), [1, 2, 0]);
+    }
+
+    #[test]
+    fn layout_matches_the_documented_table() {
+        let guard_pos = [Vec2::new(0.2, 0.0), Vec2::new(-0.1, 0.1), Vec2::new(0.0, -0.2)];
+        let guard_vel = [Vec2::new(0.5, 0.6), Vec2::zeros(), Vec2::zeros()];
+        let bystander_pos = [Vec2::new(0.9, 0.9), Vec2::new(0.3, 0.0)];
+        let bystander_vel = [Vec2::new(0.1, 0.1), Vec2::new(-0.2, 0.0)];
+        let utterances = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+        let mut order = CrowdOrder::default();
+        order.update(Vec2::zeros(), &bystander_pos);
+        let mut crowd = Vec::new();
+        crowd_block(&order, &bystander_pos, &bystander_vel, 2, &mut crowd);
+        let inputs = ObservationInputs {
+            vip_pos: Vec2::zeros(),
+            vip_vel: Vec2::new(0.3, 0.0),
+            vip_goal: Vec2::new(0.9, -0.5),
+            guard_pos: &guard_pos,
+            guard_vel: &guard_vel,
+            utterances: &utterances,
+            dim_c: 4,
+            crowd: &crowd,
+        };
+        let dim = obs_dim(3, 2, 4);
+        assert_eq!(dim, 8 + 4 + 8 + 8);
+        let mut out = vec![f32::NAN; dim];
+        observe(&inputs, 0, &mut out);
+        let want = [
+            0.5,
+            0.6, // own velocity
+            0.2,
+            0.0, // own − VIP
+            0.3,
+            0.0, // VIP velocity
+            0.9,
+            -0.5, // goal − VIP
+            -0.3,
+            0.1,
+            0.0 - 0.2,
+            -0.2, // other bodyguards − own
+            0.3 - 0.2,
+            0.0,
+            -0.2,
+            0.0, // nearest bystander: position − own, velocity
+            0.9 - 0.2,
+            0.9,
+            0.1,
+            0.1, // next nearest
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0, // utterances of bodyguards 1 and 2
+        ];
+        for (i, (got, want)) in out.iter().zip(want).enumerate() {
+            assert!((got - want).abs() < 1e-6, "index {i}: got {got}, want {want}");
+        }
+    }
+
+    #[test]
+    fn paper_scale_observation_is_60_long() {
+        assert_eq!(obs_dim(3, 10, 4), 60);
+    }
+}

@@ -1,0 +1,383 @@
+//! Scripted steering of the VIP and the bystanders (SPEC §3.2). Each scripted agent forms an
+//! `Intent` (where it walks and how fast), adjusts it to the neighbours it meets among the
+//! step's close pairs (the VIP yields, bystanders keep right), and `steering_force` turns the
+//! resulting preferred velocity into the force MPE's integrator needs to reach it.
+
+use super::proximity::ClosePair;
+use super::Vec2;
+use proto::config::{Bystander, CrowdProtocol, Physics, Vip};
+
+/// The force that makes the next velocity equal `v_pref`: `u = m·(v_pref − (1 − damping)·v)/dt`,
+/// clipped to `max_force` in norm.
+pub fn steering_force(v: Vec2, v_pref: Vec2, physics: &Physics, max_force: f32) -> Vec2 {
+    let u = (v_pref - v * (1.0 - physics.damping)) * (physics.mass / physics.dt);
+    // Branch-free clip: agents hover around the limit, where a branch would be a coin toss.
+    let norm = u.norm();
+    u * (max_force / norm.max(max_force))
+}
+
+/// Where a scripted agent walks this step: a unit direction and a speed (0: standing still).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Intent {
+    pub dir: Vec2,
+    pub speed: f32,
+}
+
+impl Intent {
+    pub const STILL: Intent = Intent { dir: Vec2::new(0.0, 0.0), speed: 0.0 };
+
+    /// Toward `target` at `speed`, slowing so as to stop on it rather than overshoot.
+    pub fn toward(from: Vec2, target: Vec2, speed: f32, dt: f32) -> Intent {
+        let to = target - from;
+        let dist = to.norm();
+        if dist > 1e-6 {
+            Intent { dir: to / dist, speed: speed.min(dist / dt) }
+        } else {
+            Intent::STILL
+        }
+    }
+
+    pub fn walking(&self) -> bool {
+        self.speed > 0.0
+    }
+
+    pub fn velocity(&self) -> Vec2 {
+        self.dir * self.speed
+    }
+}
+
+/// A bystander's current errand: walk to a store, dwell there, pick another.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Errand {
+    pub store: usize,
+    /// The store's centre pulled inside the mall, so that walking to it never leaves the mall.
+    pub target: Vec2,
+    /// Preferred walking speed, drawn once per bystander per episode.
+    pub speed: f32,
+    /// Steps left to stand at the store; 0 while walking.
+    pub dwell_left: u32,
+}
+
+impl Errand {
+    pub fn intent(&self, pos: Vec2, dt: f32) -> Intent {
+        if self.dwell_left > 0 {
+            Intent::STILL
+        } else {
+            Intent::toward(pos, self.target, self.speed, dt)
+        }
+    }
+}
+
+/// How much the VIP slows for a bystander at `rel` (from the VIP, `d2 = |rel|²`): inside its
+/// personal space and ahead of it, the speed falls linearly from full at `personal_space` to
+/// zero at contact; otherwise 1.
+pub fn vip_yield_factor(
+    rel: Vec2,
+    d2: f32,
+    dir: Vec2,
+    params: &Vip,
+    bystander_size: f32,
+    cos_cone: f32,
+) -> f32 {
+    // Branch-free: every close pair of every step goes through here.
+    let d = d2.sqrt();
+    let yields = (d2 < params.personal_space * params.personal_space) & (rel.dot(&dir) >= d * cos_cone);
+    let contact = params.size + bystander_size;
+    let factor = ((d - contact) / (params.personal_space - contact).max(1e-6)).clamp(0.0, 1.0);
+    if yields {
+        factor
+    } else {
+        1.0
+    }
+}
+
+/// Who a bystander meets this step: the nearest agent ahead of it within its lookahead.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Encounter {
+    other: usize,
+    d2: f32,
+}
+
+impl Default for Encounter {
+    fn default() -> Self {
+        Encounter { other: usize::MAX, d2: f32::INFINITY }
+    }
+}
+
+impl Encounter {
+    pub fn nearest_ahead(&self) -> Option<usize> {
+        (self.other != usize::MAX).then_some(self.other)
+    }
+}
+
+/// The crowd's constants of one scenario, derived once per world.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CrowdTuning {
+    /// The keep-right turn, as `(sin, cos)` of its angle.
+    veer: (f32, f32),
+    /// `cos` of the VIP's yield cone half-angle.
+    pub cos_cone: f32,
+    lookahead2: f32,
+}
+
+impl CrowdTuning {
+    pub fn new(vip: &Vip, bystander: &Bystander) -> CrowdTuning {
+        CrowdTuning {
+            veer: bystander.keep_right_deg.to_radians().sin_cos(),
+            cos_cone: vip.yield_cone_deg.to_radians().cos(),
+            lookahead2: bystander.lookahead * bystander.lookahead,
+        }
+    }
+
+    fn veer(&self, v: Vec2) -> Vec2 {
+        let (s, c) = self.veer;
+        Vec2::new(v.x * c + v.y * s, -v.x * s + v.y * c)
+    }
+}
+
+/// Scans the step's close pairs once: for each bystander (agents `bystanders`, a range of
+/// indices) the nearest agent ahead of it, and for the VIP (agent 0) its yield factor.
+/// `intents[i]` is agent `i`'s intent (still for non-scripted agents).
+pub fn scan_encounters(
+    pairs: &[ClosePair],
+    intents: &[Intent],
+    bystanders: std::ops::RangeInclusive<usize>,
+    tuning: &CrowdTuning,
+    vip: &Vip,
+    bystander_size: f32,
+    encounters: &mut [Encounter],
+) -> f32 {
+    let (first, last) = (*bystanders.start(), *bystanders.end());
+    // The pairs are ordered by their first agent, so the VIP's (agent 0's) come first: only
+    // those can slow the VIP, and only they pay for its yield test.
+    let vip_pairs = pairs.iter().take_while(|p| p.a == 0).count();
+    let mut vip_factor = 1.0f32;
+    if intents[0].walking() {
+        for p in &pairs[..vip_pairs] {
+            let factor =
+                vip_yield_factor(-p.delta, p.d2, intents[0].dir, vip, bystander_size, tuning.cos_cone);
+            let counts = (p.b >= first) & (p.b <= last);
+            vip_factor = vip_factor.min(if counts { factor } else { 1.0 });
+        }
+    }
+    // Branch-free selects: which pair matters to whom is unpredictable.
+    let mut meet = |me: usize, other: usize, rel: Vec2, d2: f32| {
+        let intent = intents[me];
+        let e = &mut encounters[me];
+        let me_is_bystander = (me >= first) & (me <= last);
+        let ahead = rel.dot(&intent.dir) > 0.0;
+        let take = me_is_bystander & (intent.speed > 0.0) & ahead & (d2 < tuning.lookahead2) & (d2 < e.d2);
+        e.d2 = if take { d2 } else { e.d2 };
+        e.other = if take { other } else { e.other };
+    };
+    for p in pairs {
+        meet(p.a, p.b, -p.delta, p.d2);
+        meet(p.b, p.a, p.delta, p.d2);
+    }
+    vip_factor
+}
+
+/// What a bystander sees of a neighbour when negotiating right of way.
+#[derive(Debug, Clone, Copy)]
+pub struct Neighbour {
+    pub pos: Vec2,
+    pub vel: Vec2,
+}
+
+fn cross(a: Vec2, b: Vec2) -> f32 {
+    a.x * b.y - a.y * b.x
+}
+
+/// The keep-right protocol: a bystander at `me` walking `intent` meets `other`, the nearest
+/// agent ahead of it:
+/// - someone standing or coming the other way: veer right by `keep_right_deg`;
+/// - someone going the same way: do not walk faster than they do;
+/// - someone crossing: whoever is closer to the crossing point goes first; the other slows to
+///   `yield_speed_factor` of its speed.
+pub fn give_way(
+    me: Vec2,
+    intent: Intent,
+    other: Neighbour,
+    tuning: &CrowdTuning,
+    params: &Bystander,
+) -> Vec2 {
+    let Intent { dir, speed } = intent;
+    let other_speed = other.vel.norm();
+    if other_speed < 1e-3 {
+        return tuning.veer(dir) * speed;
+    }
+    let heading = other.vel / other_speed;
+    let alignment = heading.dot(&dir);
+    if alignment < -std::f32::consts::FRAC_1_SQRT_2 {
+        return tuning.veer(dir) * speed;
+    }
+    if alignment > std::f32::consts::FRAC_1_SQRT_2 {
+        return dir * speed.min(other_speed * alignment);
+    }
+    // Crossing paths: solve me + s·dir = other + u·heading.
+    let rel = other.pos - me;
+    let denom = cross(dir, heading);
+    if denom.abs() > 1e-6 {
+        let s = cross(rel, heading) / denom;
+        let u = cross(rel, dir) / denom;
+        if s > 0.0 && u > 0.0 && u < s {
+            return dir * (speed * params.yield_speed_factor);
+        }
+    }
+    dir * speed
+}
+
+/// A bystander's preferred velocity: its intent, adjusted to whom it meets under the protocol.
+pub fn bystander_preferred_velocity(
+    me: Vec2,
+    intent: Intent,
+    encounter: Option<Neighbour>,
+    tuning: &CrowdTuning,
+    params: &Bystander,
+) -> Vec2 {
+    match (params.protocol, encounter) {
+        (CrowdProtocol::KeepRight, Some(other)) if intent.walking() => {
+            give_way(me, intent, other, tuning, params)
+        }
+        _ => intent.velocity(),
+    }
+}
+
+/// Keeps a disc whose centre must stay within `[-half, half]²` inside, cancelling the outward
+/// part of its velocity. (MPE has no walls; this applies only to bystanders, who never leave.)
+pub fn confine(pos: &mut Vec2, vel: &mut Vec2, half: f32) {
+    for axis in 0..2 {
+        if pos[axis] > half {
+            pos[axis] = half;
+            vel[axis] = vel[axis].min(0.0);
+        } else if pos[axis] < -half {
+            pos[axis] = -half;
+            vel[axis] = vel[axis].max(0.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::proximity::Proximity;
+
+    fn tuning() -> CrowdTuning {
+        CrowdTuning::new(&Vip::default(), &Bystander::default())
+    }
+
+    fn east(speed: f32) -> Intent {
+        Intent { dir: Vec2::new(1.0, 0.0), speed }
+    }
+
+    #[test]
+    fn steering_reaches_the_preferred_velocity_in_one_step() {
+        let physics = Physics::default();
+        let v = Vec2::new(0.2, -0.1);
+        let target = Vec2::new(0.3, 0.0);
+        let u = steering_force(v, target, &physics, 100.0);
+        let next = v * (1.0 - physics.damping) + u * (physics.dt / physics.mass);
+        assert!((next - target).norm() < 1e-6);
+        assert!(
+            (steering_force(Vec2::zeros(), Vec2::new(10.0, 0.0), &physics, 5.0).norm() - 5.0).abs() < 1e-5
+        );
+    }
+
+    #[test]
+    fn intents_walk_at_speed_and_stop_on_the_target() {
+        let i = Intent::toward(Vec2::zeros(), Vec2::new(1.0, 0.0), 0.4, 0.1);
+        assert_eq!(i, east(0.4));
+        // 0.02 away at dt 0.1: 0.2 per second lands exactly on it.
+        let i = Intent::toward(Vec2::zeros(), Vec2::new(0.02, 0.0), 0.4, 0.1);
+        assert!((i.speed - 0.2).abs() < 1e-6);
+        let mut errand = Errand { store: 0, target: Vec2::new(1.0, 0.0), speed: 0.4, dwell_left: 3 };
+        assert!(!errand.intent(Vec2::zeros(), 0.1).walking(), "dwelling bystanders stand");
+        errand.dwell_left = 0;
+        assert!(errand.intent(Vec2::zeros(), 0.1).walking());
+    }
+
+    #[test]
+    fn the_vip_yields_to_someone_ahead_only() {
+        let vip = Vip::default();
+        let t = tuning();
+        let dir = Vec2::new(1.0, 0.0);
+        // Ahead at 0.2: factor (0.2 − 0.1)/(0.3 − 0.1) = 0.5.
+        assert!(
+            (vip_yield_factor(Vec2::new(0.2, 0.0), 0.04, dir, &vip, 0.05, t.cos_cone) - 0.5).abs() < 1e-6
+        );
+        assert_eq!(vip_yield_factor(Vec2::new(-0.2, 0.0), 0.04, dir, &vip, 0.05, t.cos_cone), 1.0, "behind");
+        assert_eq!(
+            vip_yield_factor(Vec2::new(0.35, 0.0), 0.1225, dir, &vip, 0.05, t.cos_cone),
+            1.0,
+            "too far"
+        );
+    }
+
+    /// Agents: 0 the VIP walking east, 1 and 2 bystanders, 3 a bodyguard.
+    #[test]
+    fn encounters_come_from_the_close_pairs() {
+        let pos = [Vec2::zeros(), Vec2::new(0.2, 0.0), Vec2::new(0.45, 0.05), Vec2::new(0.6, 0.0)];
+        let mut near = Proximity::default();
+        near.compute(&pos, &[true; 4], 0.3);
+        let intents = [east(0.3), east(0.4), Intent { dir: Vec2::new(-1.0, 0.0), speed: 0.4 }, Intent::STILL];
+        let mut encounters = [Encounter::default(); 4];
+        let factor =
+            scan_encounters(near.pairs(), &intents, 1..=2, &tuning(), &Vip::default(), 0.05, &mut encounters);
+        assert!((factor - 0.5).abs() < 1e-6, "the VIP yields to bystander 1");
+        assert_eq!(
+            encounters[1].nearest_ahead(),
+            Some(2),
+            "1 meets 2 ahead (0.25 away), not the VIP behind it"
+        );
+        assert_eq!(encounters[2].nearest_ahead(), Some(1), "2, walking west, meets 1");
+        assert_eq!(encounters[0].nearest_ahead(), None, "the VIP is not a bystander");
+    }
+
+    #[test]
+    fn keep_right_veers_right_of_someone_coming_head_on_or_standing() {
+        let params = Bystander::default();
+        let oncoming = Neighbour { pos: Vec2::new(0.2, 0.0), vel: Vec2::new(-0.3, 0.0) };
+        let v = give_way(Vec2::zeros(), east(0.4), oncoming, &tuning(), &params);
+        assert!(v.y < 0.0, "right of +x is −y: {v:?}");
+        assert!((v.norm() - 0.4).abs() < 1e-5);
+        let standing = Neighbour { pos: Vec2::new(0.2, 0.0), vel: Vec2::zeros() };
+        assert!(give_way(Vec2::zeros(), east(0.4), standing, &tuning(), &params).y < 0.0);
+    }
+
+    #[test]
+    fn following_someone_matches_their_speed() {
+        let slower = Neighbour { pos: Vec2::new(0.2, 0.0), vel: Vec2::new(0.25, 0.0) };
+        let v = give_way(Vec2::zeros(), east(0.4), slower, &tuning(), &Bystander::default());
+        assert!((v - Vec2::new(0.25, 0.0)).norm() < 1e-6);
+    }
+
+    #[test]
+    fn whoever_is_farther_from_the_crossing_yields() {
+        let params = Bystander::default();
+        // The other is 0.05 from the crossing at (0.2, 0); I am 0.2 from it: I yield.
+        let close_crosser = Neighbour { pos: Vec2::new(0.2, -0.05), vel: Vec2::new(0.0, 0.3) };
+        let v = give_way(Vec2::zeros(), east(0.4), close_crosser, &tuning(), &params);
+        assert!((v.x - 0.4 * params.yield_speed_factor).abs() < 1e-6);
+        // The other is 0.25 from the crossing at (0.1, 0): I go first.
+        let far_crosser = Neighbour { pos: Vec2::new(0.1, -0.25), vel: Vec2::new(0.0, 0.3) };
+        let v = give_way(Vec2::zeros(), east(0.4), far_crosser, &tuning(), &params);
+        assert!((v.x - 0.4).abs() < 1e-6);
+    }
+
+    #[test]
+    fn without_a_protocol_bystanders_walk_straight() {
+        let params = Bystander { protocol: CrowdProtocol::None, ..Bystander::default() };
+        let oncoming = Neighbour { pos: Vec2::new(0.2, 0.0), vel: Vec2::new(-0.3, 0.0) };
+        let v = bystander_preferred_velocity(Vec2::zeros(), east(0.4), Some(oncoming), &tuning(), &params);
+        assert_eq!(v, Vec2::new(0.4, 0.0));
+    }
+
+    #[test]
+    fn confine_clamps_and_stops_outward_motion() {
+        let mut p = Vec2::new(0.97, -0.99);
+        let mut v = Vec2::new(0.5, -0.2);
+        confine(&mut p, &mut v, 0.95);
+        assert_eq!(p, Vec2::new(0.95, -0.95));
+        assert_eq!(v, Vec2::new(0.0, 0.0));
+    }
+}

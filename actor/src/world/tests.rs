@@ -1,0 +1,224 @@
+//! Whole-world properties: determinism, episodes, the crowd staying inside, the baselines'
+//! ghosts. Stage-level cases sit next to each stage.
+
+use super::*;
+use crate::policy::{scripted, Policy};
+use crate::vec_env::VecEnv;
+use proto::config::Config;
+
+fn scenario() -> Arc<Scenario> {
+    Arc::new(Config::parse("").unwrap().scenario)
+}
+
+fn random_actions(rng: &mut Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random::<f32>()).collect()
+}
+
+/// Plays `steps` steps of random bodyguard actions, returning every position and reward.
+fn play(seed: u64, steps: usize) -> (Vec<Vec2>, Vec<f32>) {
+    let s = scenario();
+    let mut world = World::new(Arc::clone(&s), true, seed);
+    let mut rng = Rng::seed_from_u64(99);
+    let mut rewards = vec![0.0; s.bodyguards];
+    let (mut trail, mut all_rewards) = (Vec::new(), Vec::new());
+    for _ in 0..steps {
+        world.step(&random_actions(&mut rng, s.bodyguards * s.act_dim()), &mut rewards);
+        trail.extend_from_slice(&world.pos);
+        all_rewards.extend_from_slice(&rewards);
+    }
+    (trail, all_rewards)
+}
+
+#[test]
+fn same_seed_same_episode_bit_for_bit() {
+    let (a, ra) = play(7, 25);
+    let (b, rb) = play(7, 25);
+    assert!(a.iter().zip(&b).all(|(x, y)| x.x.to_bits() == y.x.to_bits() && x.y.to_bits() == y.y.to_bits()));
+    assert!(ra.iter().zip(&rb).all(|(x, y)| x.to_bits() == y.to_bits()));
+}
+
+#[test]
+fn different_seeds_differ() {
+    assert_ne!(play(7, 5).0, play(8, 5).0);
+}
+
+#[test]
+fn reset_replays_the_episode_of_its_seed() {
+    let s = scenario();
+    let fresh = World::new(Arc::clone(&s), true, 3);
+    let mut reused = World::new(Arc::clone(&s), true, 11);
+    let mut rewards = vec![0.0; s.bodyguards];
+    reused.step(&vec![0.2; s.bodyguards * s.act_dim()], &mut rewards);
+    reused.reset(3);
+    assert_eq!(fresh.pos, reused.pos);
+    assert_eq!(fresh.errands, reused.errands);
+    assert_eq!(fresh.vip_goal, reused.vip_goal);
+}
+
+#[test]
+fn an_episode_starts_as_specified() {
+    let s = scenario();
+    for seed in 0..50 {
+        let world = World::new(Arc::clone(&s), true, seed);
+        let vip = world.vip_position();
+        assert!(world.stores().contains(&vip), "the VIP starts at a store");
+        assert_ne!(world.vip_goal(), vip, "its goal is another store");
+        for (i, &g) in world.guard_positions().iter().enumerate() {
+            assert!(((g - vip).norm() - 0.2).abs() < 1e-5, "bodyguards start on the 0.2 circle");
+            let next = world.guard_positions()[(i + 1) % s.bodyguards];
+            let gap = (next - vip).angle(&(g - vip));
+            assert!((gap - std::f32::consts::TAU / 3.0).abs() < 1e-3, "evenly spaced");
+        }
+        assert!(world.bystander_positions().iter().all(|b| b.x.abs() <= 1.0 && b.y.abs() <= 1.0));
+        let speeds: Vec<f32> = world.errands.iter().map(|e| e.speed).collect();
+        assert!(speeds.iter().all(|v| (0.2..=0.5).contains(v)));
+    }
+}
+
+#[test]
+fn the_vip_walks_to_its_goal_and_the_episode_ends_there() {
+    let s = Arc::new(Scenario {
+        bystanders: 0,
+        episode_steps: 1000,
+        observation: Default::default(),
+        ..(*scenario()).clone()
+    });
+    let s = Arc::new(Scenario {
+        observation: proto::config::Observation { nearest_bystanders: 0 },
+        ..(*s).clone()
+    });
+    let mut world = World::new(Arc::clone(&s), false, 5);
+    let (start, goal) = (world.vip_position(), world.vip_goal());
+    let mut rewards = vec![0.0; s.bodyguards];
+    let still = vec![0.0; s.bodyguards * s.act_dim()];
+    let mut report = world.step(&still, &mut rewards);
+    let speed = world.vip_velocity().norm();
+    assert!((speed - 0.3).abs() < 1e-4, "walks at its preferred speed, got {speed}");
+    assert!(world.vip_velocity().dot(&(goal - start)) > 0.0, "toward the goal");
+    while !report.ended() {
+        report = world.step(&still, &mut rewards);
+    }
+    assert!(report.terminal && !report.truncated, "ends by reaching the goal");
+    assert!((world.vip_position() - goal).norm() <= 0.1 + 1e-5);
+    assert!(world.stats().goal_reached);
+}
+
+#[test]
+fn episodes_truncate_at_t_without_being_terminal() {
+    let s = scenario();
+    let mut world = World::new(Arc::clone(&s), true, 1);
+    let mut rewards = vec![0.0; s.bodyguards];
+    let still = vec![0.0; s.bodyguards * s.act_dim()];
+    let mut reports = Vec::new();
+    for _ in 0..25 {
+        reports.push(world.step(&still, &mut rewards));
+        if reports.last().unwrap().terminal {
+            return; // this seed's VIP arrived early, which the other test covers
+        }
+    }
+    assert!(reports[..24].iter().all(|r| !r.ended()));
+    assert!(reports[24].truncated && !reports[24].terminal);
+}
+
+/// 10,000 steps of random bodyguards shoving through the crowd, with auto-resets: no
+/// bystander's centre ever leaves the mall and everyone keeps walking errands.
+#[test]
+fn scripted_agents_stay_inside_the_mall_over_ten_thousand_steps() {
+    let s = scenario();
+    let mut envs = VecEnv::new(Arc::clone(&s), 4, 17, true);
+    let mut policy = scripted::Random::new(3);
+    let mut actions = vec![0.0; 4 * s.bodyguards * s.act_dim()];
+    let mut moved = 0usize;
+    for _ in 0..2_500 {
+        policy.act(&envs, &mut actions);
+        envs.step(&actions);
+        for world in envs.worlds() {
+            for (b, v) in world.bystander_positions().iter().zip(world.bystander_velocities()) {
+                assert!(b.x.abs() <= 1.0 && b.y.abs() <= 1.0, "bystander left the mall at {b:?}");
+                assert!(b.x.is_finite() && v.x.is_finite());
+                moved += (v.norm() > 0.05) as usize;
+            }
+        }
+    }
+    assert!(moved > 2_500 * 4 * 10 / 2, "most bystanders are walking most of the time ({moved})");
+}
+
+#[test]
+fn bystanders_visit_store_after_store() {
+    let s = Arc::new(Scenario { episode_steps: 10_000, ..(*scenario()).clone() });
+    let mut world = World::new(Arc::clone(&s), false, 2);
+    let mut rewards = vec![0.0; s.bodyguards];
+    let first: Vec<usize> = world.errands.iter().map(|e| e.store).collect();
+    let mut dwelt = vec![false; s.bystanders];
+    for _ in 0..400 {
+        world.step(&vec![0.0; s.bodyguards * s.act_dim()], &mut rewards);
+        for (d, e) in dwelt.iter_mut().zip(&world.errands) {
+            *d |= e.dwell_left > 0;
+        }
+        if world.stats().goal_reached {
+            break;
+        }
+    }
+    let changed = world.errands.iter().zip(&first).filter(|(e, &f)| e.store != f).count();
+    assert!(
+        changed >= s.bystanders / 2,
+        "{changed} of {} bystanders moved on to another store",
+        s.bystanders
+    );
+    assert!(dwelt.iter().filter(|&&d| d).count() >= s.bystanders / 2, "and they dwelt at stores");
+}
+
+#[test]
+fn ghost_bodyguards_neither_block_nor_collide() {
+    let s = scenario();
+    let mut envs = VecEnv::new(Arc::clone(&s), 8, 4, false);
+    let mut policy = scripted::Absent;
+    let mut actions = vec![0.0; 8 * s.bodyguards * s.act_dim()];
+    for _ in 0..100 {
+        policy.act(&envs, &mut actions);
+        envs.step(&actions);
+        for e in 0..envs.len() {
+            let t = envs.report(e).threat;
+            assert_eq!(t.residual, t.total);
+        }
+    }
+}
+
+#[test]
+fn observations_have_the_documented_size_and_relative_frame() {
+    let s = scenario();
+    let mut world = World::new(Arc::clone(&s), true, 8);
+    let mut obs = vec![f32::NAN; s.bodyguards * 60];
+    world.observe(&mut obs);
+    assert!(obs.iter().all(|v| v.is_finite()));
+    let vip = world.vip_position();
+    for i in 0..s.bodyguards {
+        let o = &obs[i * 60..(i + 1) * 60];
+        let g = world.guard_positions()[i];
+        assert!((o[2] - (g.x - vip.x)).abs() < 1e-6 && (o[3] - (g.y - vip.y)).abs() < 1e-6);
+        // The first observed bystander is the one nearest the VIP.
+        let nearest =
+            world.bystander_positions().iter().map(|b| (b - vip).norm()).fold(f32::INFINITY, f32::min);
+        let seen = Vec2::new(o[12] + g.x, o[13] + g.y);
+        assert!(((seen - vip).norm() - nearest).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn the_reward_is_the_papers_equation_one() {
+    let s = scenario();
+    let mut world = World::new(Arc::clone(&s), true, 21);
+    let mut rewards = vec![0.0; s.bodyguards];
+    let mut actions = vec![0.0; s.bodyguards * s.act_dim()];
+    for a in actions.chunks_exact_mut(s.act_dim()) {
+        a[0] = 1.0;
+        a[6] = 1.0; // speaking symbol 1
+    }
+    let report = world.step(&actions, &mut rewards);
+    let vip = world.vip_position();
+    for (i, &r) in rewards.iter().enumerate() {
+        let d = (world.guard_positions()[i] - vip).norm();
+        let ring = if (0.2..=0.4).contains(&d) { 0.0 } else { -1.0 };
+        assert!((r - (-report.threat.residual + ring - 0.01)).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Idempotent set-up for a fresh machine: checks the Rust toolchain, installs libtorch (as the
+# torch==2.13.0 wheel from PyPI, into a virtual environment outside the clone) once, and writes
+# an env file that the other scripts source. A second run only checks and takes seconds.
+#
+# Overridable: BODYGUARD_CACHE (default ~/.cache/bodyguard), BODYGUARD_TORCH_VENV (default
+# $BODYGUARD_CACHE/torch-2.13.0), CARGO_TARGET_DIR (default $BODYGUARD_CACHE/target).
+set -euo pipefail
+
+TORCH_VERSION=2.13.0
+CACHE=${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}
+VENV=${BODYGUARD_TORCH_VENV:-$CACHE/torch-$TORCH_VERSION}
+TARGET=${CARGO_TARGET_DIR:-$CACHE/target}
+ENV_FILE=$CACHE/env
+
+say() { printf 'setup: %s\n' "$*"; }
+die() { printf 'setup: error: %s\n' "$*" >&2; exit 1; }
+
+command -v cargo >/dev/null 2>&1 || die "cargo not found; install Rust with rustup (https://rustup.rs)"
+say "cargo: $(cargo --version)"
+mkdir -p "$CACHE"
+
+# The installed wheel's metadata says which torch it is, without the seconds an import takes.
+torch_dir() {
+  local d
+  for d in "$VENV"/lib/python3*/site-packages; do
+    if [ -d "$d/torch-$TORCH_VERSION.dist-info" ] && [ -f "$d/torch/lib/libtorch_cpu.so" ]; then
+      echo "$d/torch"
+      return 0
+    fi
+  done
+  return 1
+}
+
+if torch_dir >/dev/null; then
+  say "torch $TORCH_VERSION already in $VENV"
+else
+  PY=$(command -v python3.11 || command -v python3 || true)
+  [ -n "$PY" ] || die "python3 not found; it is needed once, to fetch libtorch from PyPI"
+  say "installing torch==$TORCH_VERSION into $VENV (about 90 s and 4.7 GB, once)"
+  "$PY" -m venv "$VENV" || die "python3 -m venv failed (on Debian or Ubuntu: apt install python3-venv)"
+  # The CPU wheel is the default on PyPI for this platform; it carries libtorch's shared libraries.
+  "$VENV/bin/pip" install --quiet --disable-pip-version-check "torch==$TORCH_VERSION"
+  torch_dir >/dev/null || die "torch $TORCH_VERSION did not install into $VENV"
+fi
+
+LIBTORCH=$(torch_dir)
+
+cat >"$ENV_FILE.tmp" <<ENV
+# Written by deploy/setup.sh; sourced by deploy/*.sh. Safe to source by hand.
+export LIBTORCH="$LIBTORCH"
+export LD_LIBRARY_PATH="$LIBTORCH/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
+export CARGO_TARGET_DIR="$TARGET"
+ENV
+mv "$ENV_FILE.tmp" "$ENV_FILE"
+say "LIBTORCH=$LIBTORCH"
+say "CARGO_TARGET_DIR=$TARGET"
+say "wrote $ENV_FILE (source it to build or run by hand)"

@@ -1,0 +1,349 @@
+//! `learner train` over Zenoh: actors anywhere feed the learner's replay buffer; the learner
+//! trains on the schedule, grants credit so actors never run ahead of it, broadcasts weights,
+//! answers late joiners, tracks who is alive, publishes metrics and checkpoints.
+//!
+//! Everything Zenoh delivers is handled on Zenoh's threads only as far as decoding and
+//! checking (`ingest`, the `hello` queryable, liveliness); the training loop on this thread
+//! owns the trainer and is the only writer of the replay buffer.
+
+use crate::ingest::{self, Dims};
+use crate::roster::Roster;
+use crate::supervisor::{sibling_actor_binary, Supervisor};
+use crate::trainer::Trainer;
+use actor::progress::Progress;
+use proto::envelope;
+use proto::keys::Keys;
+use proto::metrics::{EpisodeMeans, LearnerMetrics, Spread};
+use proto::session::{ConnectArgs, Role};
+use proto::wire::{Credit, Hello, Welcome};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::sample::SampleKind;
+use zenoh::Wait;
+
+/// How the distributed learner runs, besides its config.
+#[derive(Debug, Clone, Default)]
+pub struct Options {
+    pub connect: ConnectArgs,
+    /// Actor processes to start and supervise on this machine.
+    pub local_actors: usize,
+    /// The config file local actors are started with (the learner's own).
+    pub config_path: PathBuf,
+    pub show_progress: bool,
+}
+
+/// Rounds run between two looks at the network, so ingest and credit keep flowing.
+const ROUNDS_PER_TURN: u64 = 4;
+
+/// Trains until the configured episodes have finished, or `stop` is raised (Ctrl-C).
+pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    let config = trainer.config.clone();
+    let keys = Keys::new(&config.run.name);
+    let fingerprint = config.fingerprint();
+    let s = &config.scenario;
+    let dims = Dims { agents: s.bodyguards, obs_dim: s.obs_dim(), act_dim: s.act_dim() };
+    let session = options.connect.open(Role::Learner)?;
+    let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
+
+    let ingest = ingest::subscribe(&session, &keys, fingerprint, dims)?;
+    let roster = Arc::new(Mutex::new(Roster::default()));
+    let latest = Arc::new(Mutex::new(envelope::encode(&trainer.export(), fingerprint)));
+    let weights_pub = session
+        .declare_publisher(keys.weights())
+        .congestion_control(CongestionControl::Block)
+        .priority(Priority::DataHigh)
+        .wait()
+        .map_err(zerr)?;
+    let _latest_queryable = {
+        let (latest, key) = (Arc::clone(&latest), keys.latest_weights());
+        session
+            .declare_queryable(keys.latest_weights())
+            .callback(move |query| {
+                let bytes = latest.lock().expect("weights lock").clone();
+                if let Err(e) = query.reply(&key, bytes).wait() {
+                    tracing::warn!("cannot answer a weights query: {e}");
+                }
+            })
+            .wait()
+            .map_err(zerr)?
+    };
+    let weights_version = Arc::new(std::sync::atomic::AtomicU64::new(trainer.rounds()));
+    let _hello_queryable = {
+        let (roster, key, version) = (Arc::clone(&roster), keys.hello(), Arc::clone(&weights_version));
+        session
+            .declare_queryable(keys.hello())
+            .callback(move |query| {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let answer = match envelope::decode::<Hello>(&bytes, fingerprint) {
+                    Ok(hello) => {
+                        let granted = roster.lock().expect("roster lock").introduce(&hello);
+                        let welcome = Welcome { granted, weights_version: version.load(Ordering::SeqCst) };
+                        tracing::info!(actor = %hello.actor, envs = hello.envs, "actor joined");
+                        query.reply(&key, envelope::encode(&welcome, fingerprint)).wait()
+                    }
+                    Err(e) => {
+                        let reason = refusal(&e);
+                        tracing::warn!("refused an actor: {reason}");
+                        query.reply_err(reason).wait()
+                    }
+                };
+                if let Err(e) = answer {
+                    tracing::warn!("cannot answer a hello: {e}");
+                }
+            })
+            .wait()
+            .map_err(zerr)?
+    };
+    let _alive_sub = {
+        let (roster, keys) = (Arc::clone(&roster), keys.clone());
+        session
+            .liveliness()
+            .declare_subscriber(keys.all_actors_alive())
+            .history(true)
+            .callback(move |sample| {
+                if let Some(id) = keys.actor_of(sample.key_expr().as_str()) {
+                    let mut roster = roster.lock().expect("roster lock");
+                    match sample.kind() {
+                        SampleKind::Put => roster.seen_alive(id),
+                        SampleKind::Delete => {
+                            tracing::info!(actor = %id, "actor left");
+                            roster.gone(id)
+                        }
+                    }
+                }
+            })
+            .wait()
+            .map_err(zerr)?
+    };
+    let metrics_pub = session.declare_publisher(keys.learner_metrics()).wait().map_err(zerr)?;
+    // Declared last: actors that see the learner alive find everything above ready.
+    let _alive = session.liveliness().declare_token(keys.learner_alive()).wait().map_err(zerr)?;
+    tracing::info!(run = %config.run.name, listen = ?options.connect.listen, "learner ready");
+
+    let mut supervisor = start_local_actors(options, &config.run.name)?;
+    let mut progress = options.show_progress.then(|| Progress::new("train", config.run.episodes, "episodes"));
+    let mut report = Report::new(trainer);
+    let started = Instant::now();
+    let mut last_broadcast = trainer.rounds();
+    let mut last_checkpoint = trainer.rounds();
+    while !trainer.done() && !stop.load(Ordering::SeqCst) {
+        let mut busy = false;
+        while let Ok(batch) = ingest.batches.try_recv() {
+            roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+            report
+                .lags
+                .extend(batch.policy_version.iter().map(|&v| trainer.rounds().saturating_sub(v) as f64));
+            report.episodes.extend(batch.episodes.iter().copied());
+            trainer.ingest(&batch)?;
+            busy = true;
+            if trainer.done() {
+                break;
+            }
+        }
+        if trainer.train_due(ROUNDS_PER_TURN)? > 0 {
+            busy = true;
+            if trainer.rounds() - last_broadcast >= trainer.settings.weights_every_rounds {
+                broadcast(trainer, &weights_pub, &latest, &weights_version, fingerprint)?;
+                last_broadcast = trainer.rounds();
+            }
+            if trainer.rounds() - last_checkpoint >= trainer.settings.checkpoint_every_rounds {
+                trainer.checkpoint()?;
+                last_checkpoint = trainer.rounds();
+            }
+        }
+        let grants =
+            roster.lock().expect("roster lock").grant(trainer.insert_allowance(), trainer.inserted());
+        for (actor, granted) in grants {
+            let credit = Credit { actor: actor.clone(), granted, finished: false };
+            session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait().map_err(zerr)?;
+        }
+        if report.due(trainer) {
+            let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
+            let state = if trainer.rounds() > 0 { "training" } else { "warming-up" };
+            let m = report.close(
+                trainer,
+                &ingest,
+                &roster.lock().expect("roster lock"),
+                state,
+                restarts,
+                started,
+            );
+            let _ = metrics_pub.put(serde_json::to_vec(&m)?).wait();
+            if let Some(p) = progress.as_mut() {
+                p.set(trainer.episodes(), || crate::in_process::status(trainer));
+            } else {
+                tracing::info!("{} episodes, {}", trainer.episodes(), crate::in_process::status(trainer));
+            }
+        }
+        if !busy {
+            if let Ok(batch) = ingest.batches.recv_timeout(Duration::from_millis(2)) {
+                roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+                report.episodes.extend(batch.episodes.iter().copied());
+                trainer.ingest(&batch)?;
+            }
+        }
+    }
+
+    // The end: final weights, the checkpoint, the exported policy, and every actor told.
+    broadcast(trainer, &weights_pub, &latest, &weights_version, fingerprint)?;
+    trainer.checkpoint()?;
+    let policy = trainer.write_policy()?;
+    let finished = !stop.load(Ordering::SeqCst);
+    if finished {
+        for actor in roster.lock().expect("roster lock").ids() {
+            let credit = Credit { actor: actor.clone(), granted: 0, finished: true };
+            let _ = session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait();
+        }
+    }
+    let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
+    let state = if finished { "done" } else { "stopped" };
+    let m = report.close(trainer, &ingest, &roster.lock().expect("roster lock"), state, restarts, started);
+    let _ = metrics_pub.put(serde_json::to_vec(&m)?).wait();
+    if let Some(p) = progress.as_mut() {
+        p.finish(trainer.episodes(), &crate::in_process::status(trainer));
+    }
+    if let Some(s) = supervisor.as_mut() {
+        // Give actors a moment to hear they are done, then end them.
+        std::thread::sleep(Duration::from_millis(200));
+        s.shutdown();
+    }
+    tracing::info!(rounds = trainer.rounds(), episodes = trainer.episodes(), policy = %policy.display(), "learner {state}");
+    Ok(())
+}
+
+fn broadcast(
+    trainer: &Trainer,
+    publisher: &zenoh::pubsub::Publisher<'_>,
+    latest: &Mutex<Vec<u8>>,
+    version: &std::sync::atomic::AtomicU64,
+    fingerprint: u64,
+) -> anyhow::Result<()> {
+    let bytes = envelope::encode(&trainer.export(), fingerprint);
+    *latest.lock().expect("weights lock") = bytes.clone();
+    version.store(trainer.rounds(), Ordering::SeqCst);
+    publisher.put(bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: cannot publish weights: {e}"))
+}
+
+/// The refusal an actor reads when its hello does not fit this learner.
+fn refusal(e: &envelope::WireError) -> String {
+    match e {
+        envelope::WireError::Fingerprint { got, expected } => format!(
+            "its scenario or network shape (fingerprint {got:016x}) differs from the learner's ({expected:016x}); start it with the learner's config"
+        ),
+        other => format!("its hello does not fit: {other}"),
+    }
+}
+
+fn start_local_actors(options: &Options, run: &str) -> anyhow::Result<Option<Supervisor>> {
+    if options.local_actors == 0 {
+        return Ok(None);
+    }
+    let binary = sibling_actor_binary()?;
+    let connect = local_endpoint(&options.connect);
+    let config = options.config_path.display().to_string();
+    let ids: Vec<String> = (0..options.local_actors).map(|i| format!("{run}-local-{i}")).collect();
+    let supervisor = Supervisor::start(&binary, ids, move |id, starts| {
+        let seed = proto::config::fnv1a64(id.as_bytes()) ^ starts as u64;
+        ["run", "--config", &config, "--id", id, "--seed", &seed.to_string(), "--connect", &connect]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    })?;
+    Ok(Some(supervisor))
+}
+
+/// Where actors on this machine reach a learner listening on `connect.listen`.
+fn local_endpoint(connect: &ConnectArgs) -> String {
+    let listen = connect.listen.first().map(String::as_str).unwrap_or(proto::session::DEFAULT_LISTEN);
+    listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "127.0.0.1")
+}
+
+/// The figures gathered between two metrics reports.
+struct Report {
+    every: Duration,
+    at: Instant,
+    rounds: u64,
+    accepted: u64,
+    lags: Vec<f64>,
+    episodes: Vec<proto::wire::EpisodeSummary>,
+}
+
+impl Report {
+    fn new(trainer: &Trainer) -> Report {
+        Report {
+            every: Duration::from_secs_f64(trainer.settings.metrics_every_secs),
+            at: Instant::now(),
+            rounds: trainer.rounds(),
+            accepted: trainer.inserted(),
+            lags: Vec::new(),
+            episodes: Vec::new(),
+        }
+    }
+
+    fn due(&self, _trainer: &Trainer) -> bool {
+        self.at.elapsed() >= self.every
+    }
+
+    fn close(
+        &mut self,
+        trainer: &Trainer,
+        ingest: &ingest::Ingest,
+        roster: &Roster,
+        state: &str,
+        restarts: u64,
+        started: Instant,
+    ) -> LearnerMetrics {
+        let secs = self.at.elapsed().as_secs_f64().max(1e-9);
+        let (critic_loss, actor_loss) = trainer.losses();
+        let n = self.episodes.len() as f64;
+        let mean = |f: fn(&proto::wire::EpisodeSummary) -> f64| {
+            self.episodes.iter().map(f).sum::<f64>() / n.max(1.0)
+        };
+        let m = LearnerMetrics {
+            run: trainer.config.run.name.clone(),
+            elapsed_s: started.elapsed().as_secs_f64(),
+            state: state.into(),
+            rounds: trainer.rounds(),
+            rounds_per_sec: (trainer.rounds() - self.rounds) as f64 / secs,
+            weights_version: trainer.rounds(),
+            episodes: trainer.episodes(),
+            episodes_target: trainer.config.run.episodes,
+            env_steps: trainer.inserted(),
+            transitions_received: ingest.counters.transitions_received.load(Ordering::Relaxed),
+            transitions_accepted: trainer.inserted(),
+            transitions_per_sec: (trainer.inserted() - self.accepted) as f64 / secs,
+            rejected: ingest.counters.rejected(),
+            buffer_len: trainer.replay.len() as u64,
+            buffer_capacity: trainer.replay.capacity() as u64,
+            replay_ratio: trainer.replay_ratio(),
+            replay_ratio_target: trainer.schedule.target_ratio(),
+            policy_lag: Spread::of(self.lags.iter().copied()),
+            critic_loss,
+            actor_loss,
+            actors_alive: roster.alive() as u64,
+            actor_joins: roster.joins,
+            actor_leaves: roster.leaves,
+            actor_restarts: restarts,
+            recent: EpisodeMeans {
+                count: self.episodes.len() as u64,
+                return_mean: mean(|e| e.return_mean),
+                residual_threat: mean(|e| e.residual_threat),
+                total_threat: mean(|e| e.total_threat),
+                ring_violations: mean(|e| e.ring_violations as f64),
+                goal_reached: mean(|e| e.goal_reached as u8 as f64),
+            },
+        };
+        *self = Report {
+            every: self.every,
+            at: Instant::now(),
+            rounds: trainer.rounds(),
+            accepted: trainer.inserted(),
+            lags: Vec::new(),
+            episodes: Vec::new(),
+        };
+        m
+    }
+}

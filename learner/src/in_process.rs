@@ -1,0 +1,55 @@
+//! `learner train --in-process`: the learner steps its own worlds, through the same rollout,
+//! batching and insertion code an actor and the distributed learner use, and trains on the
+//! reference schedule exactly: after every environment step, the rounds that became due run,
+//! and the next step acts with the updated policy. Deterministic for a seed: the debugging
+//! mode, and the way to check the algorithm apart from the transport.
+
+use crate::trainer::Trainer;
+use actor::experience::BatchBuilder;
+use actor::policy::mlp::{Exploration, MlpPolicy};
+use actor::progress::Progress;
+use actor::rng::{mix, Rng};
+use actor::rollout::Rollout;
+use actor::vec_env::VecEnv;
+use rand::SeedableRng;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// Trains until the configured number of episodes has finished, or `stop` is raised.
+pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> anyhow::Result<()> {
+    let config = trainer.config.clone();
+    let scenario = Arc::new(config.scenario.clone());
+    // Streams distinct from the learner's own, and from any remote actor's.
+    let seed = mix(config.run.seed, 0x1f_0c_a1);
+    let envs = VecEnv::new(Arc::clone(&scenario), config.actor.envs, mix(seed, trainer.episodes()), true);
+    let mut rollout = Rollout::new(envs);
+    let exploration = Exploration::Gumbel(Rng::seed_from_u64(mix(seed, 1 + trainer.rounds())));
+    let mut policy = MlpPolicy::new(&trainer.export(), &scenario, exploration)?;
+    let mut builder = BatchBuilder::new("in-process", &rollout);
+    let target = config.run.episodes;
+    let mut progress = show_progress.then(|| Progress::new("train (in-process)", target, "episodes"));
+    let mut seq = 0u64;
+    while !trainer.done() && !stop.load(Ordering::SeqCst) {
+        rollout.step(&mut policy);
+        builder.record(&rollout, policy.version());
+        trainer.ingest(&builder.take(seq, trainer.inserted()))?;
+        seq += 1;
+        if trainer.train_due(u64::MAX)? > 0 {
+            policy.set_weights(&trainer.export(), &scenario)?;
+        }
+        if let Some(p) = progress.as_mut() {
+            p.set(trainer.episodes(), || status(trainer));
+        }
+    }
+    if let Some(p) = progress.as_mut() {
+        p.finish(trainer.episodes(), &status(trainer));
+    }
+    Ok(())
+}
+
+/// The progress line's tail: rounds and the latest losses.
+pub fn status(trainer: &Trainer) -> String {
+    let (critic, actor) = trainer.losses();
+    let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
+    format!("rounds {} critic {} actor {}", trainer.rounds(), loss(critic), loss(actor))
+}

@@ -1,0 +1,159 @@
+//! Receiving transitions over Zenoh. Every message on `tx/*` is decoded and checked on
+//! Zenoh's receive thread: whatever does not decode, has another protocol version or
+//! fingerprint, has the wrong dimensions or names another actor than its key is counted by
+//! reason, logged once per reason, and dropped. Only checked batches reach the trainer.
+
+use proto::envelope::{self, WireError};
+use proto::keys::Keys;
+use proto::wire::TransitionBatch;
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::{Arc, Mutex};
+use zenoh::Wait;
+
+/// Batches waiting for the trainer. Credit keeps honest actors far below this; past it the
+/// receive thread blocks, which pushes back on the senders through Zenoh's `Block` QoS.
+const QUEUE_BATCHES: usize = 4096;
+
+/// The dimensions a batch must have.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    pub agents: usize,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+}
+
+/// What arrived on `tx/*`, for the metrics.
+#[derive(Debug, Default)]
+pub struct IngestCounters {
+    pub messages: AtomicU64,
+    pub transitions_received: AtomicU64,
+    rejected: Mutex<BTreeMap<String, u64>>,
+}
+
+impl IngestCounters {
+    /// Rejected messages by reason.
+    pub fn rejected(&self) -> BTreeMap<String, u64> {
+        self.rejected.lock().expect("counter lock").clone()
+    }
+
+    pub fn rejected_total(&self) -> u64 {
+        self.rejected().values().sum()
+    }
+
+    /// Counts a rejection; logs the first of each reason.
+    fn reject(&self, reason: &str, key: &str, detail: &dyn std::fmt::Display) {
+        let mut counts = self.rejected.lock().expect("counter lock");
+        let count = counts.entry(reason.to_string()).or_insert(0);
+        if *count == 0 {
+            tracing::warn!(
+                reason,
+                key,
+                "dropped a message: {detail} (further {reason} messages are counted, not logged)"
+            );
+        }
+        *count += 1;
+    }
+}
+
+/// Checks one message from `key`; on success the batch, else why not.
+pub fn check(
+    bytes: &[u8],
+    key: &str,
+    keys: &Keys,
+    fingerprint: u64,
+    dims: Dims,
+) -> Result<TransitionBatch, (&'static str, String)> {
+    let batch: TransitionBatch =
+        envelope::decode(bytes, fingerprint).map_err(|e: WireError| (e.label(), e.to_string()))?;
+    batch.validate(dims.agents, dims.obs_dim, dims.act_dim).map_err(|e| ("dimensions", e.to_string()))?;
+    match keys.actor_of(key) {
+        Some(id) if id == batch.actor => Ok(batch),
+        _ => Err(("wrong_actor", format!("batch from {:?} published on {key}", batch.actor))),
+    }
+}
+
+/// The subscription and the queue it fills.
+pub struct Ingest {
+    pub batches: Receiver<TransitionBatch>,
+    pub counters: Arc<IngestCounters>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+/// Subscribes to every actor's transitions.
+pub fn subscribe(
+    session: &zenoh::Session,
+    keys: &Keys,
+    fingerprint: u64,
+    dims: Dims,
+) -> anyhow::Result<Ingest> {
+    let (tx, rx): (SyncSender<TransitionBatch>, _) = std::sync::mpsc::sync_channel(QUEUE_BATCHES);
+    let counters = Arc::new(IngestCounters::default());
+    let subscriber = {
+        let (counters, own_keys) = (Arc::clone(&counters), keys.clone());
+        session
+            .declare_subscriber(keys.all_transitions())
+            .callback(move |sample| {
+                counters.messages.fetch_add(1, Ordering::Relaxed);
+                let key = sample.key_expr().as_str();
+                match check(&sample.payload().to_bytes(), key, &own_keys, fingerprint, dims) {
+                    Ok(batch) => {
+                        counters.transitions_received.fetch_add(batch.len() as u64, Ordering::Relaxed);
+                        if let Err(TrySendError::Full(batch)) = tx.try_send(batch) {
+                            let _ = tx.send(batch);
+                        }
+                    }
+                    Err((reason, detail)) => counters.reject(reason, key, &detail),
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot subscribe to {}: {e}", keys.all_transitions()))?
+    };
+    Ok(Ingest { batches: rx, counters, _subscriber: subscriber })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proto::wire::F32s;
+
+    fn batch(actor: &str) -> TransitionBatch {
+        TransitionBatch {
+            actor: actor.into(),
+            agents: 1,
+            obs_dim: 2,
+            act_dim: 1,
+            observations: F32s(vec![0.0, 1.0, 2.0, 3.0]),
+            obs_row: vec![0],
+            next_obs_row: vec![1],
+            actions: F32s(vec![0.5]),
+            rewards: F32s(vec![-1.0]),
+            terminal: vec![false],
+            env: vec![0],
+            episode: vec![0],
+            policy_version: vec![0],
+            ..Default::default()
+        }
+    }
+
+    const DIMS: Dims = Dims { agents: 1, obs_dim: 2, act_dim: 1 };
+
+    #[test]
+    fn every_kind_of_bad_message_is_refused_with_its_reason() {
+        let keys = Keys::new("r");
+        let key = keys.transitions("a");
+        let good = envelope::encode(&batch("a"), 7);
+        assert!(check(&good, &key, &keys, 7, DIMS).is_ok());
+        assert_eq!(check(&good, &key, &keys, 8, DIMS).unwrap_err().0, "fingerprint");
+        assert_eq!(check(&good[..10], &key, &keys, 7, DIMS).unwrap_err().0, "truncated");
+        assert_eq!(check(&good[..good.len() - 3], &key, &keys, 7, DIMS).unwrap_err().0, "undecodable");
+        assert_eq!(check(b"random bytes here!", &key, &keys, 7, DIMS).unwrap_err().0, "bad_magic");
+        let mut old = good.clone();
+        old[2] = 0;
+        assert_eq!(check(&old, &key, &keys, 7, DIMS).unwrap_err().0, "version");
+        let wide = Dims { obs_dim: 3, ..DIMS };
+        assert_eq!(check(&good, &key, &keys, 7, wide).unwrap_err().0, "dimensions");
+        assert_eq!(check(&good, &keys.transitions("b"), &keys, 7, DIMS).unwrap_err().0, "wrong_actor");
+    }
+}

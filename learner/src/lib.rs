@@ -1,0 +1,19 @@
+//! The learner side of Bodyguard: the replay buffer, MADDPG/DDPG in tch, checkpoints, the
+//! replay-ratio schedule, and the training loops built on them (in-process, and distributed
+//! over Zenoh with credit-based flow control, liveliness, metrics and local actor supervision).
+
+pub mod alloc;
+pub mod bench;
+pub mod checkpoint;
+pub mod distributed;
+pub mod in_process;
+pub mod ingest;
+pub mod maddpg;
+pub mod replay;
+pub mod roster;
+pub mod run_log;
+pub mod schedule;
+pub mod settings;
+pub mod supervisor;
+pub mod trainer;
+pub mod watch;

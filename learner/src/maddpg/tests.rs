@@ -1,0 +1,280 @@
+//! The stacked, hand-differentiated round against a naive one: a loop over agents with their
+//! own unstacked tensors, one `nn.Linear`-style first layer over the concatenated critic input,
+//! autograd for every gradient and Adam written per tensor, exactly as the reference reads.
+
+use super::*;
+use crate::replay::Batch;
+use rand::Rng as _;
+
+fn paper_scenario() -> Scenario {
+    Scenario::default()
+}
+
+/// A random minibatch: actions are soft one-hots, some steps terminal.
+fn random_batch(b: usize, scenario: &Scenario, seed: u64) -> Batch {
+    let (a, o, u) = (scenario.bodyguards as i64, scenario.obs_dim() as i64, scenario.act_dim() as i64);
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    let mut uniform =
+        |n: i64, lo: f32, hi: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..hi)).collect() };
+    let b = b as i64;
+    let obs = Tensor::from_slice(&uniform(b * a * o, -1.0, 1.0)).view([b, a, o]);
+    let next_obs = Tensor::from_slice(&uniform(b * a * o, -1.0, 1.0)).view([b, a, o]);
+    let logits = Tensor::from_slice(&uniform(b * a * u, -2.0, 2.0)).view([b, a, u]);
+    let act = Tensor::cat(
+        &[logits.narrow(2, 0, 5).softmax(2, Kind::Float), logits.narrow(2, 5, u - 5).softmax(2, Kind::Float)],
+        2,
+    );
+    let rew = Tensor::from_slice(&uniform(b * a, -2.0, 0.0)).view([b, a]);
+    let done = Tensor::from_slice(&uniform(b, 0.0, 1.0)).gt(0.8).to_kind(Kind::Float);
+    Batch { obs, act, rew, next_obs, done }
+}
+
+fn uniforms(n: usize, seed: u64) -> Vec<f32> {
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(seed);
+    (0..n).map(|_| rng.random_range(0.001..0.999)).collect()
+}
+
+/// One agent's networks, unstacked: `[weight [out, in], bias [out]]` per layer.
+struct Agent {
+    actor: Vec<Tensor>,
+    critic: Vec<Tensor>,
+    target_actor: Vec<Tensor>,
+    target_critic: Vec<Tensor>,
+    adam: Vec<(Tensor, Tensor)>,
+    step: i32,
+}
+
+/// Agent `i`'s networks out of the stacked learner, the critic's first layer re-joined.
+fn unstack(learner: &Maddpg, i: i64) -> Agent {
+    let take = |views: &[Tensor], joined: bool| -> Vec<Tensor> {
+        let mut out: Vec<Tensor> = views.iter().map(|v| v.get(i).copy()).collect();
+        if joined {
+            let w0 = Tensor::cat(&[&out[0], &out[1]], 1);
+            out.splice(0..2, [w0]);
+        }
+        out.into_iter().enumerate().map(|(k, t)| if k % 2 == 1 { t.view(-1) } else { t }).collect()
+    };
+    let actor = take(&learner.actors.views, false);
+    let critic = take(&learner.critics.views, true);
+    let adam = actor.iter().chain(&critic).map(|p| (p.zeros_like(), p.zeros_like())).collect();
+    Agent {
+        target_actor: take(&learner.actors.target_views, false),
+        target_critic: take(&learner.critics.target_views, true),
+        actor,
+        critic,
+        adam,
+        step: 0,
+    }
+}
+
+fn mlp(params: &[Tensor], x: &Tensor) -> Tensor {
+    let mut h = x.shallow_clone();
+    for (l, wb) in params.chunks(2).enumerate() {
+        h = h.matmul(&wb[0].transpose(0, 1)) + &wb[1];
+        if l + 1 < params.len() / 2 {
+            h = h.relu();
+        }
+    }
+    h
+}
+
+fn gumbel_softmax(logits: &Tensor, g: &Tensor, t: f64) -> Tensor {
+    let z = (logits + g) / t;
+    Tensor::cat(
+        &[z.narrow(1, 0, 5).softmax(1, Kind::Float), z.narrow(1, 5, z.size()[1] - 5).softmax(1, Kind::Float)],
+        1,
+    )
+}
+
+/// Per tensor: TF `clip_by_norm`, then PyTorch's Adam.
+fn adam_step(
+    params: &mut [Tensor],
+    grads: &[Tensor],
+    state: &mut [(Tensor, Tensor)],
+    step: i32,
+    hp: &MaddpgConfig,
+) {
+    tch::no_grad(|| {
+        for ((p, g), (m, v)) in params.iter_mut().zip(grads).zip(state.iter_mut()) {
+            let norm = f64::try_from(g.norm()).unwrap();
+            let g = g * (hp.grad_clip / norm.max(hp.grad_clip));
+            *m = &*m * hp.adam_betas[0] + &g * (1.0 - hp.adam_betas[0]);
+            *v = &*v * hp.adam_betas[1] + g.square() * (1.0 - hp.adam_betas[1]);
+            let m_hat = &*m / (1.0 - hp.adam_betas[0].powi(step));
+            let v_hat = &*v / (1.0 - hp.adam_betas[1].powi(step));
+            *p -= m_hat / (v_hat.sqrt() + hp.adam_eps) * hp.lr;
+        }
+    });
+}
+
+/// The reference round, agent by agent.
+fn naive_round(agents: &mut [Agent], batch: &Batch, noise: &[f32], hp: &MaddpgConfig) {
+    let n = agents.len() as i64;
+    let (b, u) = (batch.obs.size()[0], batch.act.size()[2]);
+    let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
+    let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
+        CriticKind::Global => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
+        CriticKind::Local => Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1),
+    };
+    let batch_act: Vec<Tensor> = (0..n).map(|j| batch.act.select(1, j)).collect();
+    // Target actions first, from the targets as they stand at the start of the round.
+    let next_act: Vec<Tensor> = (0..n)
+        .map(|j| {
+            tch::no_grad(|| {
+                gumbel_softmax(
+                    &mlp(&agents[j as usize].target_actor, &batch.next_obs.select(1, j)),
+                    &g.get(0).get(j).transpose(0, 1),
+                    hp.gumbel_temperature,
+                )
+            })
+        })
+        .collect();
+    for (i, agent) in agents.iter_mut().enumerate() {
+        let i64_ = i as i64;
+        agent.step += 1;
+        let y = tch::no_grad(|| {
+            let next_q =
+                mlp(&agent.target_critic, &critic_input(i64_, &batch.next_obs, &next_act)).squeeze_dim(1);
+            batch.rew.select(1, i64_) + hp.gamma * (1.0f64 - &batch.done) * next_q
+        });
+        // Critic.
+        let critic: Vec<Tensor> = agent.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+        let q = mlp(&critic, &critic_input(i64_, &batch.obs, &batch_act)).squeeze_dim(1);
+        let loss = (q - y).square().mean(Kind::Float);
+        let grads = Tensor::run_backward(&[loss], &critic, false, false);
+        let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
+        adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
+        // Actor, on the updated critic.
+        let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+        let logits = mlp(&actor, &batch.obs.select(1, i64_));
+        let own = gumbel_softmax(&logits, &g.get(1).get(i64_).transpose(0, 1), hp.gumbel_temperature);
+        let mut act: Vec<Tensor> = batch_act.iter().map(Tensor::shallow_clone).collect();
+        act[i] = own;
+        let q = mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act));
+        let loss = -q.mean(Kind::Float) + hp.logits_l2 * logits.square().mean(Kind::Float);
+        let grads = Tensor::run_backward(&[loss], &actor, false, false);
+        adam_step(&mut agent.actor, &grads, actor_state, agent.step, hp);
+        tch::no_grad(|| {
+            for (t, p) in agent
+                .target_actor
+                .iter_mut()
+                .zip(&agent.actor)
+                .chain(agent.target_critic.iter_mut().zip(&agent.critic))
+            {
+                *t = &*t * (1.0 - hp.tau) + p * hp.tau;
+            }
+        });
+    }
+}
+
+fn max_difference(a: &[Tensor], b: &[Tensor]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| f64::try_from((x - y).abs().max()).unwrap()).fold(0.0, f64::max)
+}
+
+fn stacked_matches_naive(critic: CriticKind, slices: i64) {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { critic, ..MaddpgConfig::default() };
+    let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    learner.slices = Some(slices);
+    let mut agents: Vec<Agent> = (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i)).collect();
+    let b = 64;
+    for round in 0..4 {
+        let batch = random_batch(b, &scenario, 100 + round);
+        let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 200 + round);
+        tch::no_grad(|| learner.update_with_noise(&batch, &noise));
+        naive_round(&mut agents, &batch, &noise, &hp);
+    }
+    let initial = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    for (i, agent) in agents.iter().enumerate() {
+        let stacked = unstack(&learner, i as i64);
+        for (what, got, want) in [
+            ("actor", &stacked.actor, &agent.actor),
+            ("critic", &stacked.critic, &agent.critic),
+            ("target actor", &stacked.target_actor, &agent.target_actor),
+            ("target critic", &stacked.target_critic, &agent.target_critic),
+        ] {
+            let diff = max_difference(got, want);
+            assert!(diff < 1e-5, "{critic:?} critic, {slices} slices: agent {i}'s {what} differs by {diff}");
+        }
+        let moved = max_difference(&stacked.actor, &unstack(&initial, i as i64).actor);
+        assert!(moved > 1e-3, "the rounds left agent {i}'s actor where it started");
+    }
+}
+
+#[test]
+fn stacked_global_round_equals_naive_per_agent_round() {
+    stacked_matches_naive(CriticKind::Global, 1);
+}
+
+#[test]
+fn sliced_global_round_equals_naive_per_agent_round() {
+    stacked_matches_naive(CriticKind::Global, 2);
+}
+
+#[test]
+fn stacked_local_round_equals_naive_per_agent_round() {
+    stacked_matches_naive(CriticKind::Local, 2);
+}
+
+#[test]
+fn same_seed_same_learner_and_rounds() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { batch_size: 32, ..MaddpgConfig::default() };
+    let mut replay = ReplayBuffer::new(100, 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
+    let batch = random_batch(100, &scenario, 5);
+    for t in 0..100 {
+        let row = |x: &Tensor| Vec::<f32>::try_from(x.get(t).flatten(0, -1)).unwrap();
+        replay
+            .insert(&row(&batch.obs), &row(&batch.act), &row(&batch.rew), &row(&batch.next_obs), false)
+            .unwrap();
+    }
+    let run = |seed| {
+        let mut learner = Maddpg::new(&hp, &scenario, seed, Device::Cpu).unwrap();
+        (0..2).for_each(|_| drop(learner.round(&replay).unwrap()));
+        learner.critics.online.copy()
+    };
+    assert!(run(3).equal(&run(3)));
+    assert!(!run(3).equal(&run(4)));
+}
+
+#[test]
+fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
+    let parse = |text: &str| MaddpgConfig::from_config(&Config::parse(text).unwrap());
+    let hp = parse("[maddpg]\ncritic = \"local\"\nlr = 0.001\n").unwrap();
+    assert_eq!((hp.critic, hp.lr, hp.batch_size), (CriticKind::Local, 0.001, 1024));
+    assert_eq!(parse("").unwrap(), MaddpgConfig::default());
+    for (text, needle) in [
+        ("[maddpg]\nlearning_rate = 0.1\n", "learning_rate"),
+        ("[maddpg]\ncritic = \"central\"\n", "central"),
+        ("[maddpg]\ngamma = 1.5\n", "gamma"),
+        ("[maddpg]\nbatch_size = 0\n", "batch_size"),
+        ("[maddpg]\nwarmup_transitions = 2000\nreplay_capacity = 1000\n", "warmup_transitions"),
+        ("[maddpg]\nactor_hidden = [32]\n", "actor_hidden"),
+        ("[maddpg]\ncritic_hidden = []\n", "critic_hidden"),
+    ] {
+        let err = parse(text).unwrap_err().to_string();
+        assert!(err.contains(needle) && !err.contains('\n'), "{text:?} gave {err:?}");
+    }
+}
+
+/// The learner's tch actor and the actors' pure-Rust inference agree on exported weights.
+#[test]
+fn exported_weights_run_the_same_in_the_actor_crate() {
+    use actor::policy::mlp::{Exploration, MlpPolicy};
+    let scenario = paper_scenario();
+    let mut learner = Maddpg::new(&MaddpgConfig::default(), &scenario, 21, Device::Cpu).unwrap();
+    // Move the weights off their initialisation so that every layer is exercised.
+    let _ = learner.actors.online.normal_(0.0, 0.3);
+    let weights = learner.export(7);
+    assert_eq!(weights.version, 7);
+    let mut policy = MlpPolicy::new(&weights, &scenario, Exploration::Greedy).unwrap();
+    let envs = 33;
+    let obs: Vec<f32> = uniforms(envs * 3 * 60, 8).iter().map(|u| 4.0 * u - 2.0).collect();
+    let rust = policy.forward(&obs).to_vec();
+    let tch_logits = learner.actor_logits(&Tensor::from_slice(&obs).view([envs as i64, 3, 60]));
+    let tch_logits = Vec::<f32>::try_from(tch_logits.contiguous().flatten(0, -1)).unwrap();
+    assert_eq!(rust.len(), tch_logits.len());
+    for (k, (r, t)) in rust.iter().zip(&tch_logits).enumerate() {
+        assert!((r - t).abs() <= 1e-5 * r.abs().max(1.0), "logit {k}: actor crate {r}, learner {t}");
+    }
+}

@@ -1,0 +1,176 @@
+//! `learner`: train MADDPG on the crowded mall (in this process or fed by actors over Zenoh),
+//! watch a run live, and benchmark the update round and the transport.
+
+use actor::cli;
+use clap::{Parser, Subcommand};
+use learner::settings::LearnerSettings;
+use learner::trainer::Trainer;
+use learner::{bench, distributed, in_process, watch};
+use proto::session::ConnectArgs;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+#[derive(Parser)]
+#[command(name = "learner", version, about = "Bodyguard learner: MADDPG on the crowded mall")]
+struct Args {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train: over Zenoh with actors (started here with --local-actors, or anywhere), or --in-process.
+    Train {
+        /// The run's config (not needed with --resume, which reads the run's own).
+        #[arg(long, required_unless_present = "resume")]
+        config: Option<PathBuf>,
+        /// Step the worlds in this process instead of receiving transitions (deterministic).
+        #[arg(long, conflicts_with = "local_actors")]
+        in_process: bool,
+        /// Start and supervise this many actor processes on this machine.
+        #[arg(long, default_value_t = 0)]
+        local_actors: usize,
+        /// Where the run's files go (default runs/<run name>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Continue the run in this directory from its checkpoint.
+        #[arg(long, conflicts_with_all = ["config", "run_dir"])]
+        resume: Option<PathBuf>,
+        /// Override run.episodes.
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// Override run.seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override [learner] device: cpu, cuda, cuda:N.
+        #[arg(long)]
+        device: Option<String>,
+        /// Override [learner] threads (libtorch).
+        #[arg(long)]
+        threads: Option<usize>,
+        #[command(flatten)]
+        connect: ConnectArgs,
+    },
+    /// A live table of a run's metrics, from any machine that reaches the learner.
+    Watch {
+        /// The run's name (its config's run.name).
+        #[arg(long, default_value = "mall")]
+        run: String,
+        /// Exit once the learner reports that training is done.
+        #[arg(long)]
+        until_done: bool,
+        #[command(flatten)]
+        connect: ConnectArgs,
+    },
+    /// Time one MADDPG update round (or, with --transport, transitions per second over Zenoh).
+    Bench {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        json: bool,
+        /// libtorch threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Rounds timed after warm-up.
+        #[arg(long, default_value_t = 50)]
+        rounds: usize,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+    },
+}
+
+fn main() -> ExitCode {
+    cli::init_logging();
+    match cli::parse_args::<Args>("learner") {
+        Ok(args) => cli::finish("learner", run(args)),
+        Err(code) => code,
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    match args.command {
+        Command::Train {
+            config,
+            in_process,
+            local_actors,
+            run_dir,
+            resume,
+            episodes,
+            seed,
+            device,
+            threads,
+            connect,
+        } => {
+            let overrides = |c: &mut proto::config::Config| {
+                if let Some(n) = episodes {
+                    c.run.episodes = n;
+                }
+                if let Some(d) = &device {
+                    c.learner.insert("device".into(), toml::Value::String(d.clone()));
+                }
+                if let Some(t) = threads {
+                    c.learner.insert("threads".into(), toml::Value::Integer(t as i64));
+                }
+            };
+            let (mut trainer, config_path) = match &resume {
+                Some(dir) => (Trainer::resume(dir, overrides)?, dir.join("config.toml")),
+                None => {
+                    let path = config.expect("clap requires --config without --resume");
+                    let mut config = cli::load_config(&path)?;
+                    if let Some(s) = seed {
+                        config.run.seed = s;
+                    }
+                    overrides(&mut config);
+                    let settings = LearnerSettings::from_config(&config)?;
+                    let dir = run_dir.unwrap_or_else(|| PathBuf::from("runs").join(&config.run.name));
+                    (Trainer::new(config, settings, &dir)?, path)
+                }
+            };
+            anyhow::ensure!(seed.is_none() || resume.is_none(), "--seed cannot change a resumed run");
+            tch::set_num_threads(trainer.settings.thread_count() as i32);
+            let stop = Arc::new(AtomicBool::new(false));
+            {
+                let stop = Arc::clone(&stop);
+                ctrlc::set_handler(move || {
+                    if stop.swap(true, Ordering::SeqCst) {
+                        std::process::exit(130);
+                    }
+                    eprintln!("learner: stopping after this round; checkpointing (Ctrl-C again to quit now)");
+                })?;
+            }
+            let started = std::time::Instant::now();
+            if in_process {
+                in_process::train(&mut trainer, true, &stop)?;
+                trainer.checkpoint()?;
+                trainer.write_policy()?;
+            } else {
+                let options =
+                    distributed::Options { connect, local_actors, config_path, show_progress: true };
+                distributed::train(&mut trainer, &options, Arc::clone(&stop))?;
+            }
+            let dir = trainer.run_dir.0.display();
+            let verb = if stop.load(Ordering::SeqCst) { "stopped" } else { "finished" };
+            eprintln!(
+                "learner: {verb}: {} episodes, {} rounds in {:.1} s; policy {dir}/policy.bin, checkpoint {dir}/checkpoint, metrics {dir}/metrics.jsonl",
+                trainer.episodes(),
+                trainer.rounds(),
+                started.elapsed().as_secs_f64()
+            );
+        }
+        Command::Watch { run, until_done, connect } => watch::watch(&connect, &run, until_done)?,
+        Command::Bench { config, json, threads, rounds, device } => {
+            let config = cli::load_config(&config)?;
+            let settings =
+                LearnerSettings { device, threads: threads.unwrap_or(0), ..LearnerSettings::default() };
+            let report = bench::update_round(&config, settings.thread_count(), rounds, settings.device()?)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("{report}");
+            }
+        }
+    }
+    Ok(())
+}

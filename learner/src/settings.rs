@@ -1,0 +1,102 @@
+//! The `[learner]` table: how the learner process runs (not what it learns; that is
+//! `[maddpg]`, in `maddpg`).
+
+use proto::config::Config;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerSettings {
+    /// Broadcast the policy to actors every K rounds. (default: 10)
+    pub weights_every_rounds: u64,
+    /// Checkpoint every M rounds, and always at the end and on Ctrl-C. (default: 500)
+    pub checkpoint_every_rounds: u64,
+    /// Also save the replay buffer in checkpoints (large: 1.6 KB per transition). (default: false)
+    pub checkpoint_replay: bool,
+    /// How many rounds' worth of transitions actors may run ahead of training. (default: 4)
+    pub slack_rounds: u64,
+    /// libtorch threads; 0 = one per core. (default: 0)
+    pub threads: usize,
+    /// `cpu`, `cuda` or `cuda:N`. (default: cpu)
+    pub device: String,
+    /// Seconds between metrics reports on Zenoh. (default: 1.0)
+    pub metrics_every_secs: f64,
+    /// Episodes per row of `metrics.jsonl` (the means of those episodes). (default: 100)
+    pub log_every_episodes: u64,
+}
+
+impl Default for LearnerSettings {
+    fn default() -> Self {
+        LearnerSettings {
+            weights_every_rounds: 10,
+            checkpoint_every_rounds: 500,
+            checkpoint_replay: false,
+            slack_rounds: 4,
+            threads: 0,
+            device: "cpu".into(),
+            metrics_every_secs: 1.0,
+            log_every_episodes: 100,
+        }
+    }
+}
+
+impl LearnerSettings {
+    pub fn from_config(config: &Config) -> anyhow::Result<LearnerSettings> {
+        let settings: LearnerSettings =
+            toml::Value::Table(config.learner.clone()).try_into().map_err(|e: toml::de::Error| {
+                anyhow::anyhow!("[learner]: {}", e.message().trim().replace('\n', " "))
+            })?;
+        anyhow::ensure!(
+            settings.weights_every_rounds > 0,
+            "[learner] weights_every_rounds must be at least 1"
+        );
+        anyhow::ensure!(
+            settings.checkpoint_every_rounds > 0,
+            "[learner] checkpoint_every_rounds must be at least 1"
+        );
+        anyhow::ensure!(settings.log_every_episodes > 0, "[learner] log_every_episodes must be at least 1");
+        anyhow::ensure!(
+            settings.metrics_every_secs.is_finite() && settings.metrics_every_secs > 0.0,
+            "[learner] metrics_every_secs must be positive"
+        );
+        settings.device()?;
+        Ok(settings)
+    }
+
+    /// The libtorch device named by `device`.
+    pub fn device(&self) -> anyhow::Result<tch::Device> {
+        match self.device.as_str() {
+            "cpu" => Ok(tch::Device::Cpu),
+            "cuda" => Ok(tch::Device::Cuda(0)),
+            other => match other.strip_prefix("cuda:").and_then(|n| n.parse().ok()) {
+                Some(n) => Ok(tch::Device::Cuda(n)),
+                None => anyhow::bail!("[learner] device {other:?}: expected cpu, cuda or cuda:N"),
+            },
+        }
+    }
+
+    /// Threads for libtorch: as configured, or one per core.
+    pub fn thread_count(&self) -> usize {
+        match self.threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_unknown_keys_and_devices() {
+        let c = Config::parse("").unwrap();
+        assert_eq!(LearnerSettings::from_config(&c).unwrap(), LearnerSettings::default());
+        let c = Config::parse("[learner]\nweights_every = 3\n").unwrap();
+        assert!(LearnerSettings::from_config(&c).unwrap_err().to_string().contains("weights_every"));
+        let c = Config::parse("[learner]\ndevice = \"cuda:1\"\n").unwrap();
+        assert_eq!(LearnerSettings::from_config(&c).unwrap().device().unwrap(), tch::Device::Cuda(1));
+        let c = Config::parse("[learner]\ndevice = \"tpu\"\n").unwrap();
+        assert!(LearnerSettings::from_config(&c).is_err());
+    }
+}

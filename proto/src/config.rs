@@ -1,0 +1,558 @@
+//! The run configuration file (`configs/*.toml`): its schema, defaults, validation and fingerprint.
+//!
+//! `proto` owns the file because actors and the learner read the same one: the actor needs
+//! `[run]`, `[scenario]`, `[policy]` and `[actor]`; the learner additionally interprets
+//! `[maddpg]` and `[learner]`, which stay raw tables here so that the learning hyperparameters
+//! are documented next to the algorithm (`learner::maddpg`), not in the wire crate.
+//!
+//! Every default below is the paper's experiment (SPEC §3); `configs/mall.toml` repeats them
+//! with their sources.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// A configuration problem, phrased for the user: one line naming the file, key and problem.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
+fn invalid(msg: impl Into<String>) -> ConfigError {
+    ConfigError(msg.into())
+}
+
+/// The whole file.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    pub run: RunConfig,
+    pub scenario: Scenario,
+    pub policy: PolicyShape,
+    pub actor: ActorConfig,
+    /// Learning hyperparameters, interpreted by `learner::maddpg::MaddpgConfig`.
+    pub maddpg: toml::Table,
+    /// Learner runtime settings, interpreted by `learner::runtime::LearnerSettings`.
+    pub learner: toml::Table,
+}
+
+/// What names a run and how long it is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run name: the Zenoh key prefix is `bodyguard/<name>/`. (default: "mall")
+    pub name: String,
+    /// Base seed of every random stream in the run. (default: 1)
+    pub seed: u64,
+    /// Training episodes, summed over every environment of every actor. (default: 10,000, the paper)
+    pub episodes: u64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { name: "mall".into(), seed: 1, episodes: 10_000 }
+    }
+}
+
+/// The crowded mall (SPEC §3). Lengths are in world units (the mall is `[-1, 1]²`), times in
+/// seconds, speeds in units per second.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Scenario {
+    /// Learned bodyguards. (default: 3, the paper)
+    pub bodyguards: usize,
+    /// Scripted bystanders. (default: 10, the paper)
+    pub bystanders: usize,
+    /// Episode length T in steps; reaching it truncates, it is not terminal. (default: 25, the paper)
+    pub episode_steps: u32,
+    /// Half the side of the square mall. (default: 1.0, the authors' `env_range`)
+    pub mall_half_size: f32,
+    /// Store (landmark) centres. (default: the authors' 12 `shopping_mall` stores)
+    pub stores: Vec<[f32; 2]>,
+    /// Store radius, used for "the VIP touches its goal" and for drawing. (default: 0.05)
+    pub store_size: f32,
+    pub physics: Physics,
+    pub vip: Vip,
+    pub bystander: Bystander,
+    pub bodyguard: Bodyguard,
+    pub observation: Observation,
+    pub threat: Threat,
+    pub reward: Reward,
+}
+
+/// The authors' twelve stores: two on the top and bottom walls, ten along the side walls.
+pub fn default_stores() -> Vec<[f32; 2]> {
+    let mut stores = vec![[0.0, -1.0], [0.0, 1.0]];
+    for x in [-0.9, 0.9] {
+        for y in [-0.9, -0.5, 0.0, 0.5, 0.9] {
+            stores.push([x, y]);
+        }
+    }
+    stores
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Self {
+            bodyguards: 3,
+            bystanders: 10,
+            episode_steps: 25,
+            mall_half_size: 1.0,
+            stores: default_stores(),
+            store_size: 0.05,
+            physics: Physics::default(),
+            vip: Vip::default(),
+            bystander: Bystander::default(),
+            bodyguard: Bodyguard::default(),
+            observation: Observation::default(),
+            threat: Threat::default(),
+            reward: Reward::default(),
+        }
+    }
+}
+
+/// MPE's physical constants (SPEC §3.1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Physics {
+    /// Time step, s. (default: 0.1, MPE)
+    pub dt: f32,
+    /// Fraction of velocity lost per step. (default: 0.25, MPE)
+    pub damping: f32,
+    /// Stiffness of the softplus contact force. (default: 100, MPE)
+    pub contact_force: f32,
+    /// Softness of the contact, world units. (default: 0.001, MPE)
+    pub contact_margin: f32,
+    /// Mass of every agent. (default: 1, MPE)
+    pub mass: f32,
+    /// Bodyguard movement action to force. (default: 5, MPE's `accel` default)
+    pub sensitivity: f32,
+}
+
+impl Default for Physics {
+    fn default() -> Self {
+        Self {
+            dt: 0.1,
+            damping: 0.25,
+            contact_force: 100.0,
+            contact_margin: 0.001,
+            mass: 1.0,
+            sensitivity: 5.0,
+        }
+    }
+}
+
+/// The scripted VIP.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Vip {
+    /// Radius. (default: 0.05, the authors' code)
+    pub size: f32,
+    /// Walking speed toward the goal store. (default: 0.3)
+    pub preferred_speed: f32,
+    /// Speed clamp. (default: 1.0, the authors' code)
+    pub max_speed: f32,
+    /// Steering force clip. (default: 5, enough to reach any preferred speed in one step)
+    pub max_force: f32,
+    /// A bystander closer than this (centre to centre) and ahead makes the VIP slow. (default: 0.3,
+    /// the authors' `near_bystander` radius)
+    pub personal_space: f32,
+    /// Half-angle of "ahead", degrees. (default: 60)
+    pub yield_cone_deg: f32,
+}
+
+impl Default for Vip {
+    fn default() -> Self {
+        Self {
+            size: 0.05,
+            preferred_speed: 0.3,
+            max_speed: 1.0,
+            max_force: 5.0,
+            personal_space: 0.3,
+            yield_cone_deg: 60.0,
+        }
+    }
+}
+
+/// How bystanders give way to each other.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CrowdProtocol {
+    /// Walk straight at the store, relying on contact forces.
+    None,
+    /// Keep right of anyone coming the other way, and yield to whoever is closer to the
+    /// crossing point (after the culture-specific protocols the paper cites).
+    KeepRight,
+}
+
+/// The scripted bystanders.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Bystander {
+    /// Radius. (default: 0.05, the authors' code)
+    pub size: f32,
+    /// Slowest preferred speed; each bystander draws its own uniformly. (default: 0.2)
+    pub min_speed: f32,
+    /// Fastest preferred speed. (default: 0.5)
+    pub max_speed: f32,
+    /// Speed clamp. (default: 1.0, the authors' code)
+    pub speed_limit: f32,
+    /// Steering force clip. (default: 5)
+    pub max_force: f32,
+    /// Within this distance of its store a bystander has arrived. (default: 0.1)
+    pub arrive_radius: f32,
+    /// Fewest steps spent at a store before choosing the next. (default: 2)
+    pub dwell_min_steps: u32,
+    /// Most steps spent at a store. (default: 8)
+    pub dwell_max_steps: u32,
+    /// Give-way protocol. (default: keep-right)
+    pub protocol: CrowdProtocol,
+    /// Others within this distance ahead are negotiated with. (default: 0.3)
+    pub lookahead: f32,
+    /// How far right a bystander veers from someone coming toward it, degrees. (default: 30)
+    pub keep_right_deg: f32,
+    /// Speed fraction while yielding. (default: 0.3)
+    pub yield_speed_factor: f32,
+}
+
+impl Default for Bystander {
+    fn default() -> Self {
+        Self {
+            size: 0.05,
+            min_speed: 0.2,
+            max_speed: 0.5,
+            speed_limit: 1.0,
+            max_force: 5.0,
+            arrive_radius: 0.1,
+            dwell_min_steps: 2,
+            dwell_max_steps: 8,
+            protocol: CrowdProtocol::KeepRight,
+            lookahead: 0.3,
+            keep_right_deg: 30.0,
+            yield_speed_factor: 0.3,
+        }
+    }
+}
+
+/// The learned bodyguards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Bodyguard {
+    /// Radius. (default: 0.08, the authors' code)
+    pub size: f32,
+    /// Speed clamp. (default: 1.0)
+    pub max_speed: f32,
+    /// Bodyguards start evenly spaced on a circle of this radius around the VIP. (default: 0.2,
+    /// the authors' `allowed_distance`)
+    pub spawn_radius: f32,
+    /// Utterance symbols; symbol 0 is silence. (default: 4, the authors' `comm_dim`)
+    pub dim_c: usize,
+}
+
+impl Default for Bodyguard {
+    fn default() -> Self {
+        Self { size: 0.08, max_speed: 1.0, spawn_radius: 0.2, dim_c: 4 }
+    }
+}
+
+/// What a bodyguard sees.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Observation {
+    /// K: bystanders in the observation, nearest the VIP first. (default: 10, all of them)
+    pub nearest_bystanders: usize,
+}
+
+impl Default for Observation {
+    fn default() -> Self {
+        Self { nearest_bystanders: 10 }
+    }
+}
+
+/// Bhatia et al.'s threat level (SPEC §3.5).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Threat {
+    /// B: beyond this distance a bystander is no threat. (default: 0.4, the authors' code)
+    pub safe_distance: f32,
+    /// A: decay of the threat with distance. (default: ln 100, so the threat at B is 0.01)
+    pub decay: f32,
+}
+
+impl Default for Threat {
+    fn default() -> Self {
+        Self { safe_distance: 0.4, decay: std::f32::consts::LN_10 * 2.0 }
+    }
+}
+
+/// The paper's reward (equation 1).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Reward {
+    /// m: closest a bodyguard may be to the VIP without penalty. (default: 0.2)
+    pub ring_min: f32,
+    /// d: farthest a bodyguard may be. (default: 0.4)
+    pub ring_max: f32,
+    /// p: penalty for not being silent, scaled by `1 - c[0]`. (default: 0.01)
+    pub speak_penalty: f32,
+}
+
+impl Default for Reward {
+    fn default() -> Self {
+        Self { ring_min: 0.2, ring_max: 0.4, speak_penalty: 0.01 }
+    }
+}
+
+/// The policy network's hidden layers (both sides must agree, so it is part of the fingerprint).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyShape {
+    /// Hidden layer widths of `obs → … → action logits`, ReLU between. (default: [64, 64], MADDPG)
+    pub hidden: Vec<usize>,
+}
+
+impl Default for PolicyShape {
+    fn default() -> Self {
+        Self { hidden: vec![64, 64] }
+    }
+}
+
+/// How an actor process rolls out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorConfig {
+    /// Worlds stepped side by side by one actor (or by the in-process trainer). (default: 8)
+    pub envs: usize,
+    /// Environment steps (per env) gathered into one published batch. (default: 8, so a batch
+    /// of 8 envs × 8 steps is about 55 KiB)
+    pub batch_steps: usize,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self { envs: 8, batch_steps: 8 }
+    }
+}
+
+/// Movement choices of the soft one-hot action: stay, +x, −x, +y, −y (SPEC §3.4).
+pub const MOVE_CHOICES: usize = 5;
+
+impl Scenario {
+    /// Observation length of one bodyguard (SPEC §3.3).
+    pub fn obs_dim(&self) -> usize {
+        let others = self.bodyguards.saturating_sub(1);
+        8 + 2 * others + 4 * self.observation.nearest_bystanders + others * self.bodyguard.dim_c
+    }
+
+    /// Action length of one bodyguard: movement then utterance.
+    pub fn act_dim(&self) -> usize {
+        MOVE_CHOICES + self.bodyguard.dim_c
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        let positive = [
+            ("scenario.mall_half_size", self.mall_half_size),
+            ("scenario.store_size", self.store_size),
+            ("scenario.physics.dt", self.physics.dt),
+            ("scenario.physics.contact_margin", self.physics.contact_margin),
+            ("scenario.physics.mass", self.physics.mass),
+            ("scenario.vip.size", self.vip.size),
+            ("scenario.vip.max_speed", self.vip.max_speed),
+            ("scenario.vip.max_force", self.vip.max_force),
+            ("scenario.bystander.size", self.bystander.size),
+            ("scenario.bystander.speed_limit", self.bystander.speed_limit),
+            ("scenario.bystander.max_force", self.bystander.max_force),
+            ("scenario.bystander.arrive_radius", self.bystander.arrive_radius),
+            ("scenario.bodyguard.size", self.bodyguard.size),
+            ("scenario.bodyguard.max_speed", self.bodyguard.max_speed),
+            ("scenario.threat.safe_distance", self.threat.safe_distance),
+        ];
+        for (key, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(format!("{key} must be a positive number, got {value}")));
+            }
+        }
+        let non_negative = [
+            ("scenario.physics.contact_force", self.physics.contact_force),
+            ("scenario.physics.sensitivity", self.physics.sensitivity),
+            ("scenario.vip.preferred_speed", self.vip.preferred_speed),
+            ("scenario.vip.personal_space", self.vip.personal_space),
+            ("scenario.bystander.min_speed", self.bystander.min_speed),
+            ("scenario.bystander.lookahead", self.bystander.lookahead),
+            ("scenario.bodyguard.spawn_radius", self.bodyguard.spawn_radius),
+            ("scenario.threat.decay", self.threat.decay),
+            ("scenario.reward.ring_min", self.reward.ring_min),
+            ("scenario.reward.speak_penalty", self.reward.speak_penalty),
+        ];
+        for (key, value) in non_negative {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(invalid(format!("{key} must be zero or positive, got {value}")));
+            }
+        }
+        if !(0.0..1.0).contains(&self.physics.damping) {
+            return Err(invalid(format!(
+                "scenario.physics.damping must be in [0, 1), got {}",
+                self.physics.damping
+            )));
+        }
+        if self.bodyguards == 0 {
+            return Err(invalid("scenario.bodyguards must be at least 1"));
+        }
+        if self.stores.len() < 2 {
+            return Err(invalid(format!(
+                "scenario.stores needs at least 2 stores (a start and a goal), got {}",
+                self.stores.len()
+            )));
+        }
+        let h = self.mall_half_size;
+        if let Some(s) = self.stores.iter().find(|s| s.iter().any(|c| !c.is_finite() || c.abs() > h)) {
+            return Err(invalid(format!("scenario.stores: store {s:?} lies outside the mall [-{h}, {h}]²")));
+        }
+        if self.observation.nearest_bystanders > self.bystanders {
+            return Err(invalid(format!(
+                "scenario.observation.nearest_bystanders ({}) is larger than scenario.bystanders ({})",
+                self.observation.nearest_bystanders, self.bystanders
+            )));
+        }
+        if self.bodyguard.dim_c == 0 {
+            return Err(invalid("scenario.bodyguard.dim_c must be at least 1 (symbol 0 is silence)"));
+        }
+        let b = &self.bystander;
+        if b.min_speed > b.max_speed {
+            return Err(invalid(format!(
+                "scenario.bystander.min_speed ({}) exceeds max_speed ({})",
+                b.min_speed, b.max_speed
+            )));
+        }
+        if b.dwell_min_steps > b.dwell_max_steps {
+            return Err(invalid(format!(
+                "scenario.bystander.dwell_min_steps ({}) exceeds dwell_max_steps ({})",
+                b.dwell_min_steps, b.dwell_max_steps
+            )));
+        }
+        if !(0.0..=1.0).contains(&b.yield_speed_factor) {
+            return Err(invalid(format!(
+                "scenario.bystander.yield_speed_factor must be in [0, 1], got {}",
+                b.yield_speed_factor
+            )));
+        }
+        if self.reward.ring_min > self.reward.ring_max {
+            return Err(invalid(format!(
+                "scenario.reward.ring_min ({}) exceeds ring_max ({})",
+                self.reward.ring_min, self.reward.ring_max
+            )));
+        }
+        if self.episode_steps == 0 {
+            return Err(invalid("scenario.episode_steps must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
+impl Config {
+    /// Reads and validates a config file; every error is one line naming the file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| invalid(format!("cannot read config {}: {e}", path.display())))?;
+        Config::parse(&text).map_err(|e| invalid(format!("config {}: {}", path.display(), e.0)))
+    }
+
+    /// Parses and validates config text.
+    pub fn parse(text: &str) -> Result<Config, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| invalid(one_line_toml_error(text, &e)))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.scenario.validate()?;
+        if self.run.name.is_empty() || self.run.name.contains(['/', '*', '$', '#', '?']) {
+            return Err(invalid(format!(
+                "run.name {:?} must be non-empty and free of / * $ # ?",
+                self.run.name
+            )));
+        }
+        if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
+            return Err(invalid(format!(
+                "policy.hidden must list non-zero widths, got {:?}",
+                self.policy.hidden
+            )));
+        }
+        if self.actor.envs == 0 || self.actor.batch_steps == 0 {
+            return Err(invalid("actor.envs and actor.batch_steps must be at least 1"));
+        }
+        Ok(())
+    }
+
+    /// The fingerprint of everything two peers must agree on to exchange transitions and
+    /// weights: the scenario (which fixes observation and action sizes) and the policy shape.
+    pub fn fingerprint(&self) -> u64 {
+        let canonical = serde_json::json!({
+            "scenario": self.scenario,
+            "policy": self.policy,
+            "obs_dim": self.scenario.obs_dim(),
+            "act_dim": self.scenario.act_dim(),
+        });
+        fnv1a64(canonical.to_string().as_bytes())
+    }
+}
+
+/// FNV-1a: tiny, stable across platforms and releases (unlike `std`'s hasher).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0100_0000_01b3))
+}
+
+fn one_line_toml_error(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message().trim().replace('\n', " ");
+    match e.span() {
+        Some(span) => {
+            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+            format!("line {line}: {message}")
+        }
+        None => message,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_paper_scale() {
+        let c = Config::parse("").unwrap();
+        assert_eq!(c.scenario.stores.len(), 12);
+        assert_eq!(c.scenario.obs_dim(), 60);
+        assert_eq!(c.scenario.act_dim(), 9);
+        assert!((c.scenario.threat.decay - 100f32.ln()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_its_line() {
+        let err = Config::parse("[scenario]\nbodyguards = 3\nbodygards = 2\n").unwrap_err().0;
+        assert!(err.contains("line 3") && err.contains("bodygards"), "{err}");
+        assert!(!err.contains('\n'));
+    }
+
+    #[test]
+    fn negative_size_is_refused() {
+        let err = Config::parse("[scenario.bodyguard]\nsize = -0.1\n").unwrap_err().0;
+        assert!(err.contains("scenario.bodyguard.size"), "{err}");
+    }
+
+    #[test]
+    fn more_observed_bystanders_than_exist_is_refused() {
+        let err =
+            Config::parse("[scenario]\nbystanders = 3\n[scenario.observation]\nnearest_bystanders = 4\n")
+                .unwrap_err()
+                .0;
+        assert!(err.contains("nearest_bystanders"), "{err}");
+    }
+
+    #[test]
+    fn fingerprint_tracks_the_scenario_not_the_run() {
+        let a = Config::parse("").unwrap();
+        let b = Config::parse("[run]\nseed = 7\nname = \"other\"\n").unwrap();
+        let c = Config::parse("[scenario]\nbystanders = 9\n[scenario.observation]\nnearest_bystanders = 9\n")
+            .unwrap();
+        assert_eq!(a.fingerprint(), b.fingerprint());
+        assert_ne!(a.fingerprint(), c.fingerprint());
+    }
+}

@@ -1,0 +1,99 @@
+//! The key expressions of a run: everything lives under `bodyguard/<run>/`.
+//!
+//! | key | from → to | payload |
+//! | --- | --- | --- |
+//! | `tx/<actor>` | actor → learner | `TransitionBatch` (envelope) |
+//! | `weights` | learner → actors | `PolicyWeights` (envelope) |
+//! | `weights/latest` | queryable on the learner | the newest `PolicyWeights` |
+//! | `hello` | queryable on the learner | `Hello` in, `Welcome` or a refusal out |
+//! | `credit/<actor>` | learner → actor | `Credit` (envelope) |
+//! | `metrics/learner`, `metrics/actor/<actor>`, `metrics/eval` | → anyone | JSON |
+//! | `alive/learner`, `alive/actor/<actor>` | liveliness tokens | |
+
+/// Builds the keys of one run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    prefix: String,
+}
+
+/// Whether `id` can name an actor (one key chunk, no wildcards).
+pub fn valid_id(id: &str) -> bool {
+    !id.is_empty() && !id.contains(['/', '*', '$', '#', '?']) && !id.chars().any(char::is_whitespace)
+}
+
+impl Keys {
+    pub fn new(run: &str) -> Keys {
+        Keys { prefix: format!("bodyguard/{run}") }
+    }
+
+    pub fn transitions(&self, actor: &str) -> String {
+        format!("{}/tx/{actor}", self.prefix)
+    }
+    pub fn all_transitions(&self) -> String {
+        format!("{}/tx/*", self.prefix)
+    }
+    pub fn weights(&self) -> String {
+        format!("{}/weights", self.prefix)
+    }
+    pub fn latest_weights(&self) -> String {
+        format!("{}/weights/latest", self.prefix)
+    }
+    pub fn hello(&self) -> String {
+        format!("{}/hello", self.prefix)
+    }
+    pub fn credit(&self, actor: &str) -> String {
+        format!("{}/credit/{actor}", self.prefix)
+    }
+    pub fn learner_metrics(&self) -> String {
+        format!("{}/metrics/learner", self.prefix)
+    }
+    pub fn actor_metrics(&self, actor: &str) -> String {
+        format!("{}/metrics/actor/{actor}", self.prefix)
+    }
+    pub fn eval_metrics(&self) -> String {
+        format!("{}/metrics/eval", self.prefix)
+    }
+    pub fn all_metrics(&self) -> String {
+        format!("{}/metrics/**", self.prefix)
+    }
+    pub fn learner_alive(&self) -> String {
+        format!("{}/alive/learner", self.prefix)
+    }
+    pub fn actor_alive(&self, actor: &str) -> String {
+        format!("{}/alive/actor/{actor}", self.prefix)
+    }
+    pub fn all_actors_alive(&self) -> String {
+        format!("{}/alive/actor/*", self.prefix)
+    }
+
+    /// The actor id in a `tx/<actor>`, `alive/actor/<actor>` or `metrics/actor/<actor>` key.
+    pub fn actor_of<'k>(&self, key: &'k str) -> Option<&'k str> {
+        let rest = key.strip_prefix(self.prefix.as_str())?.strip_prefix('/')?;
+        let id = rest
+            .strip_prefix("tx/")
+            .or_else(|| rest.strip_prefix("alive/actor/"))
+            .or_else(|| rest.strip_prefix("metrics/actor/"))?;
+        valid_id(id).then_some(id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_nest_under_the_run_and_name_their_actor() {
+        let k = Keys::new("mall");
+        assert_eq!(k.transitions("a1"), "bodyguard/mall/tx/a1");
+        assert_eq!(k.actor_of("bodyguard/mall/tx/a1"), Some("a1"));
+        assert_eq!(k.actor_of("bodyguard/mall/alive/actor/a2"), Some("a2"));
+        assert_eq!(k.actor_of("bodyguard/other/tx/a1"), None);
+        assert_eq!(k.actor_of("bodyguard/mall/weights"), None);
+    }
+
+    #[test]
+    fn ids_are_single_chunks() {
+        assert!(valid_id("host-3.actor-1"));
+        assert!(!valid_id("a/b") && !valid_id("*") && !valid_id("") && !valid_id("a b"));
+    }
+}

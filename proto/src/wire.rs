@@ -1,0 +1,349 @@
+//! The binary messages peers exchange. Each travels inside the versioned envelope of
+//! `envelope`; each has a `validate` that checks its internal consistency against the
+//! dimensions the receiver expects, so nothing malformed reaches a replay buffer or a network.
+
+use serde::{Deserialize, Serialize};
+
+/// A run of f32 values, carried on the wire as little-endian bytes so that encoding and
+/// decoding a batch is a copy, not a per-element loop.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct F32s(pub Vec<f32>);
+
+impl std::ops::Deref for F32s {
+    type Target = [f32];
+    fn deref(&self) -> &[f32] {
+        &self.0
+    }
+}
+
+impl From<Vec<f32>> for F32s {
+    fn from(v: Vec<f32>) -> F32s {
+        F32s(v)
+    }
+}
+
+impl Serialize for F32s {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        if cfg!(target_endian = "little") {
+            serializer.serialize_bytes(bytemuck::cast_slice(&self.0))
+        } else {
+            let bytes: Vec<u8> = self.0.iter().flat_map(|v| v.to_le_bytes()).collect();
+            serializer.serialize_bytes(&bytes)
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for F32s {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<F32s, D::Error> {
+        struct Visitor;
+        impl serde::de::Visitor<'_> for Visitor {
+            type Value = F32s;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("little-endian f32 bytes")
+            }
+            fn visit_bytes<E: serde::de::Error>(self, bytes: &[u8]) -> Result<F32s, E> {
+                if !bytes.len().is_multiple_of(4) {
+                    return Err(E::custom(format!("{} bytes is not a whole number of f32s", bytes.len())));
+                }
+                Ok(F32s(
+                    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+                ))
+            }
+            fn visit_byte_buf<E: serde::de::Error>(self, bytes: Vec<u8>) -> Result<F32s, E> {
+                self.visit_bytes(&bytes)
+            }
+        }
+        deserializer.deserialize_byte_buf(Visitor)
+    }
+}
+
+/// A mismatch between a message and what the receiver expects.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct DimensionError(pub String);
+
+fn check(ok: bool, what: impl FnOnce() -> String) -> Result<(), DimensionError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(DimensionError(what()))
+    }
+}
+
+/// Per-episode figures an actor reports with its transitions (SPEC §3.5).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    pub steps: u32,
+    pub residual_threat: f64,
+    pub total_threat: f64,
+    pub return_mean: f64,
+    pub ring_violations: u32,
+    pub contacts: u32,
+    pub goal_reached: bool,
+}
+
+/// Transitions from one actor: `len()` environment steps, each with every bodyguard's data.
+///
+/// Observations are stored once, as rows; a transition names its observation and next
+/// observation by row, so consecutive steps of an env share a row and a batch carries about
+/// half the floats that explicit `(obs, next_obs)` pairs would.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    /// The sending actor's id.
+    pub actor: String,
+    /// The actor's batch counter, from 0, for loss accounting.
+    pub seq: u64,
+    /// Transitions the actor has sent in all, this batch included (checked against credit).
+    pub sent: u64,
+    pub agents: u32,
+    pub obs_dim: u32,
+    pub act_dim: u32,
+    /// `rows × agents × obs_dim`.
+    pub observations: F32s,
+    /// Per transition: the row of the observation acted on, and of the one it led to.
+    pub obs_row: Vec<u32>,
+    pub next_obs_row: Vec<u32>,
+    /// Per transition: `agents × act_dim`.
+    pub actions: F32s,
+    /// Per transition: `agents`.
+    pub rewards: F32s,
+    /// Per transition: the VIP reached its goal (a true terminal; truncation at T is not).
+    pub terminal: Vec<bool>,
+    pub env: Vec<u32>,
+    pub episode: Vec<u64>,
+    /// Per transition: the version of the weights that chose the action.
+    pub policy_version: Vec<u64>,
+    /// Episodes that ended within this batch.
+    pub episodes: Vec<EpisodeSummary>,
+}
+
+impl TransitionBatch {
+    pub fn len(&self) -> usize {
+        self.obs_row.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.obs_row.is_empty()
+    }
+
+    /// Checks the batch against the receiver's dimensions and its own internal consistency.
+    pub fn validate(&self, agents: usize, obs_dim: usize, act_dim: usize) -> Result<(), DimensionError> {
+        let (a, o, u) = (self.agents as usize, self.obs_dim as usize, self.act_dim as usize);
+        check((a, o, u) == (agents, obs_dim, act_dim), || {
+            format!("batch has {a} agents × obs {o} × act {u}, expected {agents} × {obs_dim} × {act_dim}")
+        })?;
+        let n = self.len();
+        let row = agents * obs_dim;
+        check(self.observations.len().is_multiple_of(row), || {
+            format!("{} observation floats are not whole rows of {row}", self.observations.len())
+        })?;
+        let rows = self.observations.len() / row;
+        check(self.next_obs_row.len() == n, || {
+            format!("{} next rows for {n} transitions", self.next_obs_row.len())
+        })?;
+        check(self.actions.len() == n * agents * act_dim, || {
+            format!("{} action floats for {n} transitions", self.actions.len())
+        })?;
+        check(self.rewards.len() == n * agents, || {
+            format!("{} rewards for {n} transitions", self.rewards.len())
+        })?;
+        check(
+            self.terminal.len() == n
+                && self.env.len() == n
+                && self.episode.len() == n
+                && self.policy_version.len() == n,
+            || "per-transition columns have different lengths".into(),
+        )?;
+        check(self.obs_row.iter().chain(&self.next_obs_row).all(|&r| (r as usize) < rows), || {
+            format!("a transition names an observation row beyond the {rows} rows sent")
+        })?;
+        check(
+            self.observations
+                .iter()
+                .chain(self.actions.iter())
+                .chain(self.rewards.iter())
+                .all(|v| v.is_finite()),
+            || "non-finite value in the batch".into(),
+        )
+    }
+
+    /// Observation row `r`, all agents.
+    pub fn observation(&self, r: u32) -> &[f32] {
+        let len = (self.agents * self.obs_dim) as usize;
+        &self.observations[r as usize * len..(r as usize + 1) * len]
+    }
+
+    pub fn action(&self, t: usize) -> &[f32] {
+        let len = (self.agents * self.act_dim) as usize;
+        &self.actions[t * len..(t + 1) * len]
+    }
+
+    pub fn reward(&self, t: usize) -> &[f32] {
+        let len = self.agents as usize;
+        &self.rewards[t * len..(t + 1) * len]
+    }
+}
+
+/// One dense layer, `y = W·x + b`, with `W` stored row-major as `outputs × inputs` (the
+/// PyTorch `nn.Linear` convention).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Layer {
+    pub inputs: u32,
+    pub outputs: u32,
+    pub weight: F32s,
+    pub bias: F32s,
+}
+
+/// One bodyguard's policy MLP: ReLU between layers, logits out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MlpWeights {
+    pub layers: Vec<Layer>,
+}
+
+/// Every bodyguard's policy, as the learner broadcasts and exports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyWeights {
+    /// Learner update rounds completed when these weights were taken.
+    pub version: u64,
+    pub agents: Vec<MlpWeights>,
+}
+
+impl PolicyWeights {
+    /// Checks that every agent maps `obs_dim` through `hidden` to `act_dim` and that every
+    /// array has the length its shape says.
+    pub fn validate(
+        &self,
+        agents: usize,
+        obs_dim: usize,
+        hidden: &[usize],
+        act_dim: usize,
+    ) -> Result<(), DimensionError> {
+        check(self.agents.len() == agents, || {
+            format!("weights for {} agents, expected {agents}", self.agents.len())
+        })?;
+        let widths: Vec<usize> =
+            std::iter::once(obs_dim).chain(hidden.iter().copied()).chain([act_dim]).collect();
+        for (i, mlp) in self.agents.iter().enumerate() {
+            let got: Vec<usize> = mlp
+                .layers
+                .first()
+                .map(|l| l.inputs as usize)
+                .into_iter()
+                .chain(mlp.layers.iter().map(|l| l.outputs as usize))
+                .collect();
+            check(got == widths, || format!("agent {i}'s layers are {got:?}, expected {widths:?}"))?;
+            for (j, layer) in mlp.layers.iter().enumerate() {
+                let (inp, out) = (layer.inputs as usize, layer.outputs as usize);
+                check(j == 0 || inp == mlp.layers[j - 1].outputs as usize, || {
+                    format!("agent {i} layer {j} does not chain")
+                })?;
+                check(layer.weight.len() == inp * out && layer.bias.len() == out, || {
+                    format!(
+                        "agent {i} layer {j} has {} weights and {} biases for {inp}→{out}",
+                        layer.weight.len(),
+                        layer.bias.len()
+                    )
+                })?;
+                check(layer.weight.iter().chain(layer.bias.iter()).all(|v| v.is_finite()), || {
+                    format!("agent {i} layer {j} holds a non-finite value")
+                })?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// An actor introduces itself to the learner (a query on `hello`). The envelope carries the
+/// actor's fingerprint; a learner with another one refuses, saying why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub actor: String,
+    /// Transitions this actor process has sent so far (it may be rejoining).
+    pub sent: u64,
+    pub envs: u32,
+    /// Transitions per batch it publishes: the unit the learner grants credit in.
+    pub batch: u32,
+}
+
+/// The learner's answer to a `Hello` it accepts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Welcome {
+    /// The actor may have sent this many transitions in all (its first credit).
+    pub granted: u64,
+    /// The newest weights' version (the actor fetches them from `weights/latest`).
+    pub weights_version: u64,
+}
+
+/// More credit for one actor: it may have sent `granted` transitions in all. `finished` tells
+/// it training is over and it should stop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Credit {
+    pub actor: String,
+    pub granted: u64,
+    pub finished: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn sample_batch() -> TransitionBatch {
+        TransitionBatch {
+            actor: "a0".into(),
+            seq: 3,
+            sent: 2,
+            agents: 1,
+            obs_dim: 2,
+            act_dim: 1,
+            observations: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0].into(),
+            obs_row: vec![0, 1],
+            next_obs_row: vec![1, 2],
+            actions: vec![0.5, -0.5].into(),
+            rewards: vec![-1.0, 0.0].into(),
+            terminal: vec![false, true],
+            env: vec![0, 0],
+            episode: vec![7, 7],
+            policy_version: vec![2, 2],
+            episodes: vec![EpisodeSummary { steps: 2, goal_reached: true, ..Default::default() }],
+        }
+    }
+
+    #[test]
+    fn a_consistent_batch_validates_and_rows_resolve() {
+        let b = sample_batch();
+        b.validate(1, 2, 1).unwrap();
+        assert_eq!(b.observation(b.next_obs_row[1]), &[4.0, 5.0]);
+    }
+
+    #[test]
+    fn inconsistent_batches_are_refused() {
+        assert!(sample_batch().validate(3, 60, 9).is_err());
+        let mut b = sample_batch();
+        b.next_obs_row[1] = 3;
+        assert!(b.validate(1, 2, 1).unwrap_err().0.contains("beyond"));
+        let mut b = sample_batch();
+        b.rewards.0.pop();
+        assert!(b.validate(1, 2, 1).is_err());
+        let mut b = sample_batch();
+        b.actions.0[0] = f32::NAN;
+        assert!(b.validate(1, 2, 1).is_err());
+    }
+
+    #[test]
+    fn weights_validate_their_shapes() {
+        let layer = |i: u32, o: u32| Layer {
+            inputs: i,
+            outputs: o,
+            weight: vec![0.1; (i * o) as usize].into(),
+            bias: vec![0.0; o as usize].into(),
+        };
+        let w =
+            PolicyWeights { version: 1, agents: vec![MlpWeights { layers: vec![layer(4, 3), layer(3, 2)] }] };
+        w.validate(1, 4, &[3], 2).unwrap();
+        assert!(w.validate(1, 5, &[3], 2).is_err());
+        assert!(w.validate(2, 4, &[3], 2).is_err());
+        let mut bad = w.clone();
+        bad.agents[0].layers[1].bias.0.push(0.0);
+        assert!(bad.validate(1, 4, &[3], 2).is_err());
+    }
+}
