@@ -4,13 +4,18 @@
 use clap::Parser;
 use std::process::ExitCode;
 
-/// Logs go to stderr through `tracing`; `RUST_LOG` filters (default `info`, Zenoh's own at `warn`).
+/// Logs go to stderr through `tracing`; `RUST_LOG` filters (default `info`, with Zenoh's own
+/// crates at `error`: their warnings about connection attempts are expected while peers come
+/// and go; `RUST_LOG=info,zenoh=info` shows them).
 pub fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    use std::io::IsTerminal;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=error,zenoh_transport=error,zenoh_link_tcp=error")
+    });
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .with_target(false)
         .try_init();
 }

@@ -140,7 +140,13 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
             let _ = metrics_pub.put(serde_json::to_vec(&report)?).wait();
         }
         if inbox.finished.load(Ordering::SeqCst) {
+            let version = policy.as_ref().map_or(0, MlpPolicy::version);
+            let report =
+                window.close(&options.id, "done", &totals, inbox.granted.load(Ordering::SeqCst), version);
+            let _ = metrics_pub.put(serde_json::to_vec(&report)?).wait();
             tracing::info!(actor = %options.id, sent = totals.sent, "the learner finished training; stopping");
+            // Let the last report leave before the session closes.
+            std::thread::sleep(Duration::from_millis(100));
             return Ok(());
         }
         if !inbox.learner_alive.load(Ordering::SeqCst) {

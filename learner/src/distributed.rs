@@ -197,6 +197,15 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
             let credit = Credit { actor: actor.clone(), granted: 0, finished: true };
             let _ = session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait();
         }
+        // Let the actors hear it and their last batches arrive (counted, not trained on), so
+        // the final figures account for every transition sent.
+        let deadline = Instant::now() + Duration::from_secs(3);
+        while roster.lock().expect("roster lock").alive() > 0 && Instant::now() < deadline {
+            while let Ok(batch) = ingest.batches.try_recv() {
+                roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
     let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
     let state = if finished { "done" } else { "stopped" };
@@ -206,10 +215,10 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         p.finish(trainer.episodes(), &crate::in_process::status(trainer));
     }
     if let Some(s) = supervisor.as_mut() {
-        // Give actors a moment to hear they are done, then end them.
-        std::thread::sleep(Duration::from_millis(200));
         s.shutdown();
     }
+    // Give the last report time to leave before the session closes.
+    std::thread::sleep(Duration::from_millis(200));
     tracing::info!(rounds = trainer.rounds(), episodes = trainer.episodes(), policy = %policy.display(), "learner {state}");
     Ok(())
 }

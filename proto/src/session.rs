@@ -1,11 +1,12 @@
 //! Joining the Zenoh network: one argument struct for every binary's connection flags, turned
 //! into a `zenoh::Config` in one place.
 //!
-//! Everyone runs in peer mode with multicast scouting off, so nothing is discovered by
-//! accident. The learner listens (default `tcp/0.0.0.0:7447`); actors and watchers listen on
-//! nothing and connect (default `tcp/127.0.0.1:7447`), retrying for as long as it takes, so an
-//! actor started before its learner, or outliving one, connects when a learner appears. A
-//! `zenohd` router works the same way: point everyone's `--connect` at it.
+//! Multicast scouting is off, so nothing is discovered by accident. The learner is a Zenoh
+//! router: it listens (default `tcp/0.0.0.0:7447`) and routes between everyone connected to it
+//! (an actor's metrics reach a watcher through it). Actors and watchers are clients: they listen
+//! on nothing and connect (default `tcp/127.0.0.1:7447`), retrying for as long as it takes, so
+//! an actor started before its learner, or outliving one, carries on when a learner appears.
+//! With a `zenohd` router, point everyone's `--connect` at it (the learner's too).
 
 use anyhow::Context as _;
 use std::path::PathBuf;
@@ -60,14 +61,21 @@ impl ConnectArgs {
             config.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("Zenoh config {key} = {value}: {e}"))
         };
         if self.zenoh_config.is_none() {
-            set("mode", "\"peer\"".into())?;
             set("scouting/multicast/enabled", "false".into())?;
-            let (listen, connect) = match role {
-                Role::Learner => (vec![DEFAULT_LISTEN.to_string()], vec![]),
-                Role::Actor => (vec![], vec![DEFAULT_CONNECT.to_string()]),
-            };
-            set("listen/endpoints", json_list(&listen))?;
-            set("connect/endpoints", json_list(&connect))?;
+            match role {
+                Role::Learner => {
+                    set("mode", "\"router\"".into())?;
+                    set("listen/endpoints", json_list(&[DEFAULT_LISTEN.to_string()]))?;
+                }
+                Role::Actor => {
+                    set("mode", "\"client\"".into())?;
+                    set("connect/endpoints", json_list(&[DEFAULT_CONNECT.to_string()]))?;
+                    // Wait for a learner (or router) as long as it takes, at start and after
+                    // losing it, instead of giving up.
+                    set("connect/timeout_ms", "-1".into())?;
+                    set("connect/exit_on_failure", "false".into())?;
+                }
+            }
         }
         if !self.listen.is_empty() {
             set("listen/endpoints", json_list(&self.listen))?;
