@@ -111,6 +111,19 @@ pub fn play_episodes(
     seed: u64,
     show_progress: bool,
 ) -> anyhow::Result<Vec<EpisodeStats>> {
+    play_episodes_observed(config, policy, episodes, seed, show_progress, |_| {})
+}
+
+/// `play_episodes`, calling `observe` after every step with the envs as they stand (envs that
+/// have finished their last episode are inactive).
+pub fn play_episodes_observed(
+    config: &Config,
+    policy: &PolicySpec,
+    episodes: u64,
+    seed: u64,
+    show_progress: bool,
+    mut observe: impl FnMut(&VecEnv),
+) -> anyhow::Result<Vec<EpisodeStats>> {
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let scenario = Arc::new(config.scenario.clone());
     let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
@@ -122,6 +135,7 @@ pub fn play_episodes(
         show_progress.then(|| Progress::new(&format!("eval {}", policy.name()), episodes, "episodes"));
     while rollout.envs().any_active() {
         rollout.step(acting.as_mut());
+        observe(rollout.envs());
         finished.extend(rollout.envs().finished().iter().map(|f| (f.index, f.stats)));
         if let Some(p) = progress.as_mut() {
             p.set(finished.len() as u64, String::new);

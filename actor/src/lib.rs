@@ -2,6 +2,7 @@
 //! and learned bodyguard policies, and the rollout, evaluation, tracing and rendering built on
 //! them. This crate never links libtorch: an actor machine needs only this crate's binary.
 
+pub mod behaviour;
 pub mod bench;
 pub mod cli;
 pub mod eval;

@@ -72,7 +72,8 @@ pub fn render(
     Ok(())
 }
 
-fn register_font() {
+/// Makes the bundled font the "sans-serif" of every picture (idempotent).
+pub fn register_font() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         // Bundled so that pictures need no system fonts (DejaVu Sans, see assets/).

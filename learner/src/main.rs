@@ -5,7 +5,7 @@ use actor::cli;
 use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
-use learner::{bench, distributed, in_process, watch};
+use learner::{bench, distributed, experiment, in_process, report, transport_bench, watch};
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -53,6 +53,42 @@ enum Command {
         #[command(flatten)]
         connect: ConnectArgs,
     },
+    /// Evaluate a finished run against every scripted baseline and draw it: writes eval.json,
+    /// eval.md, curves.png, episode.gif and episode.png into the run directory.
+    Report {
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Evaluation episodes per policy.
+        #[arg(long, default_value_t = 1000)]
+        episodes: u64,
+        /// Evaluation seed (episode k is the world of seed mix(S, k) for every policy).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Train MADDPG and DDPG for several seeds, evaluate them with every scripted baseline on
+    /// fixed episodes, and write the results page (docs/RESULTS.md and docs/results/).
+    Experiment {
+        #[arg(long, default_value = "configs/mall.toml")]
+        config: PathBuf,
+        /// Training seeds per algorithm: 1..=N.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Override run.episodes.
+        #[arg(long)]
+        episodes: Option<u64>,
+        #[arg(long, default_value_t = 1000)]
+        eval_episodes: u64,
+        /// Evaluation seed, distinct from the training seeds.
+        #[arg(long, default_value_t = 1000)]
+        eval_seed: u64,
+        #[arg(long, default_value = "runs/experiment")]
+        runs_dir: PathBuf,
+        #[arg(long, default_value = "docs/RESULTS.md")]
+        results: PathBuf,
+        /// libtorch threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
         /// The run's name (its config's run.name).
@@ -70,6 +106,15 @@ enum Command {
         config: PathBuf,
         #[arg(long)]
         json: bool,
+        /// Measure the transport instead: publisher processes → Zenoh → the replay buffer.
+        #[arg(long)]
+        transport: bool,
+        /// With --transport: publisher processes.
+        #[arg(long, default_value_t = 2)]
+        publishers: usize,
+        /// With --transport: batches each publisher sends.
+        #[arg(long, default_value_t = 4000)]
+        batches: u64,
         /// libtorch threads (default: one per core).
         #[arg(long)]
         threads: Option<usize>,
@@ -78,6 +123,18 @@ enum Command {
         rounds: usize,
         #[arg(long, default_value = "cpu")]
         device: String,
+    },
+    /// One publisher of `bench --transport` (started by it).
+    #[command(hide = true)]
+    BenchPublisher {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        id: String,
+        #[arg(long)]
+        batches: u64,
+        #[command(flatten)]
+        connect: ConnectArgs,
     },
 }
 
@@ -160,7 +217,58 @@ fn run(args: Args) -> anyhow::Result<()> {
             );
         }
         Command::Watch { run, until_done, connect } => watch::watch(&connect, &run, until_done)?,
-        Command::Bench { config, json, threads, rounds, device } => {
+        Command::Experiment {
+            config,
+            seeds,
+            episodes,
+            eval_episodes,
+            eval_seed,
+            runs_dir,
+            results,
+            threads,
+        } => {
+            anyhow::ensure!(seeds > 0 && eval_episodes > 0, "--seeds and --eval-episodes must be at least 1");
+            let settings = LearnerSettings { threads: threads.unwrap_or(0), ..LearnerSettings::default() };
+            tch::set_num_threads(settings.thread_count() as i32);
+            let command = std::env::args()
+                .map(|a| if a.contains(' ') { format!("{a:?}") } else { a })
+                .collect::<Vec<_>>()
+                .join(" ");
+            let command = command.replacen(&std::env::args().next().unwrap_or_default(), "learner", 1);
+            let plan = experiment::Plan {
+                config_path: config,
+                seeds: (1..=seeds).collect(),
+                episodes,
+                eval_episodes,
+                eval_seed,
+                runs_dir,
+                results,
+                command,
+            };
+            let written = experiment::run(&plan)?;
+            eprintln!("wrote {}", written.display());
+        }
+        Command::Report { run_dir, episodes, seed } => {
+            anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+            for file in report::report(&run_dir, episodes, seed)? {
+                eprintln!("wrote {}", file.display());
+            }
+            print!("{}", std::fs::read_to_string(run_dir.join("eval.md"))?);
+        }
+        Command::Bench { config, json, transport: true, publishers, batches, .. } => {
+            let config = cli::load_config(&config)?;
+            anyhow::ensure!(publishers > 0 && batches > 0, "--publishers and --batches must be at least 1");
+            let report = transport_bench::run(&config, publishers, batches)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("{report}");
+            }
+        }
+        Command::BenchPublisher { config, id, batches, connect } => {
+            transport_bench::publish(&cli::load_config(&config)?, &connect, &id, batches)?;
+        }
+        Command::Bench { config, json, threads, rounds, device, .. } => {
             let config = cli::load_config(&config)?;
             let settings =
                 LearnerSettings { device, threads: threads.unwrap_or(0), ..LearnerSettings::default() };

@@ -293,11 +293,14 @@ pub struct Reward {
     pub ring_max: f32,
     /// p: penalty for not being silent, scaled by `1 - c[0]`. (default: 0.01)
     pub speak_penalty: f32,
+    /// Weight of the residual-threat term, `r = −w·threat + D + p`. (default: 1, the paper's
+    /// equation 1; larger values weigh the threat more against the ring term)
+    pub threat_weight: f32,
 }
 
 impl Default for Reward {
     fn default() -> Self {
-        Self { ring_min: 0.2, ring_max: 0.4, speak_penalty: 0.01 }
+        Self { ring_min: 0.2, ring_max: 0.4, speak_penalty: 0.01, threat_weight: 1.0 }
     }
 }
 
@@ -381,6 +384,7 @@ impl Scenario {
             ("scenario.threat.decay", self.threat.decay),
             ("scenario.reward.ring_min", self.reward.ring_min),
             ("scenario.reward.speak_penalty", self.reward.speak_penalty),
+            ("scenario.reward.threat_weight", self.reward.threat_weight),
         ];
         for (key, value) in non_negative {
             if !(value.is_finite() && value >= 0.0) {

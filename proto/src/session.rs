@@ -134,6 +134,16 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_zenoh_configs_load() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh");
+        for name in ["learner.json5", "actor.json5", "router.json5", "learner-behind-router.json5"] {
+            let args = ConnectArgs { zenoh_config: Some(dir.join(name)), ..Default::default() };
+            let config = args.zenoh_config(Role::Actor).unwrap_or_else(|e| panic!("{name}: {e}"));
+            assert_eq!(config.get_json("scouting/multicast/enabled").unwrap(), "false", "{name}");
+        }
+    }
+
+    #[test]
     fn a_bad_endpoint_is_a_clear_error() {
         let bad = ConnectArgs { listen: vec!["nonsense".into()], ..Default::default() };
         let err = bad.zenoh_config(Role::Learner).unwrap_err().to_string();

@@ -1,5 +1,5 @@
 //! The paper's reward (equation 1): `r_i = −1 + Π_unblocked(1 − TL) + D_i + p_i`, which is
-//! `−residual_threat + D_i + p_i`.
+//! `−residual_threat + D_i + p_i` (with `threat_weight` w: `−w·residual_threat + D_i + p_i`).
 
 use super::Vec2;
 use proto::config::Reward;
@@ -21,7 +21,7 @@ pub fn speaking_term(utterance: &[f32], params: &Reward) -> f32 {
 
 /// One bodyguard's reward for a step.
 pub fn reward(residual_threat: f32, guard: Vec2, vip: Vec2, utterance: &[f32], params: &Reward) -> f32 {
-    -residual_threat + ring_term(guard, vip, params) + speaking_term(utterance, params)
+    -params.threat_weight * residual_threat + ring_term(guard, vip, params) + speaking_term(utterance, params)
 }
 
 #[cfg(test)]
@@ -43,6 +43,13 @@ mod tests {
         let p = Reward::default();
         assert_eq!(reward(0.0, Vec2::new(0.1, 0.0), Vec2::zeros(), &SILENT, &p), -1.0);
         assert_eq!(reward(0.0, Vec2::new(0.5, 0.2), Vec2::new(0.0, 0.2), &SILENT, &p), -1.0);
+    }
+
+    #[test]
+    fn the_threat_weight_scales_only_the_threat() {
+        let p = Reward { threat_weight: 4.0, ..Reward::default() };
+        let r = reward(0.25, Vec2::new(0.1, 0.0), Vec2::zeros(), &SILENT, &p);
+        assert!((r - (-1.0 - 1.0)).abs() < 1e-6);
     }
 
     #[test]
