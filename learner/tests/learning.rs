@@ -53,3 +53,24 @@ fn trained_bodyguard_beats_the_random_policy() {
     clearly_below(&trained, &random, |e| e.residual_threat, "residual threat", 0.08);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The in-process path is the debugging mode: the same config and seed train the same policy,
+/// bit for bit.
+#[test]
+fn in_process_training_is_deterministic_for_a_seed() {
+    let mut config = small_config();
+    config.run.episodes = 1200;
+    let train = |tag: &str| {
+        let dir = std::env::temp_dir().join(format!("bodyguard-determinism-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let settings = LearnerSettings { threads: 2, ..LearnerSettings::from_config(&config).unwrap() };
+        let mut trainer = Trainer::new(config.clone(), settings, &dir).unwrap();
+        learner::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
+        assert!(trainer.rounds() > 100, "long enough to train: {} rounds", trainer.rounds());
+        let bytes = std::fs::read(trainer.write_policy().unwrap()).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        bytes
+    };
+    tch::set_num_threads(2);
+    assert_eq!(train("a"), train("b"));
+}

@@ -106,13 +106,15 @@ impl MlpPolicy {
             for (l, layer) in layers.iter().enumerate() {
                 let (before, after) = self.activations.split_at_mut(l + 1);
                 let (x, y) = (&before[l], &mut after[0]);
-                y.gemm(1.0, &layer.weight, x, 0.0);
-                let last = l + 1 == layers.len();
-                for mut column in y.column_iter_mut() {
-                    column += &layer.bias;
-                    if !last {
-                        column.iter_mut().for_each(|v| *v = v.max(0.0));
-                    }
+                // y = W·x + b as one GEMM onto columns preset to b, then ReLU over the whole
+                // (contiguous) matrix: both loops are plain slices, which vectorise.
+                let bias = layer.bias.as_slice();
+                for column in y.as_mut_slice().chunks_exact_mut(bias.len()) {
+                    column.copy_from_slice(bias);
+                }
+                y.gemm(1.0, &layer.weight, x, 1.0);
+                if l + 1 < layers.len() {
+                    y.as_mut_slice().iter_mut().for_each(|v| *v = v.max(0.0));
                 }
             }
             let out = self.activations.last().expect("at least one layer");
