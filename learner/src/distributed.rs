@@ -16,6 +16,7 @@ use proto::keys::Keys;
 use proto::metrics::{EpisodeMeans, LearnerMetrics, Spread};
 use proto::session::{ConnectArgs, Role};
 use proto::wire::{Credit, Hello, Welcome};
+use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -73,6 +74,9 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     let weights_version = Arc::new(std::sync::atomic::AtomicU64::new(trainer.rounds()));
     let _hello_queryable = {
         let (roster, key, version) = (Arc::clone(&roster), keys.hello(), Arc::clone(&weights_version));
+        // Refusals are counted with the rejected transitions, by reason, and the first of each
+        // reason is logged: a peer that keeps knocking cannot flood the log.
+        let (counters, logged) = (Arc::clone(&ingest.counters), Mutex::new(BTreeSet::new()));
         session
             .declare_queryable(keys.hello())
             .callback(move |query| {
@@ -86,7 +90,13 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
                     }
                     Err(e) => {
                         let reason = refusal(&e);
-                        tracing::warn!("refused an actor: {reason}");
+                        counters.count_rejected(e.label());
+                        if logged.lock().expect("refusals lock").insert(e.label()) {
+                            tracing::warn!(
+                                "refused an actor: {reason} (further {} refusals are counted, not logged)",
+                                e.label()
+                            );
+                        }
                         query.reply_err(reason).wait()
                     }
                 };
@@ -124,7 +134,9 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     tracing::info!(run = %config.run.name, listen = ?options.connect.listen, "learner ready");
 
     let mut supervisor = start_local_actors(options, &config.run.name)?;
-    let mut progress = options.show_progress.then(|| Progress::new("train", config.run.episodes, "episodes"));
+    let mut progress = options
+        .show_progress
+        .then(|| Progress::new("train", config.run.episodes, "episodes").resumed_at(trainer.episodes()));
     let mut report = Report::new(trainer);
     let started = Instant::now();
     let mut last_broadcast = trainer.rounds();

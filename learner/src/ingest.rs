@@ -42,6 +42,12 @@ impl IngestCounters {
         self.rejected().values().sum()
     }
 
+    /// Counts a message refused for `reason` elsewhere than on `tx/*` (a `hello`); the caller
+    /// logs it.
+    pub fn count_rejected(&self, reason: &str) {
+        *self.rejected.lock().expect("counter lock").entry(reason.to_string()).or_insert(0) += 1;
+    }
+
     /// Counts a rejection; logs the first of each reason.
     fn reject(&self, reason: &str, key: &str, detail: &dyn std::fmt::Display) {
         let mut counts = self.rejected.lock().expect("counter lock");
