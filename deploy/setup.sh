@@ -4,13 +4,18 @@
 # an env file that the other scripts source. A second run only checks and takes seconds.
 #
 # Overridable: BODYGUARD_CACHE (default ~/.cache/bodyguard), BODYGUARD_TORCH_VENV (default
-# $BODYGUARD_CACHE/torch-2.13.0), CARGO_TARGET_DIR (default $BODYGUARD_CACHE/target).
+# $BODYGUARD_CACHE/torch-2.13.0), BODYGUARD_TARGET_DIR (the CARGO_TARGET_DIR to write; default
+# $BODYGUARD_CACHE/target/<clone>-<hash of the clone's path>).
 set -euo pipefail
 
 TORCH_VERSION=2.13.0
 CACHE=${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}
 VENV=${BODYGUARD_TORCH_VENV:-$CACHE/torch-$TORCH_VERSION}
-TARGET=${CARGO_TARGET_DIR:-$CACHE/target}
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+# One build cache per clone: cargo fingerprints a workspace's own sources by their path relative
+# to the workspace, so two clones sharing a target directory would run each other's stale
+# binaries (with the other clone's CARGO_MANIFEST_DIR compiled in).
+TARGET=${BODYGUARD_TARGET_DIR:-$CACHE/target/$(basename "$ROOT")-$(printf '%s' "$ROOT" | sha256sum | cut -c1-12)}
 ENV_FILE=$CACHE/env
 
 say() { printf 'setup: %s\n' "$*"; }
@@ -54,5 +59,5 @@ export CARGO_TARGET_DIR="$TARGET"
 ENV
 mv "$ENV_FILE.tmp" "$ENV_FILE"
 say "LIBTORCH=$LIBTORCH"
-say "CARGO_TARGET_DIR=$TARGET"
+say "CARGO_TARGET_DIR=$TARGET (this clone's build cache)"
 say "wrote $ENV_FILE (source it to build or run by hand)"

@@ -7,4 +7,4 @@ cd "$(dirname "$0")/.."
 # shellcheck source=/dev/null
 source "${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}/env"
 # Release mode: the learning tests train real policies and would take minutes in debug.
-cargo test --release --workspace --locked "$@"
+cargo test --release --workspace --locked --no-fail-fast "$@"

@@ -27,7 +27,8 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
     let mut policy = MlpPolicy::new(&trainer.export(), &scenario, exploration)?;
     let mut builder = BatchBuilder::new("in-process", &rollout);
     let target = config.run.episodes;
-    let mut progress = show_progress.then(|| Progress::new("train (in-process)", target, "episodes"));
+    let mut progress = show_progress
+        .then(|| Progress::new("train (in-process)", target, "episodes").resumed_at(trainer.episodes()));
     let mut seq = 0u64;
     while !trainer.done() && !stop.load(Ordering::SeqCst) {
         rollout.step(&mut policy);
