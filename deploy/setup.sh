@@ -7,15 +7,16 @@
 # $BODYGUARD_CACHE/torch-2.13.0), BODYGUARD_TARGET_DIR (the CARGO_TARGET_DIR to write; default
 # $BODYGUARD_CACHE/target/<clone>-<hash of the clone's path>).
 set -euo pipefail
+cd "$(dirname "$0")/.."
 
 TORCH_VERSION=2.13.0
 CACHE=${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}
 VENV=${BODYGUARD_TORCH_VENV:-$CACHE/torch-$TORCH_VERSION}
-ROOT=$(cd "$(dirname "$0")/.." && pwd)
 # One build cache per clone: cargo fingerprints a workspace's own sources by their path relative
 # to the workspace, so two clones sharing a target directory would run each other's stale
-# binaries (with the other clone's CARGO_MANIFEST_DIR compiled in).
-TARGET=${BODYGUARD_TARGET_DIR:-$CACHE/target/$(basename "$ROOT")-$(printf '%s' "$ROOT" | sha256sum | cut -c1-12)}
+# binaries (with the other clone's CARGO_MANIFEST_DIR compiled in). The env file derives the
+# directory from the clone it is sourced in, so sourcing it by hand picks the right one too.
+TARGET_OF_CLONE='$(r=$(git rev-parse --show-toplevel 2>/dev/null || pwd); printf "%s/target/%s-%s" "$BODYGUARD_CACHE" "$(basename "$r")" "$(printf "%s" "$r" | sha256sum | cut -c1-12)")'
 ENV_FILE=$CACHE/env
 
 say() { printf 'setup: %s\n' "$*"; }
@@ -55,9 +56,12 @@ cat >"$ENV_FILE.tmp" <<ENV
 # Written by deploy/setup.sh; sourced by deploy/*.sh. Safe to source by hand.
 export LIBTORCH="$LIBTORCH"
 export LD_LIBRARY_PATH="$LIBTORCH/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
-export CARGO_TARGET_DIR="$TARGET"
+export BODYGUARD_CACHE="$CACHE"
+export CARGO_TARGET_DIR="\${BODYGUARD_TARGET_DIR:-$TARGET_OF_CLONE}"
 ENV
 mv "$ENV_FILE.tmp" "$ENV_FILE"
 say "LIBTORCH=$LIBTORCH"
-say "CARGO_TARGET_DIR=$TARGET (this clone's build cache)"
+# shellcheck source=/dev/null
+source "$ENV_FILE"
+say "CARGO_TARGET_DIR=$CARGO_TARGET_DIR (this clone's build cache)"
 say "wrote $ENV_FILE (source it to build or run by hand)"

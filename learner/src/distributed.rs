@@ -288,6 +288,9 @@ struct Report {
     at: Instant,
     rounds: u64,
     accepted: u64,
+    /// The run's transitions when this process started: received and accepted count this
+    /// process's traffic only, so they stay comparable after a resume.
+    accepted_before_start: u64,
     lags: Vec<f64>,
     episodes: Vec<proto::wire::EpisodeSummary>,
 }
@@ -299,6 +302,7 @@ impl Report {
             at: Instant::now(),
             rounds: trainer.rounds(),
             accepted: trainer.inserted(),
+            accepted_before_start: trainer.inserted(),
             lags: Vec::new(),
             episodes: Vec::new(),
         }
@@ -334,7 +338,7 @@ impl Report {
             episodes_target: trainer.config.run.episodes,
             env_steps: trainer.inserted(),
             transitions_received: ingest.counters.transitions_received.load(Ordering::Relaxed),
-            transitions_accepted: trainer.inserted(),
+            transitions_accepted: trainer.inserted() - self.accepted_before_start,
             transitions_per_sec: (trainer.inserted() - self.accepted) as f64 / secs,
             rejected: ingest.counters.rejected(),
             buffer_len: trainer.replay.len() as u64,
@@ -358,12 +362,12 @@ impl Report {
             },
         };
         *self = Report {
-            every: self.every,
             at: Instant::now(),
             rounds: trainer.rounds(),
             accepted: trainer.inserted(),
             lags: Vec::new(),
             episodes: Vec::new(),
+            ..*self
         };
         m
     }
