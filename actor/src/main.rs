@@ -20,7 +20,8 @@ struct Args {
 enum Command {
     /// Roll out for a learner over Zenoh until it finishes training.
     Run {
-        #[arg(long)]
+        /// The run's config.
+        #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         /// This actor's name in the run (one key chunk); default actor-<host>-<pid>.
         #[arg(long)]
@@ -36,7 +37,8 @@ enum Command {
     },
     /// Score a policy on N fixed episodes: mean ± 95% CI per metric.
     Eval {
-        #[arg(long)]
+        /// The run's config.
+        #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         /// none, random, circle, threat-vector, or a weights file (e.g. runs/NAME/policy.bin).
         #[arg(long)]
@@ -51,7 +53,8 @@ enum Command {
     },
     /// Environment steps per second on one thread.
     Bench {
-        #[arg(long)]
+        /// The run's config.
+        #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         #[arg(long, default_value = "circle")]
         policy: String,
@@ -69,7 +72,8 @@ enum Command {
     },
     /// Record one seeded episode as JSON lines.
     Trace {
-        #[arg(long)]
+        /// The run's config.
+        #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         #[arg(long)]
         policy: String,

@@ -102,7 +102,8 @@ enum Command {
     },
     /// Time one MADDPG update round (or, with --transport, transitions per second over Zenoh).
     Bench {
-        #[arg(long)]
+        /// The run's config.
+        #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         #[arg(long)]
         json: bool,
@@ -127,7 +128,8 @@ enum Command {
     /// One publisher of `bench --transport` (started by it).
     #[command(hide = true)]
     BenchPublisher {
-        #[arg(long)]
+        /// The run's config.
+        #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         #[arg(long)]
         id: String,
