@@ -274,7 +274,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             let config = cli::load_config(&config)?;
             let settings =
                 LearnerSettings { device, threads: threads.unwrap_or(0), ..LearnerSettings::default() };
-            let report = bench::update_round(&config, settings.thread_count(), rounds, settings.device()?)?;
+            let report =
+                bench::update_round(&config, settings.thread_count(), rounds, settings.open_device()?)?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {

@@ -75,6 +75,21 @@ impl LearnerSettings {
         }
     }
 
+    /// The device to train on: `device()`, checked to exist here, so that asking for a GPU on a
+    /// machine (or a libtorch build) without one is a one-line error, not a libtorch panic.
+    pub fn open_device(&self) -> anyhow::Result<tch::Device> {
+        let device = self.device()?;
+        if let tch::Device::Cuda(n) = device {
+            let count = if tch::Cuda::is_available() { tch::Cuda::device_count() } else { 0 };
+            anyhow::ensure!(
+                (n as i64) < count,
+                "device {:?}: this machine's libtorch sees {count} CUDA device(s)",
+                self.device
+            );
+        }
+        Ok(device)
+    }
+
     /// Threads for libtorch: as configured, or one per core.
     pub fn thread_count(&self) -> usize {
         match self.threads {
@@ -95,7 +110,12 @@ mod tests {
         let c = Config::parse("[learner]\nweights_every = 3\n").unwrap();
         assert!(LearnerSettings::from_config(&c).unwrap_err().to_string().contains("weights_every"));
         let c = Config::parse("[learner]\ndevice = \"cuda:1\"\n").unwrap();
-        assert_eq!(LearnerSettings::from_config(&c).unwrap().device().unwrap(), tch::Device::Cuda(1));
+        let settings = LearnerSettings::from_config(&c).unwrap();
+        assert_eq!(settings.device().unwrap(), tch::Device::Cuda(1));
+        if !tch::Cuda::is_available() {
+            let err = settings.open_device().unwrap_err().to_string();
+            assert!(err.contains("sees 0 CUDA device(s)"), "{err}");
+        }
         let c = Config::parse("[learner]\ndevice = \"tpu\"\n").unwrap();
         assert!(LearnerSettings::from_config(&c).is_err());
     }

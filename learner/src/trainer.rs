@@ -53,11 +53,12 @@ impl Trainer {
                 run_dir.display()
             );
         }
+        let device = settings.open_device()?;
         std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
         let run_dir = RunDir(run_dir.to_path_buf());
         std::fs::write(run_dir.config(), toml::to_string(&config)?)
             .with_context(|| format!("cannot write {}", run_dir.config().display()))?;
-        let maddpg = Maddpg::from_config(&config, settings.device()?)?;
+        let maddpg = Maddpg::from_config(&config, device)?;
         let s = &config.scenario;
         let replay =
             ReplayBuffer::new(maddpg.config().replay_capacity, s.bodyguards, s.obs_dim(), s.act_dim())?;
@@ -71,7 +72,7 @@ impl Trainer {
         let dir = RunDir(run_dir.to_path_buf());
         anyhow::ensure!(dir.checkpoint().is_file(), "{} holds no checkpoint to resume", run_dir.display());
         let settings = LearnerSettings::from_config(&crate::checkpoint::peek_config(&dir.checkpoint())?)?;
-        let restored = crate::checkpoint::load(&dir.checkpoint(), settings.device()?)?;
+        let restored = crate::checkpoint::load(&dir.checkpoint(), settings.open_device()?)?;
         let mut config = restored.config;
         let fingerprint = config.fingerprint();
         adjust(&mut config);
