@@ -39,7 +39,7 @@ enum Command {
         #[arg(long, conflicts_with_all = ["config", "run_dir"])]
         resume: Option<PathBuf>,
         /// Override run.episodes.
-        #[arg(long)]
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: Option<u64>,
         /// Override run.seed.
         #[arg(long)]
@@ -74,7 +74,7 @@ enum Command {
         #[arg(long, default_value_t = 3)]
         seeds: u64,
         /// Override run.episodes.
-        #[arg(long)]
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         episodes: Option<u64>,
         #[arg(long, default_value_t = 1000)]
         eval_episodes: u64,

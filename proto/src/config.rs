@@ -480,6 +480,9 @@ impl Config {
                 self.policy.hidden
             )));
         }
+        if self.run.episodes == 0 {
+            return Err(invalid("run.episodes must be at least 1"));
+        }
         if self.actor.envs == 0 || self.actor.batch_steps == 0 {
             return Err(invalid("actor.envs and actor.batch_steps must be at least 1"));
         }
@@ -539,6 +542,12 @@ mod tests {
     fn negative_size_is_refused() {
         let err = Config::parse("[scenario.bodyguard]\nsize = -0.1\n").unwrap_err().0;
         assert!(err.contains("scenario.bodyguard.size"), "{err}");
+    }
+
+    #[test]
+    fn a_run_of_no_episodes_is_refused() {
+        let err = Config::parse("[run]\nepisodes = 0\n").unwrap_err().0;
+        assert!(err.contains("run.episodes"), "{err}");
     }
 
     #[test]
