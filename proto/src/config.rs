@@ -259,11 +259,16 @@ impl Default for Bodyguard {
 pub struct Observation {
     /// K: bystanders in the observation, nearest the VIP first. (default: 10, all of them)
     pub nearest_bystanders: usize,
+    /// Ours, not the paper's: also give each observed bystander's threat level and whether a
+    /// bodyguard blocks it (2 per bystander, at the end), instead of leaving the networks to
+    /// infer them from positions. (default: false)
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub threat_features: bool,
 }
 
 impl Default for Observation {
     fn default() -> Self {
-        Self { nearest_bystanders: 10 }
+        Self { nearest_bystanders: 10, threat_features: false }
     }
 }
 
@@ -342,7 +347,9 @@ impl Scenario {
     /// Observation length of one bodyguard (SPEC §3.3).
     pub fn obs_dim(&self) -> usize {
         let others = self.bodyguards.saturating_sub(1);
-        8 + 2 * others + 4 * self.observation.nearest_bystanders + others * self.bodyguard.dim_c
+        let threat =
+            if self.observation.threat_features { 2 * self.observation.nearest_bystanders } else { 0 };
+        8 + 2 * others + 4 * self.observation.nearest_bystanders + others * self.bodyguard.dim_c + threat
     }
 
     /// Action length of one bodyguard: movement then utterance.

@@ -123,6 +123,7 @@ pub struct World {
     stats: EpisodeStats,
     crowd_order: observe::CrowdOrder,
     crowd: Vec<[f32; 4]>,
+    crowd_threat: Vec<[f32; 2]>,
     /// Stage 0's close pairs, for this step's positions.
     near: proximity::Proximity,
     intents: Vec<Intent>,
@@ -165,6 +166,7 @@ impl World {
             stats: EpisodeStats::default(),
             crowd_order: observe::CrowdOrder::default(),
             crowd: Vec::with_capacity(nb),
+            crowd_threat: Vec::with_capacity(nb),
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
             encounters: vec![Encounter::default(); n],
@@ -428,6 +430,19 @@ impl World {
         self.crowd_order.update(self.pos[0], &self.pos[1..=nb]);
         let k = s.observation.nearest_bystanders;
         observe::crowd_block(&self.crowd_order, &self.pos[1..=nb], &self.vel[1..=nb], k, &mut self.crowd);
+        self.crowd_threat.clear();
+        if s.observation.threat_features {
+            let first_guard = self.guard_index(0);
+            let guards: &[Vec2] = if self.guards_present { &self.pos[first_guard..] } else { &[] };
+            let contact = s.vip.size + s.bystander.size;
+            let vip = self.pos[0];
+            self.crowd_threat.extend(self.crowd.iter().map(|b| {
+                let b = Vec2::new(b[0], b[1]);
+                let tl = threat::threat_level((b - vip).norm(), contact, &s.threat);
+                let blocked = guards.iter().any(|&g| threat::disc_cuts_segment(g, s.bodyguard.size, b, vip));
+                [tl, blocked as u8 as f32]
+            }));
+        }
         let guards = self.guard_index(0)..self.pos.len();
         let inputs = observe::ObservationInputs {
             vip_pos: self.pos[0],
@@ -438,6 +453,7 @@ impl World {
             utterances: &self.utterance,
             dim_c: s.bodyguard.dim_c,
             crowd: &self.crowd,
+            crowd_threat: &self.crowd_threat,
         };
         for (i, chunk) in out.chunks_exact_mut(s.obs_dim()).enumerate() {
             observe::observe(&inputs, i, chunk);

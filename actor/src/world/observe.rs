@@ -11,6 +11,7 @@
 //! | 8 | each other bodyguard's position − own, in index order | 2·(N−1) [4] |
 //! | … | the K bystanders nearest the VIP, nearest first: position − own, then velocity | 4·K [40] |
 //! | … | each other bodyguard's last utterance, in index order | dim_c·(N−1) [8] |
+//! | … | with `threat_features` only: per observed bystander, its threat level and 1 if a bodyguard blocks it | 2·K [0] |
 
 use super::Vec2;
 
@@ -65,6 +66,8 @@ pub struct ObservationInputs<'a> {
     /// The observed bystanders, nearest the VIP first, as `[x, y, vx, vy]` in the world frame
     /// (shared by every bodyguard; each subtracts its own position).
     pub crowd: &'a [[f32; 4]],
+    /// Per observed bystander `[threat level, blocked]`, when the scenario observes them; else empty.
+    pub crowd_threat: &'a [[f32; 2]],
 }
 
 /// Fills `crowd` with the first `k` bystanders of `order`, as `ObservationInputs::crowd`.
@@ -104,11 +107,15 @@ pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
         }
     }
 
+    let (said, threat) = said.split_at_mut(inputs.dim_c * others);
     let other_utterances = inputs.utterances.chunks_exact(inputs.dim_c).enumerate().filter(|&(j, _)| j != me);
     for (slot, (_, u)) in said.chunks_exact_mut(inputs.dim_c).zip(other_utterances) {
         slot.copy_from_slice(u);
     }
-    debug_assert_eq!(said.len(), inputs.dim_c * others, "observation layout and obs_dim disagree");
+    for (slot, t) in threat.chunks_exact_mut(2).zip(inputs.crowd_threat) {
+        slot.copy_from_slice(t);
+    }
+    debug_assert_eq!(threat.len(), 2 * inputs.crowd_threat.len(), "observation layout and obs_dim disagree");
 }
 
 #[cfg(test)]
@@ -150,6 +157,7 @@ mod tests {
             utterances: &utterances,
             dim_c: 4,
             crowd: &crowd,
+            crowd_threat: &[],
         };
         let dim = obs_dim(3, 2, 4);
         assert_eq!(dim, 8 + 4 + 8 + 8);

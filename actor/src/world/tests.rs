@@ -84,7 +84,7 @@ fn the_vip_walks_to_its_goal_and_the_episode_ends_there() {
         ..(*scenario()).clone()
     });
     let s = Arc::new(Scenario {
-        observation: proto::config::Observation { nearest_bystanders: 0 },
+        observation: proto::config::Observation { nearest_bystanders: 0, ..Default::default() },
         ..(*s).clone()
     });
     let mut world = World::new(Arc::clone(&s), false, 5);
@@ -221,4 +221,33 @@ fn the_reward_is_the_papers_equation_one() {
         let ring = if (0.2..=0.4).contains(&d) { 0.0 } else { -1.0 };
         assert!((r - (-report.threat.residual + ring - 0.01)).abs() < 1e-6);
     }
+}
+
+/// With `threat_features`, the observation's last 2·K values rebuild the threat metric: the
+/// residual threat is `1 − Π(1 − TL)` over the observed bystanders not flagged as blocked.
+#[test]
+fn threat_features_agree_with_the_threat_metric() {
+    let mut config = Config::parse("").unwrap();
+    config.scenario.observation.threat_features = true;
+    let s = Arc::new(config.scenario);
+    let (dim, k) = (s.obs_dim(), s.observation.nearest_bystanders);
+    assert_eq!(dim, 60 + 2 * k);
+    let mut world = World::new(Arc::clone(&s), true, 4);
+    let mut rng = Rng::seed_from_u64(5);
+    let (mut obs, mut rewards) = (vec![f32::NAN; s.bodyguards * dim], vec![0.0; s.bodyguards]);
+    let mut threatened_steps = 0;
+    for _ in 0..200 {
+        let report = world.step(&random_actions(&mut rng, s.bodyguards * s.act_dim()), &mut rewards);
+        if report.ended() {
+            world.reset(rng.random());
+            continue;
+        }
+        world.observe(&mut obs);
+        let features = &obs[dim - 2 * k..dim];
+        let safety: f32 = features.chunks_exact(2).filter(|f| f[1] == 0.0).map(|f| 1.0 - f[0]).product();
+        let residual = world.assess_threat(None).residual;
+        assert!((1.0 - safety - residual).abs() < 1e-6, "features give {}, metric {residual}", 1.0 - safety);
+        threatened_steps += (residual > 0.0) as u32;
+    }
+    assert!(threatened_steps > 10, "the case is exercised: {threatened_steps} steps with threat");
 }
