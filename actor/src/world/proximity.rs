@@ -15,6 +15,12 @@ pub struct ClosePair {
     pub d2: f32,
 }
 
+/// Up to this many agents take `compute_small`'s path.
+const SMALL: usize = 16;
+/// Where padding and inactive agents are put: farther from anyone than any radius (and its
+/// square still finite in f32).
+const FAR: f32 = 1e15;
+
 #[derive(Debug, Clone, Default)]
 pub struct Proximity {
     /// Every pair `(a, b)`, `a < b`, in a fixed order (built once for the agent count).
@@ -25,8 +31,50 @@ pub struct Proximity {
 }
 
 impl Proximity {
-    /// Finds every pair of active agents (`a < b`) closer than `radius`.
+    /// Finds every pair of active agents (`a < b`) closer than `radius`, ordered by `a`, then `b`.
     pub fn compute(&mut self, pos: &[Vec2], active: &[bool], radius: f32) {
+        if pos.len() <= SMALL {
+            self.compute_small(pos, active, radius);
+        } else {
+            self.compute_any(pos, active, radius);
+        }
+    }
+
+    /// `compute` for up to `SMALL` agents (the paper's mall has 14): the positions padded into
+    /// fixed-size arrays, so that each agent's row of tests has a trip count the compiler knows
+    /// and vectorises; the result is the same list as `compute_any`'s.
+    fn compute_small(&mut self, pos: &[Vec2], active: &[bool], radius: f32) {
+        // Padding and inactive agents sit far away, never close to an active agent, and the
+        // mask drops their pairs with one another.
+        let (mut xs, mut ys) = ([FAR; SMALL], [FAR; SMALL]);
+        let mut active_mask = 0u32;
+        for (i, (p, &on)) in pos.iter().zip(active).enumerate() {
+            if on {
+                xs[i] = p.x;
+                ys[i] = p.y;
+                active_mask |= 1 << i;
+            }
+        }
+        let radius2 = radius * radius;
+        self.pairs.clear();
+        for a in (0..pos.len()).filter(|&a| active[a]) {
+            let (xa, ya) = (xs[a], ys[a]);
+            let mut row = 0u32;
+            for b in 0..SMALL {
+                let (dx, dy) = (xa - xs[b], ya - ys[b]);
+                row |= ((dx * dx + dy * dy < radius2) as u32) << b;
+            }
+            let mut later = row & active_mask & (!0u32 << a << 1);
+            while later != 0 {
+                let b = later.trailing_zeros() as usize;
+                later &= later - 1;
+                let delta = pos[a] - pos[b];
+                self.pairs.push(ClosePair { a, b, delta, d2: delta.norm_squared() });
+            }
+        }
+    }
+
+    fn compute_any(&mut self, pos: &[Vec2], active: &[bool], radius: f32) {
         let n = pos.len();
         if self.all.len() != n * n.saturating_sub(1) / 2 {
             self.all = (0..n).flat_map(|a| (a + 1..n).map(move |b| (a as u16, b as u16))).collect();
@@ -95,5 +143,24 @@ mod tests {
         assert_eq!(p.pairs()[0].delta, Vec2::new(-0.2, 0.0));
         p.compute(&pos, &[true, false, true, true], 0.3);
         assert_eq!(p.pairs().len(), 1, "inactive agents take part in no pair");
+    }
+
+    /// The small-crowd path and the general one give the same list, inactive agents included.
+    #[test]
+    fn both_paths_agree_on_random_crowds() {
+        use rand::{Rng as _, SeedableRng};
+        let mut rng = crate::rng::Rng::seed_from_u64(1);
+        for n in [2, 5, 14, SMALL] {
+            for _ in 0..200 {
+                let pos: Vec<Vec2> = (0..n)
+                    .map(|_| Vec2::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)))
+                    .collect();
+                let active: Vec<bool> = (0..n).map(|_| rng.random_bool(0.8)).collect();
+                let (mut small, mut any) = (Proximity::default(), Proximity::default());
+                small.compute_small(&pos, &active, 0.4);
+                any.compute_any(&pos, &active, 0.4);
+                assert_eq!(small.pairs(), any.pairs());
+            }
+        }
     }
 }
