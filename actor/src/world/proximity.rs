@@ -23,7 +23,8 @@ const FAR: f32 = 1e15;
 
 #[derive(Debug, Clone, Default)]
 pub struct Proximity {
-    /// Every pair `(a, b)`, `a < b`, in a fixed order (built once for the agent count).
+    /// For `compute_any`: every pair `(a, b)`, `a < b`, in a fixed order (built once for the
+    /// agent count).
     all: Vec<(u16, u16)>,
     /// One bit per entry of `all`: close this step.
     close: Vec<u64>,
