@@ -1,24 +1,17 @@
 //! `kill -9` of a local actor mid-run: the learner trains on, its supervisor restarts the
 //! actor, and the new process rejoins with the latest weights.
 
-use crate::{arg, RUN, SHORT};
+use crate::{Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use std::time::Instant;
 
 #[test]
 fn a_killed_local_actor_is_restarted_and_rejoins_with_the_latest_weights() {
-    let _turn = serial();
-    let dir = TempDir::new("actor-crash");
     let run = "t-actor-crash";
-    let config = dir.write("config.toml", &small_config(run, 4000));
-    let ep = endpoint(free_port());
-    let run_dir = dir.join("run");
-    let mut learner = learner(
-        "learner",
-        &["--config", arg(&config), "--run-dir", arg(&run_dir), "--listen", &ep, "--local-actors", "2"],
-    );
-    learner.wait_for_line("learner ready", SHORT);
-    let watcher = Watcher::new(run, &ep);
+    let setup = Setup::new("actor-crash", &small_config(run, 4000));
+    let ep = &setup.ep;
+    let mut learner = setup.start_learner(&["--local-actors", "2"]);
+    let watcher = Watcher::new(run, ep);
     let victim = format!("{run}-local-0");
     let started = format!("started local actor actor={victim} ");
     let first_pid = pid_field(&learner.wait_for_line(&started, SHORT));

@@ -2,53 +2,37 @@
 //! without them, or with a wrong password, cannot connect, so it can neither publish into the
 //! run nor read its weights, and the learner's counters show nothing from it.
 
-use crate::{arg, RUN, SHORT};
+use crate::{arg, Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::time::{Duration, Instant};
 
 #[test]
 fn peers_without_credentials_reach_nothing_in_an_authenticated_run() {
-    let _turn = serial();
-    let dir = TempDir::new("auth");
     let run = "t-auth";
-    let config = dir.write("config.toml", &small_config(run, 1500));
-    let dictionary = dir.write("users.txt", "trainer:s3cret-pass\nwatcher:another-pass\n");
-    let ep = endpoint(free_port());
-    let run_dir = dir.join("run");
-    let mut learner = learner(
-        "learner",
-        &[
-            "--config",
-            arg(&config),
-            "--run-dir",
-            arg(&run_dir),
-            "--listen",
-            &ep,
-            "--auth-dictionary",
-            arg(&dictionary),
-        ],
-    );
-    learner.wait_for_line("learner ready", SHORT);
+    let setup = Setup::new("auth", &small_config(run, 1500));
+    let (config, ep) = (&setup.config, &setup.ep);
+    let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\nwatcher:another-pass\n");
+    let mut learner = setup.start_learner(&["--auth-dictionary", arg(&dictionary)]);
 
     // Peers without credentials, or with a wrong password, cannot open a session at all.
     let timeout = Some(Duration::from_secs(2));
     for (who, credentials) in [("no credentials", None), ("a wrong password", Some(("trainer", "guess")))] {
         let started = Instant::now();
-        let result = open(client_config(&ep, credentials, timeout));
+        let result = open(client_config(ep, credentials, timeout));
         assert!(result.is_err(), "a peer with {who} connected to an authenticated learner");
         assert!(started.elapsed() < SHORT);
     }
     // The same client with a user of the dictionary connects at once (so the failures above
     // are the authentication's doing).
-    open(client_config(&ep, Some(("watcher", "another-pass")), timeout)).expect("a peer with credentials");
+    open(client_config(ep, Some(("watcher", "another-pass")), timeout)).expect("a peer with credentials");
     // A real actor without credentials keeps knocking in vain, and is never counted.
-    let mut outsider = actor(&format!("{run}-outsider"), &config, &ep, &[]);
+    let mut outsider = actor(&format!("{run}-outsider"), config, ep, &[]);
 
-    let watcher = Watcher::with_config(run, client_config(&ep, Some(("watcher", "another-pass")), None));
+    let watcher = Watcher::with_config(run, client_config(ep, Some(("watcher", "another-pass")), None));
     let id = format!("{run}-member");
     let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
-    let mut member = actor(&id, &config, &ep, &credentials);
+    let mut member = actor(&id, config, ep, &credentials);
 
     let status = learner.wait_exit(RUN);
     assert!(status.success(), "learner: {status}\n{}", learner.tail(30));

@@ -2,7 +2,7 @@
 //! queryables, while two local actors train: the learner drops it all, counts it by reason,
 //! logs each reason once, stores none of it, and trains on; so do the actors.
 
-use crate::{arg, RUN, SHORT};
+use crate::{Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use proto::envelope::{encode, HEADER_LEN};
 use proto::keys::Keys;
@@ -85,25 +85,18 @@ fn count(expected: &mut BTreeMap<String, u64>, reason: &str) {
 
 #[test]
 fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
-    let _turn = serial();
-    let dir = TempDir::new("hostile-peer");
     let run = "t-hostile";
     let toml = small_config(run, 3000);
-    let config = dir.write("config.toml", &toml);
+    let setup = Setup::new("hostile-peer", &toml);
     let parsed = proto::config::Config::parse(&toml).expect("the test config parses");
     let (fp, obs_dim, act_dim) = (parsed.fingerprint(), parsed.scenario.obs_dim(), parsed.scenario.act_dim());
-    let ep = endpoint(free_port());
-    let run_dir = dir.join("run");
-    let mut learner = learner(
-        "learner",
-        &["--config", arg(&config), "--run-dir", arg(&run_dir), "--listen", &ep, "--local-actors", "2"],
-    );
-    learner.wait_for_line("learner ready", SHORT);
-    let watcher = Watcher::new(run, &ep);
+    let ep = &setup.ep;
+    let mut learner = setup.start_learner(&["--local-actors", "2"]);
+    let watcher = Watcher::new(run, ep);
     let ids = [format!("{run}-local-0"), format!("{run}-local-1")];
     let training = watcher.wait_learner("training to start", SHORT, |m| m.rounds >= 20);
 
-    let peer = open(client_config(&ep, None, None)).expect("the hostile peer's session");
+    let peer = open(client_config(ep, None, None)).expect("the hostile peer's session");
     let keys = Keys::new(run);
     let mut expected: BTreeMap<String, u64> = BTreeMap::new();
 

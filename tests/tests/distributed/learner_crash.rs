@@ -2,24 +2,19 @@
 //! actors (started by the test, not by the learner) rejoin by themselves, and nothing that was
 //! checkpointed is lost.
 
-use crate::{arg, RUN, SHORT};
+use crate::{arg, Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use std::time::Instant;
 
 #[test]
 fn a_killed_learner_resumes_from_its_checkpoint_and_its_actors_rejoin() {
-    let _turn = serial();
-    let dir = TempDir::new("learner-crash");
     let run = "t-learner-crash";
-    let config = dir.write("config.toml", &small_config(run, 4000));
-    let ep = endpoint(free_port());
-    let run_dir = dir.join("run");
-    let mut first =
-        learner("learner", &["--config", arg(&config), "--run-dir", arg(&run_dir), "--listen", &ep]);
-    first.wait_for_line("learner ready", SHORT);
-    let watcher = Watcher::new(run, &ep);
+    let setup = Setup::new("learner-crash", &small_config(run, 4000));
+    let (config, ep, run_dir) = (&setup.config, &setup.ep, &setup.run_dir);
+    let mut first = setup.start_learner(&[]);
+    let watcher = Watcher::new(run, ep);
     let ids = [format!("{run}-a0"), format!("{run}-a1")];
-    let mut actors: Vec<Proc> = ids.iter().map(|id| actor(id, &config, &ep, &[])).collect();
+    let mut actors: Vec<Proc> = ids.iter().map(|id| actor(id, config, ep, &[])).collect();
 
     for id in &ids {
         watcher.wait_actor(id, &format!("{id} to work"), SHORT, |s| {
@@ -42,7 +37,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_its_actors_rejoin() {
         assert!(a.try_status().is_none(), "{} ended with its learner\n{}", a.name, a.tail(20));
     }
 
-    let mut second = learner("resumed learner", &["--resume", arg(&run_dir), "--listen", &ep]);
+    let mut second = learner("resumed learner", &["--resume", arg(run_dir), "--listen", ep]);
     second.wait_for_line("learner ready", SHORT);
     let resumed = second.wait_for_line("resumed ", SHORT);
     assert!(resumed.contains(&format!("rounds={rounds}")), "{resumed}");

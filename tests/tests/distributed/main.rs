@@ -23,6 +23,9 @@ mod learner_crash;
 mod refusal;
 mod training;
 
+use bodyguard_tests::{learner, serial, Proc, TempDir};
+use std::path::PathBuf;
+use std::sync::MutexGuard;
 use std::time::Duration;
 
 /// Bounds for waits that normally take a few seconds (generous for a loaded two-core machine).
@@ -34,4 +37,35 @@ pub const RUN: Duration = Duration::from_secs(120);
 /// `path` as a command-line argument.
 pub fn arg(path: &std::path::Path) -> &str {
     path.to_str().expect("UTF-8 path")
+}
+
+/// What every test starts from: a scratch directory holding the run's config, a free loopback
+/// endpoint, a run directory, and the test's turn (held until the directory is gone).
+pub struct Setup {
+    pub dir: TempDir,
+    pub config: PathBuf,
+    pub ep: String,
+    pub run_dir: PathBuf,
+    _turn: MutexGuard<'static, ()>,
+}
+
+impl Setup {
+    pub fn new(name: &str, config: &str) -> Setup {
+        let turn = serial();
+        let dir = TempDir::new(name);
+        let config = dir.write("config.toml", config);
+        let ep = bodyguard_tests::endpoint(bodyguard_tests::free_port());
+        let run_dir = dir.join("run");
+        Setup { dir, config, ep, run_dir, _turn: turn }
+    }
+
+    /// `learner train` on this config, run directory and endpoint (plus `extra`), once ready.
+    pub fn start_learner(&self, extra: &[&str]) -> Proc {
+        let mut args =
+            vec!["--config", arg(&self.config), "--run-dir", arg(&self.run_dir), "--listen", &self.ep];
+        args.extend_from_slice(extra);
+        let learner = learner("learner", &args);
+        learner.wait_for_line("learner ready", SHORT);
+        learner
+    }
 }

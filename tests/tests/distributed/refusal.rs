@@ -1,25 +1,20 @@
 //! An actor started with another scenario than the learner's is refused, and both sides say
 //! so clearly; the learner carries on with the actors that fit.
 
-use crate::{arg, RUN, SHORT};
+use crate::{Setup, RUN, SHORT};
 use bodyguard_tests::*;
 
 #[test]
 fn an_actor_of_another_scenario_is_refused_clearly_on_both_sides() {
-    let _turn = serial();
-    let dir = TempDir::new("refusal");
     let run = "t-refusal";
-    let config = dir.write("config.toml", &small_config(run, 300));
+    let setup = Setup::new("refusal", &small_config(run, 300));
+    let (config, ep) = (&setup.config, &setup.ep);
     // Same run, one more bystander: another scenario, so another fingerprint.
-    let other = dir.write("other.toml", &small_config_with(run, 300, 4));
-    let ep = endpoint(free_port());
-    let run_dir = dir.join("run");
-    let mut learner =
-        learner("learner", &["--config", arg(&config), "--run-dir", arg(&run_dir), "--listen", &ep]);
-    learner.wait_for_line("learner ready", SHORT);
-    let watcher = Watcher::new(run, &ep);
+    let other = setup.dir.write("other.toml", &small_config_with(run, 300, 4));
+    let mut learner = setup.start_learner(&[]);
+    let watcher = Watcher::new(run, ep);
 
-    let mut misfit = actor(&format!("{run}-misfit"), &other, &ep, &[]);
+    let mut misfit = actor(&format!("{run}-misfit"), &other, ep, &[]);
     let status = misfit.wait_exit(SHORT);
     assert_eq!(status.code(), Some(2), "the refused actor's exit: {status}\n{}", misfit.tail(20));
     let error = misfit.wait_for_line("actor: error: the learner refused this actor: ", SHORT);
@@ -37,7 +32,7 @@ fn an_actor_of_another_scenario_is_refused_clearly_on_both_sides() {
     watcher.wait_learner("the refusal to be counted", SHORT, |m| m.rejected.get("fingerprint") == Some(&1));
 
     // The learner is unharmed: an actor that fits joins and the run finishes.
-    let mut fit = actor(&format!("{run}-fit"), &config, &ep, &[]);
+    let mut fit = actor(&format!("{run}-fit"), config, ep, &[]);
     let status = learner.wait_exit(RUN);
     assert!(status.success(), "learner: {status}\n{}", learner.tail(30));
     assert!(fit.wait_exit(SHORT).success(), "{}", fit.tail(20));

@@ -1,22 +1,17 @@
 //! A learner and two actors (`actor run` processes of the test) train a small run to the end.
 
-use crate::{arg, RUN, SHORT};
+use crate::{Setup, RUN, SHORT};
 use bodyguard_tests::*;
 
 #[test]
 fn a_learner_and_two_actors_train_and_account_for_every_transition() {
-    let _turn = serial();
-    let dir = TempDir::new("training");
     let run = "t-training";
-    let config = dir.write("config.toml", &small_config(run, 3000));
-    let ep = endpoint(free_port());
-    let run_dir = dir.join("run");
-    let mut learner =
-        learner("learner", &["--config", arg(&config), "--run-dir", arg(&run_dir), "--listen", &ep]);
-    learner.wait_for_line("learner ready", SHORT);
-    let watcher = Watcher::new(run, &ep);
+    let setup = Setup::new("training", &small_config(run, 3000));
+    let (config, ep) = (&setup.config, &setup.ep);
+    let mut learner = setup.start_learner(&[]);
+    let watcher = Watcher::new(run, ep);
     let ids = [format!("{run}-a0"), format!("{run}-a1")];
-    let mut actors: Vec<Proc> = ids.iter().map(|id| actor(id, &config, &ep, &[])).collect();
+    let mut actors: Vec<Proc> = ids.iter().map(|id| actor(id, config, ep, &[])).collect();
 
     let status = learner.wait_exit(RUN);
     assert!(status.success(), "learner: {status}\n{}", learner.tail(30));
@@ -73,6 +68,6 @@ fn a_learner_and_two_actors_train_and_account_for_every_transition() {
     }
     assert!(within(last.replay_ratio, last.replay_ratio_target), "final replay ratio {last:?}");
     for file in ["policy.bin", "checkpoint", "metrics.jsonl", "config.toml"] {
-        assert!(run_dir.join(file).is_file(), "the run left no {file}");
+        assert!(setup.run_dir.join(file).is_file(), "the run left no {file}");
     }
 }
