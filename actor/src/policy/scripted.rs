@@ -7,13 +7,18 @@ use crate::vec_env::VecEnv;
 use crate::world::{spawn_direction, threat, Vec2, World};
 use proto::config::{Scenario, MOVE_CHOICES};
 use rand::SeedableRng;
+use wide::f32x4;
 
 /// The movement action `(stay, +x, −x, +y, −y)` that applies `force` as closely as a soft
 /// one-hot can: `|a1 − a2| + |a3 − a4| ≤ 1`, so a force beyond `sensitivity` in L1 is scaled down.
 pub fn movement_for_force(force: Vec2, sensitivity: f32, out: &mut [f32]) {
     let (fx, fy) = (force.x / sensitivity, force.y / sensitivity);
     let scale = (fx.abs() + fy.abs()).max(1.0);
-    let (fx, fy) = (fx / scale, fy / scale);
+    write_movement(fx / scale, fy / scale, out);
+}
+
+/// The movement action for a force already divided by the sensitivity, `|fx| + |fy| ≤ 1`.
+fn write_movement(fx: f32, fy: f32, out: &mut [f32]) {
     out[..MOVE_CHOICES].copy_from_slice(&[
         1.0 - fx.abs() - fy.abs(),
         fx.max(0.0),
@@ -30,7 +35,9 @@ fn silent(out: &mut [f32]) {
 }
 
 /// Writes the action that drives a bodyguard toward `target`, arriving in about two steps and
-/// moving along with the VIP once there.
+/// moving along with the VIP once there. The reference for `drive_to`, which does every
+/// bodyguard of a world at once.
+#[cfg(test)]
 fn go_to(world: &World, guard: usize, target: Vec2, out: &mut [f32]) {
     let s = world.scenario();
     let (p, v) = (world.guard_positions()[guard], world.guard_velocities()[guard]);
@@ -40,6 +47,40 @@ fn go_to(world: &World, guard: usize, target: Vec2, out: &mut [f32]) {
     let (movement, utterance) = out.split_at_mut(MOVE_CHOICES);
     movement_for_force(force, s.physics.sensitivity, movement);
     silent(utterance);
+}
+
+/// `go_to(world, i, targets[i], …)` for every bodyguard `i`, writing `guards × act_dim`
+/// actions: the square roots and divisions in lanes of four (the divider is the bottleneck of
+/// a scripted step), the same IEEE operations in the same order, so the same bits.
+fn drive_to(world: &World, targets: &[Vec2], out: &mut [f32]) {
+    let s = world.scenario();
+    let (guards, velocities, vip_velocity) =
+        (world.guard_positions(), world.guard_velocities(), world.vip_velocity());
+    let (gain, keep, per_velocity) =
+        (0.5 / s.physics.dt, 1.0 - s.physics.damping, s.physics.mass / s.physics.dt);
+    let (max_speed, sensitivity) = (f32x4::splat(s.bodyguard.max_speed), f32x4::splat(s.physics.sensitivity));
+    let act_dim = s.act_dim();
+    for q in 0..targets.len().div_ceil(4) {
+        let lanes = (4 * q..targets.len().min(4 * q + 4)).enumerate();
+        let (mut wx, mut wy, mut vx, mut vy) = ([0.0; 4], [0.0; 4], [0.0; 4], [0.0; 4]);
+        for (l, i) in lanes.clone() {
+            let desired = vip_velocity + (targets[i] - guards[i]) * gain;
+            (wx[l], wy[l], vx[l], vy[l]) = (desired.x, desired.y, velocities[i].x, velocities[i].y);
+        }
+        let (wx, wy) = (f32x4::from(wx), f32x4::from(wy));
+        let limit = max_speed / (wx * wx + wy * wy).sqrt().max(max_speed);
+        let keep = f32x4::splat(keep);
+        let per_velocity = f32x4::splat(per_velocity);
+        let fx = (wx * limit - f32x4::from(vx) * keep) * per_velocity / sensitivity;
+        let fy = (wy * limit - f32x4::from(vy) * keep) * per_velocity / sensitivity;
+        let scale = (fx.abs() + fy.abs()).max(f32x4::ONE);
+        let (fx, fy) = ((fx / scale).to_array(), (fy / scale).to_array());
+        for (l, i) in lanes {
+            let (movement, utterance) = out[i * act_dim..(i + 1) * act_dim].split_at_mut(MOVE_CHOICES);
+            write_movement(fx[l], fy[l], movement);
+            silent(utterance);
+        }
+    }
 }
 
 /// The ring's middle radius, `(m + d)/2`: where scripted bodyguards stand.
@@ -100,19 +141,19 @@ fn circle_offsets(s: &Scenario) -> Vec<Vec2> {
 #[derive(Default)]
 pub struct Circle {
     offsets: Vec<Vec2>,
+    targets: Vec<Vec2>,
 }
 
 impl Policy for Circle {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
-        let act_dim = envs.act_dim();
-        let offsets = &mut self.offsets;
+        let Circle { offsets, targets } = self;
         for_each_world(envs, actions, |world, out| {
             if offsets.len() != world.scenario().bodyguards {
                 *offsets = circle_offsets(world.scenario());
             }
-            for ((i, a), offset) in out.chunks_exact_mut(act_dim).enumerate().zip(offsets.iter()) {
-                go_to(world, i, world.vip_position() + offset, a);
-            }
+            targets.clear();
+            targets.extend(offsets.iter().map(|offset| world.vip_position() + offset));
+            drive_to(world, targets, out);
         });
     }
 }
@@ -137,7 +178,6 @@ struct Quadrant {
 
 impl Policy for ThreatVector {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
-        let act_dim = envs.act_dim();
         let offsets = &mut self.offsets;
         for_each_world(envs, actions, |world, out| {
             let s = world.scenario();
@@ -181,9 +221,8 @@ impl Policy for ThreatVector {
             if offsets.len() != n {
                 *offsets = circle_offsets(s);
             }
-            for (i, a) in out.chunks_exact_mut(act_dim).enumerate() {
-                go_to(world, i, targets[i].unwrap_or(vip + offsets[i]), a);
-            }
+            let targets: Vec<Vec2> = (0..n).map(|i| targets[i].unwrap_or(vip + offsets[i])).collect();
+            drive_to(world, &targets, out);
         });
     }
 }
@@ -200,5 +239,34 @@ mod tests {
         assert!((a.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         movement_for_force(Vec2::new(30.0, 10.0), 5.0, &mut a);
         assert!((a[1] - 0.75).abs() < 1e-6 && (a[3] - 0.25).abs() < 1e-6 && a[0].abs() < 1e-6);
+    }
+
+    #[test]
+    fn driving_every_bodyguard_at_once_matches_one_at_a_time() {
+        let config = proto::config::Config::parse("[scenario]\nbodyguards = 5").unwrap();
+        let scenario = std::sync::Arc::new(config.scenario.clone());
+        let mut world = World::new(scenario.clone(), true, 3);
+        let mut rng = Rng::seed_from_u64(9);
+        let mut rewards = vec![0.0; 5];
+        let still: Vec<f32> = (0..5).flat_map(|_| [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]).collect();
+        for _ in 0..20 {
+            world.step(&still, &mut rewards);
+            let targets: Vec<Vec2> = (0..5)
+                .map(|_| {
+                    Vec2::new(
+                        rand::Rng::random_range(&mut rng, -1.0..1.0),
+                        rand::Rng::random_range(&mut rng, -1.0..1.0),
+                    )
+                })
+                .collect();
+            let act_dim = scenario.act_dim();
+            let mut batch = vec![0.0; 5 * act_dim];
+            drive_to(&world, &targets, &mut batch);
+            let mut single = vec![0.0; 5 * act_dim];
+            for (i, out) in single.chunks_exact_mut(act_dim).enumerate() {
+                go_to(&world, i, targets[i], out);
+            }
+            assert_eq!(batch, single);
+        }
     }
 }

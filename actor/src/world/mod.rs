@@ -128,6 +128,8 @@ pub struct World {
     near: proximity::Proximity,
     intents: Vec<Intent>,
     encounters: Vec<Encounter>,
+    /// The preferred velocities the scripted agents steer toward this step.
+    v_pref: Vec<Vec2>,
     /// Time spent per stage, when profiling (`actor bench --stages`).
     timing: Option<Box<StageTimes>>,
 }
@@ -170,6 +172,7 @@ impl World {
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
             encounters: vec![Encounter::default(); n],
+            v_pref: vec![Vec2::zeros(); 1 + nb],
             timing: None,
             scenario,
         };
@@ -319,9 +322,7 @@ impl World {
         let s = &self.scenario;
         let (nb, dt) = (s.bystanders, s.physics.dt);
         self.intents[0] = Intent::toward(self.pos[0], self.stores[self.vip_goal], s.vip.preferred_speed, dt);
-        for b in 0..nb {
-            self.intents[1 + b] = self.errands[b].intent(self.pos[1 + b], dt);
-        }
+        steering::errand_intents(&self.pos[1..=nb], &self.errands, dt, &mut self.intents[1..=nb]);
         self.encounters.fill(Encounter::default());
         let vip_factor = steering::scan_encounters(
             self.near.pairs(),
@@ -332,21 +333,26 @@ impl World {
             s.bystander.size,
             &mut self.encounters,
         );
-        let v_pref = self.intents[0].velocity() * vip_factor;
-        self.force[0] = steering::steering_force(self.vel[0], v_pref, &s.physics, s.vip.max_force);
+        self.v_pref[0] = self.intents[0].velocity() * vip_factor;
         for me in 1..=nb {
             let met =
                 self.encounters[me].nearest_ahead().map(|j| Neighbour { pos: self.pos[j], vel: self.vel[j] });
-            let v_pref = steering::bystander_preferred_velocity(
+            self.v_pref[me] = steering::bystander_preferred_velocity(
                 self.pos[me],
                 self.intents[me],
                 met,
                 &self.tuning,
                 &s.bystander,
             );
-            self.force[me] =
-                steering::steering_force(self.vel[me], v_pref, &s.physics, s.bystander.max_force);
         }
+        steering::steering_forces(
+            &self.vel,
+            &self.v_pref,
+            &s.physics,
+            s.vip.max_force,
+            s.bystander.max_force,
+            &mut self.force,
+        );
     }
 
     /// Stage 1b: a bodyguard's soft one-hot movement `(stay, +x, −x, +y, −y)` becomes the force

@@ -56,19 +56,22 @@ impl Proximity {
                 active_mask |= 1 << i;
             }
         }
-        let radius2 = radius * radius;
+        let mut rows = [0u32; SMALL];
+        later_close_rows(&xs, &ys, pos.len(), radius * radius, &mut rows);
+        // Four rows to a word, so that walking the set bits ends a loop (and mispredicts its
+        // exit) once per four agents rather than once per agent.
+        let mut words = [0u64; SMALL / 4];
+        for a in 0..pos.len() {
+            let later = rows[a] & active_mask & 0u32.wrapping_sub((active_mask >> a) & 1);
+            words[a / 4] |= (later as u64) << (16 * (a % 4));
+        }
         self.pairs.clear();
-        for a in (0..pos.len()).filter(|&a| active[a]) {
-            let (xa, ya) = (xs[a], ys[a]);
-            let mut row = 0u32;
-            for b in 0..SMALL {
-                let (dx, dy) = (xa - xs[b], ya - ys[b]);
-                row |= ((dx * dx + dy * dy < radius2) as u32) << b;
-            }
-            let mut later = row & active_mask & (!0u32 << a << 1);
-            while later != 0 {
-                let b = later.trailing_zeros() as usize;
-                later &= later - 1;
+        for (w, &word) in words.iter().enumerate() {
+            let mut bits = word;
+            while bits != 0 {
+                let bit = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                let (a, b) = (4 * w + bit / 16, bit % 16);
                 let delta = pos[a] - pos[b];
                 self.pairs.push(ClosePair { a, b, delta, d2: delta.norm_squared() });
             }
@@ -109,6 +112,66 @@ impl Proximity {
 
     pub fn pairs(&self) -> &[ClosePair] {
         &self.pairs
+    }
+}
+
+/// For the first `n` of `SMALL` lanes: bit `b` of `rows[a]` is set when `b > a` and lanes `a`
+/// and `b` are closer than `sqrt(radius2)`. Bits of lanes at or before `a` are clear.
+fn later_close_rows(xs: &[f32; SMALL], ys: &[f32; SMALL], n: usize, radius2: f32, rows: &mut [u32; SMALL]) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE2 is part of the x86_64 baseline: every x86_64 CPU has these instructions.
+    unsafe {
+        later_close_rows_sse2(xs, ys, n, radius2, rows)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    later_close_rows_scalar(xs, ys, n, radius2, rows)
+}
+
+/// The portable reference for `later_close_rows` (and its implementation off x86_64).
+#[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+fn later_close_rows_scalar(
+    xs: &[f32; SMALL],
+    ys: &[f32; SMALL],
+    n: usize,
+    radius2: f32,
+    rows: &mut [u32; SMALL],
+) {
+    for a in 0..n {
+        let mut row = 0u32;
+        for b in a + 1..SMALL {
+            let (dx, dy) = (xs[b] - xs[a], ys[b] - ys[a]);
+            row |= ((dx * dx + dy * dy < radius2) as u32) << b;
+        }
+        rows[a] = row;
+    }
+}
+
+/// Four lanes per instruction: LLVM does not turn the scalar loop's bit packing into
+/// `movmskps`, and this is twice as fast (`cargo bench -p bodyguard-actor`).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "sse2")]
+fn later_close_rows_sse2(
+    xs: &[f32; SMALL],
+    ys: &[f32; SMALL],
+    n: usize,
+    radius2: f32,
+    rows: &mut [u32; SMALL],
+) {
+    use std::arch::x86_64::*;
+    let quad = |v: &[f32; SMALL], q: usize| _mm_setr_ps(v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]);
+    let xq: [__m128; SMALL / 4] = std::array::from_fn(|q| quad(xs, q));
+    let yq: [__m128; SMALL / 4] = std::array::from_fn(|q| quad(ys, q));
+    let r2 = _mm_set1_ps(radius2);
+    for a in 0..n {
+        let (xa, ya) = (_mm_set1_ps(xs[a]), _mm_set1_ps(ys[a]));
+        let mut row = 0u32;
+        // Quads wholly at or before `a` hold no later lane.
+        for q in (a + 1) / 4..SMALL / 4 {
+            let (dx, dy) = (_mm_sub_ps(xq[q], xa), _mm_sub_ps(yq[q], ya));
+            let d2 = _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy));
+            row |= (_mm_movemask_ps(_mm_cmplt_ps(d2, r2)) as u32) << (4 * q);
+        }
+        rows[a] = row & (!0u32 << a << 1);
     }
 }
 
@@ -161,6 +224,25 @@ mod tests {
                 small.compute_small(&pos, &active, 0.4);
                 any.compute_any(&pos, &active, 0.4);
                 assert_eq!(small.pairs(), any.pairs());
+            }
+        }
+    }
+
+    #[test]
+    fn the_simd_rows_match_the_scalar_rows() {
+        use rand::{Rng as _, SeedableRng};
+        let mut rng = crate::rng::Rng::seed_from_u64(3);
+        for n in [1, 4, 5, 14, SMALL] {
+            for _ in 0..200 {
+                let (mut xs, mut ys) = ([FAR; SMALL], [FAR; SMALL]);
+                for i in 0..n {
+                    xs[i] = rng.random_range(-1.0..1.0);
+                    ys[i] = rng.random_range(-1.0..1.0);
+                }
+                let (mut simd, mut scalar) = ([0; SMALL], [0; SMALL]);
+                later_close_rows(&xs, &ys, n, 0.16, &mut simd);
+                later_close_rows_scalar(&xs, &ys, n, 0.16, &mut scalar);
+                assert_eq!(simd, scalar);
             }
         }
     }

@@ -6,6 +6,8 @@
 use super::proximity::ClosePair;
 use super::Vec2;
 use proto::config::{Bystander, CrowdProtocol, Physics, Vip};
+use std::hint::select_unpredictable;
+use wide::{f32x4, CmpGt};
 
 /// The force that makes the next velocity equal `v_pref`: `u = m·(v_pref − (1 − damping)·v)/dt`,
 /// clipped to `max_force` in norm.
@@ -14,6 +16,39 @@ pub fn steering_force(v: Vec2, v_pref: Vec2, physics: &Physics, max_force: f32) 
     // Branch-free clip: agents hover around the limit, where a branch would be a coin toss.
     let norm = u.norm();
     u * (max_force / norm.max(max_force))
+}
+
+/// `steering_force` for agents `0..v_pref.len()` (agent 0 with `first_max_force`, the rest
+/// with `max_force`), four lanes at a time: square roots and divisions are the step's
+/// bottleneck on the CPU's one divider, and `sqrtps` and `divps` do four for the price of one.
+/// The same IEEE operations in the same order as `steering_force`, so the same bits.
+pub fn steering_forces(
+    vel: &[Vec2],
+    v_pref: &[Vec2],
+    physics: &Physics,
+    first_max_force: f32,
+    max_force: f32,
+    force: &mut [Vec2],
+) {
+    let (keep, per_velocity) = (1.0 - physics.damping, physics.mass / physics.dt);
+    for q in 0..v_pref.len().div_ceil(4) {
+        let lanes = (4 * q..v_pref.len().min(4 * q + 4)).enumerate();
+        let (mut ux, mut uy, mut limit) = ([0.0; 4], [0.0; 4], [max_force; 4]);
+        for (l, i) in lanes.clone() {
+            let u = (v_pref[i] - vel[i] * keep) * per_velocity;
+            (ux[l], uy[l]) = (u.x, u.y);
+        }
+        if q == 0 {
+            limit[0] = first_max_force;
+        }
+        let (ux, uy, limit) = (f32x4::from(ux), f32x4::from(uy), f32x4::from(limit));
+        let norm = (ux * ux + uy * uy).sqrt();
+        let scale = limit / norm.max(limit);
+        let (fx, fy) = ((ux * scale).to_array(), (uy * scale).to_array());
+        for (l, i) in lanes {
+            force[i] = Vec2::new(fx[l], fy[l]);
+        }
+    }
 }
 
 /// Where a scripted agent walks this step: a unit direction and a speed (0: standing still).
@@ -64,6 +99,31 @@ impl Errand {
             Intent::STILL
         } else {
             Intent::toward(pos, self.target, self.speed, dt)
+        }
+    }
+}
+
+/// `errands[b].intent(pos[b], dt)` for every bystander `b`, four lanes at a time (see
+/// `steering_forces`); the same bits as `Intent::toward`.
+pub fn errand_intents(pos: &[Vec2], errands: &[Errand], dt: f32, intents: &mut [Intent]) {
+    for q in 0..errands.len().div_ceil(4) {
+        let lanes = (4 * q..errands.len().min(4 * q + 4)).enumerate();
+        // Padding lanes stand on their target: a still intent, never written back.
+        let (mut x, mut y, mut speed) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+        for (l, b) in lanes.clone() {
+            let to = errands[b].target - pos[b];
+            (x[l], y[l], speed[l]) = (to.x, to.y, errands[b].speed);
+        }
+        let (x, y, speed) = (f32x4::from(x), f32x4::from(y), f32x4::from(speed));
+        let dist = (x * x + y * y).sqrt();
+        let walks = dist.cmp_gt(f32x4::splat(1e-6));
+        let zero = f32x4::ZERO;
+        let dir_x = walks.blend(x / dist, zero).to_array();
+        let dir_y = walks.blend(y / dist, zero).to_array();
+        let speed = walks.blend(speed.min(dist / dt), zero).to_array();
+        for (l, b) in lanes {
+            let walking = Intent { dir: Vec2::new(dir_x[l], dir_y[l]), speed: speed[l] };
+            intents[b] = if errands[b].dwell_left > 0 { Intent::STILL } else { walking };
         }
     }
 }
@@ -157,20 +217,26 @@ pub fn scan_encounters(
             let factor =
                 vip_yield_factor(-p.delta, p.d2, intents[0].dir, vip, bystander_size, tuning.cos_cone);
             let counts = (p.b >= first) & (p.b <= last);
-            vip_factor = vip_factor.min(if counts { factor } else { 1.0 });
+            vip_factor = vip_factor.min(select_unpredictable(counts, factor, 1.0));
         }
     }
-    // Branch-free selects: which pair matters to whom is unpredictable.
+    // Only walking bystanders look for whom they meet. Everyone else's direction is zero, so
+    // no one is ahead of them, except the VIP's: the VIP's own pairs meet only one way.
+    debug_assert!(intents
+        .iter()
+        .enumerate()
+        .all(|(i, intent)| i == 0 || bystanders.contains(&i) || !intent.walking()));
+    // Which pair matters to whom is a coin toss: selects, not branches.
     let mut meet = |me: usize, other: usize, rel: Vec2, d2: f32| {
-        let intent = intents[me];
         let e = &mut encounters[me];
-        let me_is_bystander = (me >= first) & (me <= last);
-        let ahead = rel.dot(&intent.dir) > 0.0;
-        let take = me_is_bystander & (intent.speed > 0.0) & ahead & (d2 < tuning.lookahead2) & (d2 < e.d2);
-        e.d2 = if take { d2 } else { e.d2 };
-        e.other = if take { other } else { e.other };
+        let take = (rel.dot(&intents[me].dir) > 0.0) & (d2 < tuning.lookahead2) & (d2 < e.d2);
+        e.d2 = select_unpredictable(take, d2, e.d2);
+        e.other = select_unpredictable(take, other, e.other);
     };
-    for p in pairs {
+    for p in &pairs[..vip_pairs] {
+        meet(p.b, 0, p.delta, p.d2);
+    }
+    for p in &pairs[vip_pairs..] {
         meet(p.a, p.b, -p.delta, p.d2);
         meet(p.b, p.a, p.delta, p.d2);
     }
@@ -201,30 +267,25 @@ pub fn give_way(
     tuning: &CrowdTuning,
     params: &Bystander,
 ) -> Vec2 {
+    // Every case is computed and one is selected: which case a meeting falls in is a coin toss
+    // for the branch predictor, and the arithmetic is cheaper than its mispredictions. (A
+    // standing neighbour's heading is 0/0; the select never picks what depends on it.)
     let Intent { dir, speed } = intent;
     let other_speed = other.vel.norm();
-    if other_speed < 1e-3 {
-        return tuning.veer(dir) * speed;
-    }
     let heading = other.vel / other_speed;
     let alignment = heading.dot(&dir);
-    if alignment < -std::f32::consts::FRAC_1_SQRT_2 {
-        return tuning.veer(dir) * speed;
-    }
-    if alignment > std::f32::consts::FRAC_1_SQRT_2 {
-        return dir * speed.min(other_speed * alignment);
-    }
+    let veer = tuning.veer(dir) * speed;
+    let follow = dir * speed.min(other_speed * alignment);
     // Crossing paths: solve me + s·dir = other + u·heading.
     let rel = other.pos - me;
     let denom = cross(dir, heading);
-    if denom.abs() > 1e-6 {
-        let s = cross(rel, heading) / denom;
-        let u = cross(rel, dir) / denom;
-        if s > 0.0 && u > 0.0 && u < s {
-            return dir * (speed * params.yield_speed_factor);
-        }
-    }
-    dir * speed
+    let s = cross(rel, heading) / denom;
+    let u = cross(rel, dir) / denom;
+    let i_yield = (denom.abs() > 1e-6) & (s > 0.0) & (u > 0.0) & (u < s);
+    let crossing = dir * select_unpredictable(i_yield, speed * params.yield_speed_factor, speed);
+    let same_way = alignment > std::f32::consts::FRAC_1_SQRT_2;
+    let veers = (other_speed < 1e-3) | (alignment < -std::f32::consts::FRAC_1_SQRT_2);
+    select_unpredictable(veers, veer, select_unpredictable(same_way, follow, crossing))
 }
 
 /// A bystander's preferred velocity: its intent, adjusted to whom it meets under the protocol.
@@ -379,5 +440,54 @@ mod tests {
         confine(&mut p, &mut v, 0.95);
         assert_eq!(p, Vec2::new(0.95, -0.95));
         assert_eq!(v, Vec2::new(0.0, 0.0));
+    }
+
+    fn random_vec(rng: &mut crate::rng::Rng, half: f32) -> Vec2 {
+        use rand::Rng as _;
+        Vec2::new(rng.random_range(-half..half), rng.random_range(-half..half))
+    }
+
+    #[test]
+    fn batched_steering_forces_match_one_at_a_time() {
+        use rand::SeedableRng;
+        let mut rng = crate::rng::Rng::seed_from_u64(11);
+        let physics = Physics::default();
+        for n in [1, 3, 4, 5, 11, 13] {
+            let vel: Vec<Vec2> = (0..n).map(|_| random_vec(&mut rng, 1.0)).collect();
+            let v_pref: Vec<Vec2> = (0..n).map(|_| random_vec(&mut rng, 0.6)).collect();
+            let mut force = vec![Vec2::zeros(); n];
+            steering_forces(&vel, &v_pref, &physics, 2.0, 5.0, &mut force);
+            for i in 0..n {
+                let max_force = if i == 0 { 2.0 } else { 5.0 };
+                assert_eq!(
+                    force[i],
+                    steering_force(vel[i], v_pref[i], &physics, max_force),
+                    "agent {i} of {n}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn batched_errand_intents_match_one_at_a_time() {
+        use rand::{Rng as _, SeedableRng};
+        let mut rng = crate::rng::Rng::seed_from_u64(12);
+        for n in [1, 4, 6, 10] {
+            let pos: Vec<Vec2> = (0..n).map(|_| random_vec(&mut rng, 1.0)).collect();
+            let errands: Vec<Errand> = (0..n)
+                .map(|b| Errand {
+                    store: 0,
+                    // Some stand on their target, some are close, some far.
+                    target: [pos[b], pos[b] + Vec2::new(0.01, 0.0), random_vec(&mut rng, 1.0)][b % 3],
+                    speed: rng.random_range(0.2..0.5),
+                    dwell_left: (b % 4 == 1) as u32 * 3,
+                })
+                .collect();
+            let mut intents = vec![Intent { dir: Vec2::new(9.0, 9.0), speed: 9.0 }; n];
+            errand_intents(&pos, &errands, 0.1, &mut intents);
+            for b in 0..n {
+                assert_eq!(intents[b], errands[b].intent(pos[b], 0.1), "bystander {b} of {n}");
+            }
+        }
     }
 }
