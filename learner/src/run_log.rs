@@ -16,6 +16,7 @@ pub struct LogRow {
     pub window: u64,
     pub env_steps: u64,
     pub rounds: u64,
+    /// Seconds of training; a resumed run carries on from the last row of the one before.
     pub elapsed_s: f64,
     pub return_mean: f64,
     pub residual_threat: f64,
@@ -46,13 +47,26 @@ pub struct RunLog {
     episodes: u64,
     window: Vec<EpisodeSummary>,
     start: Instant,
+    /// Training time logged before this process: on resume, the last row's `elapsed_s`.
+    elapsed_before: f64,
     /// `(time, env steps, rounds)` at the last row, for the rates.
     last: (Instant, u64, u64),
 }
 
 impl RunLog {
-    /// Opens `path`; `resume` appends to an existing log that already counted `episodes`.
+    /// Opens `path`; `resume` appends to an existing log that already counted `episodes`, and
+    /// `elapsed_s` carries on from its last row.
     pub fn open(path: &Path, every: u64, episodes: u64, resume: bool) -> anyhow::Result<RunLog> {
+        let elapsed_before = if resume && path.exists() {
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            text.lines()
+                .rev()
+                .find_map(|l| serde_json::from_str::<LogRow>(l).ok())
+                .map_or(0.0, |row| row.elapsed_s)
+        } else {
+            0.0
+        };
         let file = std::fs::OpenOptions::new()
             .create(true)
             .write(true)
@@ -67,6 +81,7 @@ impl RunLog {
             episodes,
             window: Vec::new(),
             start: now,
+            elapsed_before,
             last: (now, 0, 0),
         })
     }
@@ -97,7 +112,7 @@ impl RunLog {
             window: self.window.len() as u64,
             env_steps: c.env_steps,
             rounds: c.rounds,
-            elapsed_s: self.start.elapsed().as_secs_f64(),
+            elapsed_s: self.elapsed_before + self.start.elapsed().as_secs_f64(),
             return_mean: mean(|e| e.return_mean),
             residual_threat: mean(|e| e.residual_threat),
             total_threat: mean(|e| e.total_threat),
@@ -145,6 +160,26 @@ mod tests {
         let rows = read(&path).unwrap();
         assert_eq!(rows.len(), 1);
         assert_eq!((rows[0].episodes, rows[0].return_mean, rows[0].rounds), (2, -2.0, 4));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_resumed_log_keeps_its_rows_and_carries_time_on() {
+        let dir = std::env::temp_dir().join(format!("bodyguard-runlog-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.jsonl");
+        let row = |episodes, elapsed_s| LogRow { episodes, window: 2, elapsed_s, ..Default::default() };
+        let before: String =
+            [row(2, 10.0), row(4, 20.0)].iter().map(|r| serde_json::to_string(r).unwrap() + "\n").collect();
+        std::fs::write(&path, &before).unwrap();
+        let mut log = RunLog::open(&path, 2, 4, true).unwrap();
+        let ep = EpisodeSummary { steps: 25, ..Default::default() };
+        log.record(&[ep, ep], Counters::default()).unwrap();
+        drop(log);
+        assert!(std::fs::read_to_string(&path).unwrap().starts_with(&before));
+        let rows = read(&path).unwrap();
+        assert_eq!(rows.iter().map(|r| r.episodes).collect::<Vec<_>>(), [2, 4, 6]);
+        assert!((20.0..25.0).contains(&rows[2].elapsed_s), "carried on from 20 s: {}", rows[2].elapsed_s);
         std::fs::remove_dir_all(&dir).ok();
     }
 }
