@@ -100,11 +100,10 @@ pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
     }
 
     let (crowd, said) = rest.split_at_mut(4 * inputs.crowd.len());
-    let shift = [own.x, own.y, 0.0, 0.0];
+    // One SIMD subtraction per bystander (LLVM split the plain loop into halves).
+    let shift = wide::f32x4::from([own.x, own.y, 0.0, 0.0]);
     for (slot, b) in crowd.chunks_exact_mut(4).zip(inputs.crowd) {
-        for k in 0..4 {
-            slot[k] = b[k] - shift[k];
-        }
+        slot.copy_from_slice(&(wide::f32x4::from(*b) - shift).to_array());
     }
 
     let (said, threat) = said.split_at_mut(inputs.dim_c * others);
