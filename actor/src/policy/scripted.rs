@@ -50,8 +50,8 @@ fn go_to(world: &World, guard: usize, target: Vec2, out: &mut [f32]) {
 }
 
 /// `go_to(world, i, targets[i], …)` for every bodyguard `i`, writing `guards × act_dim`
-/// actions: the square roots and divisions in lanes of four (the divider is the bottleneck of
-/// a scripted step), the same IEEE operations in the same order, so the same bits.
+/// actions: the square roots and divisions in lanes of four (see `steering_forces`), the same
+/// IEEE operations in the same order, so the same bits.
 fn drive_to(world: &World, targets: &[Vec2], out: &mut [f32]) {
     let s = world.scenario();
     let (guards, velocities, vip_velocity) =

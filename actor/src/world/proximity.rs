@@ -62,6 +62,7 @@ impl Proximity {
         // exit) once per four agents rather than once per agent.
         let mut words = [0u64; SMALL / 4];
         for a in 0..pos.len() {
+            // All ones when `a` is active, none when not: an inactive agent has no pairs.
             let later = rows[a] & active_mask & 0u32.wrapping_sub((active_mask >> a) & 1);
             words[a / 4] |= (later as u64) << (16 * (a % 4));
         }

@@ -19,8 +19,8 @@ pub fn steering_force(v: Vec2, v_pref: Vec2, physics: &Physics, max_force: f32) 
 }
 
 /// `steering_force` for agents `0..v_pref.len()` (agent 0 with `first_max_force`, the rest
-/// with `max_force`), four lanes at a time: square roots and divisions are the step's
-/// bottleneck on the CPU's one divider, and `sqrtps` and `divps` do four for the price of one.
+/// with `max_force`), four lanes at a time: square roots and divisions are the slowest
+/// instructions of the step, and `sqrtps` and `divps` do four for the price of one.
 /// The same IEEE operations in the same order as `steering_force`, so the same bits.
 pub fn steering_forces(
     vel: &[Vec2],
