@@ -152,21 +152,28 @@ pub fn vip_yield_factor(
 }
 
 /// Who a bystander meets this step: the nearest agent ahead of it within its lookahead.
+///
+/// Kept as one key, `(d2 bits << 32) | other`: a non-negative f32's bits order like the float,
+/// so the nearest candidate, the lowest index among equals, is the smallest key, and meeting
+/// one more candidate is a single integer `min`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Encounter {
-    other: usize,
-    d2: f32,
+    key: u64,
 }
 
 impl Default for Encounter {
     fn default() -> Self {
-        Encounter { other: usize::MAX, d2: f32::INFINITY }
+        Encounter { key: u64::MAX }
     }
 }
 
 impl Encounter {
+    fn candidate(other: usize, d2: f32) -> u64 {
+        (d2.to_bits() as u64) << 32 | other as u64
+    }
+
     pub fn nearest_ahead(&self) -> Option<usize> {
-        (self.other != usize::MAX).then_some(self.other)
+        (self.key != u64::MAX).then_some(self.key as u32 as usize)
     }
 }
 
@@ -229,9 +236,8 @@ pub fn scan_encounters(
     // Which pair matters to whom is a coin toss: selects, not branches.
     let mut meet = |me: usize, other: usize, rel: Vec2, d2: f32| {
         let e = &mut encounters[me];
-        let take = (rel.dot(&intents[me].dir) > 0.0) & (d2 < tuning.lookahead2) & (d2 < e.d2);
-        e.d2 = select_unpredictable(take, d2, e.d2);
-        e.other = select_unpredictable(take, other, e.other);
+        let ahead = (rel.dot(&intents[me].dir) > 0.0) & (d2 < tuning.lookahead2);
+        e.key = e.key.min(select_unpredictable(ahead, Encounter::candidate(other, d2), u64::MAX));
     };
     for p in &pairs[..vip_pairs] {
         meet(p.b, 0, p.delta, p.d2);
