@@ -167,6 +167,8 @@ impl Policy for Circle {
 pub struct ThreatVector {
     /// Where bodyguards with no threat to cover stand (the `circle` points).
     offsets: Vec<Vec2>,
+    /// Each bodyguard's target in the world being acted for, kept between calls.
+    targets: Vec<Vec2>,
 }
 
 #[derive(Clone, Copy, Default)]
@@ -178,7 +180,7 @@ struct Quadrant {
 
 impl Policy for ThreatVector {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
-        let offsets = &mut self.offsets;
+        let ThreatVector { offsets, targets: drive_targets } = self;
         for_each_world(envs, actions, |world, out| {
             let s = world.scenario();
             let vip = world.vip_position();
@@ -221,8 +223,9 @@ impl Policy for ThreatVector {
             if offsets.len() != n {
                 *offsets = circle_offsets(s);
             }
-            let targets: Vec<Vec2> = (0..n).map(|i| targets[i].unwrap_or(vip + offsets[i])).collect();
-            drive_to(world, &targets, out);
+            drive_targets.clear();
+            drive_targets.extend((0..n).map(|i| targets[i].unwrap_or(vip + offsets[i])));
+            drive_to(world, drive_targets, out);
         });
     }
 }
