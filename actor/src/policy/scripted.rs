@@ -4,7 +4,7 @@
 use super::Policy;
 use crate::rng::Rng;
 use crate::vec_env::VecEnv;
-use crate::world::{spawn_direction, threat, Vec2, World};
+use crate::world::{lanes, spawn_direction, threat, Vec2, World};
 use proto::config::{Scenario, MOVE_CHOICES};
 use rand::SeedableRng;
 use wide::f32x4;
@@ -35,9 +35,8 @@ fn silent(out: &mut [f32]) {
 }
 
 /// Writes the action that drives a bodyguard toward `target`, arriving in about two steps and
-/// moving along with the VIP once there. The reference for `drive_to`, which does every
-/// bodyguard of a world at once.
-#[cfg(test)]
+/// moving along with the VIP once there. `drive_to` does every bodyguard of a world at once;
+/// this is its one-bodyguard reference and its odd last bodyguard.
 fn go_to(world: &World, guard: usize, target: Vec2, out: &mut [f32]) {
     let s = world.scenario();
     let (p, v) = (world.guard_positions()[guard], world.guard_velocities()[guard]);
@@ -50,36 +49,32 @@ fn go_to(world: &World, guard: usize, target: Vec2, out: &mut [f32]) {
 }
 
 /// `go_to(world, i, targets[i], …)` for every bodyguard `i`, writing `guards × act_dim`
-/// actions: the square roots and divisions in lanes of four (see `steering_forces`), the same
-/// IEEE operations in the same order, so the same bits.
+/// actions, two bodyguards per instruction (see `world::lanes`): the same IEEE operations in
+/// the same order, so the same bits.
 fn drive_to(world: &World, targets: &[Vec2], out: &mut [f32]) {
     let s = world.scenario();
-    let (guards, velocities, vip_velocity) =
-        (world.guard_positions(), world.guard_velocities(), world.vip_velocity());
-    let (gain, keep, per_velocity) =
-        (0.5 / s.physics.dt, 1.0 - s.physics.damping, s.physics.mass / s.physics.dt);
-    let (max_speed, sensitivity) = (f32x4::splat(s.bodyguard.max_speed), f32x4::splat(s.physics.sensitivity));
+    let (guards, velocities, vip) = (world.guard_positions(), world.guard_velocities(), world.vip_velocity());
+    let n = targets.len();
+    let splat = f32x4::splat;
+    let (gain, keep) = (splat(0.5 / s.physics.dt), splat(1.0 - s.physics.damping));
+    let (per_velocity, max_speed) = (splat(s.physics.mass / s.physics.dt), splat(s.bodyguard.max_speed));
+    let sensitivity = splat(s.physics.sensitivity);
+    let vip_velocity = lanes::load(&[vip, vip]);
     let act_dim = s.act_dim();
-    for q in 0..targets.len().div_ceil(4) {
-        let lanes = (4 * q..targets.len().min(4 * q + 4)).enumerate();
-        let (mut wx, mut wy, mut vx, mut vy) = ([0.0; 4], [0.0; 4], [0.0; 4], [0.0; 4]);
-        for (l, i) in lanes.clone() {
-            let desired = vip_velocity + (targets[i] - guards[i]) * gain;
-            (wx[l], wy[l], vx[l], vy[l]) = (desired.x, desired.y, velocities[i].x, velocities[i].y);
-        }
-        let (wx, wy) = (f32x4::from(wx), f32x4::from(wy));
-        let limit = max_speed / (wx * wx + wy * wy).sqrt().max(max_speed);
-        let keep = f32x4::splat(keep);
-        let per_velocity = f32x4::splat(per_velocity);
-        let fx = (wx * limit - f32x4::from(vx) * keep) * per_velocity / sensitivity;
-        let fy = (wy * limit - f32x4::from(vy) * keep) * per_velocity / sensitivity;
-        let scale = (fx.abs() + fy.abs()).max(f32x4::ONE);
-        let (fx, fy) = ((fx / scale).to_array(), (fy / scale).to_array());
-        for (l, i) in lanes {
+    let pairs = targets.as_chunks::<2>().0.iter().zip(guards[..n].as_chunks::<2>().0);
+    for (k, ((target, guard), velocity)) in pairs.zip(velocities[..n].as_chunks::<2>().0).enumerate() {
+        let desired = vip_velocity + (lanes::load(target) - lanes::load(guard)) * gain;
+        let desired = desired * (max_speed / lanes::norm_squared(desired).sqrt().max(max_speed));
+        let force = (desired - lanes::load(velocity) * keep) * per_velocity / sensitivity;
+        let force = (force / lanes::sum_pairs(force.abs()).max(f32x4::ONE)).to_array();
+        for (l, i) in [2 * k, 2 * k + 1].into_iter().enumerate() {
             let (movement, utterance) = out[i * act_dim..(i + 1) * act_dim].split_at_mut(MOVE_CHOICES);
-            write_movement(fx[l], fy[l], movement);
+            write_movement(force[2 * l], force[2 * l + 1], movement);
             silent(utterance);
         }
+    }
+    if n % 2 == 1 {
+        go_to(world, n - 1, targets[n - 1], &mut out[(n - 1) * act_dim..n * act_dim]);
     }
 }
 

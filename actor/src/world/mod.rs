@@ -7,6 +7,7 @@
 //! steps, and single precision halves the memory the hot loop touches. Physics matches the
 //! reference formulas to 1e-5 relative (see `physics`'s tests).
 
+pub mod lanes;
 pub mod observe;
 pub mod physics;
 pub mod proximity;
@@ -224,11 +225,12 @@ impl World {
         let mut spot = Vec2::zeros();
         for _ in 0..32 {
             spot = Vec2::new(self.rng.random_range(-inner..=inner), self.rng.random_range(-inner..=inner));
-            let placed = (0..index).chain(self.guard_index(0)..self.pos.len());
-            if placed
-                .into_iter()
-                .all(|j| (self.pos[j] - spot).norm() > self.size[j] + self.size[index] + 0.01)
-            {
+            // Squared distances: no square root per test (each episode's start pays ~100).
+            let clear = |j: usize| {
+                let gap = self.size[j] + self.size[index] + 0.01;
+                (self.pos[j] - spot).norm_squared() > gap * gap
+            };
+            if (0..index).all(clear) && (self.guard_index(0)..self.pos.len()).all(clear) {
                 break;
             }
         }
@@ -248,7 +250,8 @@ impl World {
     pub fn step(&mut self, actions: &[f32], rewards: &mut [f32]) -> StepReport {
         debug_assert_eq!(actions.len(), self.scenario.bodyguards * self.scenario.act_dim());
         let mut lap = timing::Lap::start(&self.timing);
-        self.force.fill(Vec2::zeros());
+        // No clearing of `force`: steering writes every scripted agent's afresh and the actions
+        // every present bodyguard's; ghost bodyguards' stay at the zero `reset` gave them.
         self.find_close_pairs();
         lap.mark(&mut self.timing, Stage::ClosePairs);
         self.advance_errands();
@@ -461,8 +464,9 @@ impl World {
             crowd: &self.crowd,
             crowd_threat: &self.crowd_threat,
         };
-        for (i, chunk) in out.chunks_exact_mut(s.obs_dim()).enumerate() {
-            observe::observe(&inputs, i, chunk);
+        let dim = s.obs_dim();
+        for i in 0..s.bodyguards {
+            observe::observe(&inputs, i, &mut out[i * dim..(i + 1) * dim]);
         }
     }
 

@@ -31,6 +31,7 @@ pub struct CrowdOrder {
 
 impl CrowdOrder {
     /// Re-sorts for this step; afterwards `nearest()` lists indices nearest `vip` first.
+    #[inline]
     pub fn update(&mut self, vip: Vec2, bystanders: &[Vec2]) {
         if self.keys.len() != bystanders.len() {
             self.keys = (0..bystanders.len() as u64).collect();
@@ -71,12 +72,21 @@ pub struct ObservationInputs<'a> {
 }
 
 /// Fills `crowd` with the first `k` bystanders of `order`, as `ObservationInputs::crowd`.
+#[inline]
 pub fn crowd_block(order: &CrowdOrder, pos: &[Vec2], vel: &[Vec2], k: usize, crowd: &mut Vec<[f32; 4]>) {
-    crowd.clear();
-    crowd.extend(order.nearest().take(k).map(|b| [pos[b].x, pos[b].y, vel[b].x, vel[b].y]));
+    // Sized first, then filled: `extend` from this iterator would check the capacity per push.
+    crowd.resize(k.min(order.keys.len()), [0.0; 4]);
+    for (slot, b) in crowd.iter_mut().zip(order.nearest()) {
+        *slot = [pos[b].x, pos[b].y, vel[b].x, vel[b].y];
+    }
 }
 
 /// Writes bodyguard `me`'s observation into `out` (exactly `obs_dim` long).
+///
+/// Sections are filled through fixed-width chunks (`as_chunks_mut`) and the other bodyguards
+/// as the two runs before and after `me`: a runtime chunk width costs an integer division per
+/// section, and this runs three times per step.
+#[inline]
 pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
     let own = inputs.guard_pos[me];
     let (v, vip, goal, vip_vel) = (inputs.guard_vel[me], inputs.vip_pos, inputs.vip_goal, inputs.vip_vel);
@@ -94,25 +104,25 @@ pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
 
     let others = inputs.guard_pos.len() - 1;
     let (teammates, rest) = rest.split_at_mut(2 * others);
-    let other_guards = inputs.guard_pos.iter().enumerate().filter(|&(j, _)| j != me);
-    for (slot, (_, p)) in teammates.chunks_exact_mut(2).zip(other_guards) {
-        slot.copy_from_slice(&[p.x - own.x, p.y - own.y]);
+    let (before, after) = (&inputs.guard_pos[..me], &inputs.guard_pos[me + 1..]);
+    for (slot, p) in teammates.as_chunks_mut::<2>().0.iter_mut().zip(before.iter().chain(after)) {
+        *slot = [p.x - own.x, p.y - own.y];
     }
 
-    let (crowd, said) = rest.split_at_mut(4 * inputs.crowd.len());
+    let (crowd, rest) = rest.split_at_mut(4 * inputs.crowd.len());
     // One SIMD subtraction per bystander (LLVM split the plain loop into halves).
     let shift = wide::f32x4::from([own.x, own.y, 0.0, 0.0]);
-    for (slot, b) in crowd.chunks_exact_mut(4).zip(inputs.crowd) {
-        slot.copy_from_slice(&(wide::f32x4::from(*b) - shift).to_array());
+    for (slot, b) in crowd.as_chunks_mut::<4>().0.iter_mut().zip(inputs.crowd) {
+        *slot = (wide::f32x4::from(*b) - shift).to_array();
     }
 
-    let (said, threat) = said.split_at_mut(inputs.dim_c * others);
-    let other_utterances = inputs.utterances.chunks_exact(inputs.dim_c).enumerate().filter(|&(j, _)| j != me);
-    for (slot, (_, u)) in said.chunks_exact_mut(inputs.dim_c).zip(other_utterances) {
-        slot.copy_from_slice(u);
-    }
-    for (slot, t) in threat.chunks_exact_mut(2).zip(inputs.crowd_threat) {
-        slot.copy_from_slice(t);
+    let dim_c = inputs.dim_c;
+    let (said, threat) = rest.split_at_mut(dim_c * others);
+    let (said_before, said_after) = said.split_at_mut(dim_c * me);
+    said_before.copy_from_slice(&inputs.utterances[..dim_c * me]);
+    said_after.copy_from_slice(&inputs.utterances[dim_c * (me + 1)..]);
+    for (slot, t) in threat.as_chunks_mut::<2>().0.iter_mut().zip(inputs.crowd_threat) {
+        *slot = *t;
     }
     debug_assert_eq!(threat.len(), 2 * inputs.crowd_threat.len(), "observation layout and obs_dim disagree");
 }

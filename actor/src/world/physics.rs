@@ -2,8 +2,9 @@
 //! with a speed clamp. Every function works on plain slices so it can be tested on its own.
 
 use super::proximity::ClosePair;
-use super::Vec2;
+use super::{lanes, Vec2};
 use proto::config::Physics;
+use wide::{f32x4, CmpGt};
 
 /// How far (in multiples of `contact_margin`) past touching a pair may be before its contact
 /// force is skipped. At 25 margins the softplus term is `k·e^-25 ≈ 1.4e-14·k`: a force far
@@ -62,19 +63,38 @@ pub fn add_contact_forces(
 }
 
 /// MPE's `integrate_state`: `v ← v·(1 − damping)`, `v ← v + f/m·dt`, clamp `|v|` to
-/// `max_speed[i]`, `p ← p + v·dt`.
+/// `max_speed[i]`, `p ← p + v·dt`. Two agents per instruction (see `lanes`); an odd last agent
+/// takes `integrate_one`, which is also the reference the lanes are tested against.
 pub fn integrate(pos: &mut [Vec2], vel: &mut [Vec2], force: &[Vec2], max_speed: &[f32], physics: &Physics) {
-    let keep = 1.0 - physics.damping;
-    let accel_per_force = physics.dt / physics.mass;
-    for i in 0..pos.len() {
-        let mut v = vel[i] * keep + force[i] * accel_per_force;
-        let speed2 = v.norm_squared();
-        if speed2 > max_speed[i] * max_speed[i] {
-            v *= max_speed[i] / speed2.sqrt();
-        }
-        vel[i] = v;
-        pos[i] += v * physics.dt;
+    let n = pos.len();
+    let keep = f32x4::splat(1.0 - physics.damping);
+    let accel_per_force = f32x4::splat(physics.dt / physics.mass);
+    let dt = f32x4::splat(physics.dt);
+    let (pos2, vel2) = (pos.as_chunks_mut::<2>().0, vel[..n].as_chunks_mut::<2>().0);
+    let (force2, max2) = (force[..n].as_chunks::<2>().0, max_speed[..n].as_chunks::<2>().0);
+    for (((p, v), f), max) in pos2.iter_mut().zip(vel2).zip(force2).zip(max2) {
+        let next = lanes::load(v) * keep + lanes::load(f) * accel_per_force;
+        let speed2 = lanes::norm_squared(next);
+        let max = lanes::per_agent(max[0], max[1]);
+        let next = speed2.cmp_gt(max * max).blend(next * (max / speed2.sqrt()), next);
+        lanes::store(next, v);
+        lanes::store(lanes::load(p) + next * dt, p);
     }
+    if n % 2 == 1 {
+        let i = n - 1;
+        integrate_one(&mut pos[i], &mut vel[i], force[i], max_speed[i], physics);
+    }
+}
+
+/// `integrate` for one agent.
+pub fn integrate_one(pos: &mut Vec2, vel: &mut Vec2, force: Vec2, max_speed: f32, physics: &Physics) {
+    let mut v = *vel * (1.0 - physics.damping) + force * (physics.dt / physics.mass);
+    let speed2 = v.norm_squared();
+    if speed2 > max_speed * max_speed {
+        v *= max_speed / speed2.sqrt();
+    }
+    *vel = v;
+    *pos += v * physics.dt;
 }
 
 #[cfg(test)]
@@ -193,6 +213,26 @@ mod tests {
         close(vel[0].x, h);
         close(vel[0].y, h);
         close(pos[0].x, 0.1 * h);
+    }
+
+    #[test]
+    fn integrating_in_lanes_matches_one_agent_at_a_time() {
+        use rand::{Rng as _, SeedableRng};
+        let mut rng = crate::rng::Rng::seed_from_u64(13);
+        let mut v = || Vec2::new(rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0));
+        for n in [1, 2, 5, 14] {
+            let pos: Vec<Vec2> = (0..n).map(|_| v()).collect();
+            let vel: Vec<Vec2> = (0..n).map(|_| v()).collect();
+            let force: Vec<Vec2> = (0..n).map(|_| v() * 5.0).collect();
+            let max_speed: Vec<f32> = (0..n).map(|i| [1.0, 0.5, 10.0][i % 3]).collect();
+            let (mut p, mut w) = (pos.clone(), vel.clone());
+            integrate(&mut p, &mut w, &force, &max_speed, &physics());
+            for i in 0..n {
+                let (mut p1, mut w1) = (pos[i], vel[i]);
+                integrate_one(&mut p1, &mut w1, force[i], max_speed[i], &physics());
+                assert_eq!((p[i], w[i]), (p1, w1), "agent {i} of {n}");
+            }
+        }
     }
 
     #[test]

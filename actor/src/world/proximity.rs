@@ -166,8 +166,9 @@ fn later_close_rows_sse2(
     for a in 0..n {
         let (xa, ya) = (_mm_set1_ps(xs[a]), _mm_set1_ps(ys[a]));
         let mut row = 0u32;
-        // Quads wholly at or before `a` hold no later lane.
-        for q in (a + 1) / 4..SMALL / 4 {
+        // Every quad, with a trip count the compiler unrolls: skipping the quads wholly at or
+        // before `a` saves arithmetic but varies the trip count from row to row.
+        for q in 0..SMALL / 4 {
             let (dx, dy) = (_mm_sub_ps(xq[q], xa), _mm_sub_ps(yq[q], ya));
             let d2 = _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy));
             row |= (_mm_movemask_ps(_mm_cmplt_ps(d2, r2)) as u32) << (4 * q);

@@ -4,7 +4,7 @@
 //! resulting preferred velocity into the force MPE's integrator needs to reach it.
 
 use super::proximity::ClosePair;
-use super::Vec2;
+use super::{lanes, Vec2};
 use proto::config::{Bystander, CrowdProtocol, Physics, Vip};
 use std::hint::select_unpredictable;
 use wide::{f32x4, CmpGt};
@@ -19,9 +19,9 @@ pub fn steering_force(v: Vec2, v_pref: Vec2, physics: &Physics, max_force: f32) 
 }
 
 /// `steering_force` for agents `0..v_pref.len()` (agent 0 with `first_max_force`, the rest
-/// with `max_force`), four lanes at a time: square roots and divisions are the slowest
-/// instructions of the step, and `sqrtps` and `divps` do four for the price of one.
-/// The same IEEE operations in the same order as `steering_force`, so the same bits.
+/// with `max_force`), two agents per instruction (see `lanes`): square roots and divisions are
+/// the slowest instructions of the step. The same IEEE operations in the same order as
+/// `steering_force`, so the same bits.
 pub fn steering_forces(
     vel: &[Vec2],
     v_pref: &[Vec2],
@@ -30,24 +30,20 @@ pub fn steering_forces(
     max_force: f32,
     force: &mut [Vec2],
 ) {
-    let (keep, per_velocity) = (1.0 - physics.damping, physics.mass / physics.dt);
-    for q in 0..v_pref.len().div_ceil(4) {
-        let lanes = (4 * q..v_pref.len().min(4 * q + 4)).enumerate();
-        let (mut ux, mut uy, mut limit) = ([0.0; 4], [0.0; 4], [max_force; 4]);
-        for (l, i) in lanes.clone() {
-            let u = (v_pref[i] - vel[i] * keep) * per_velocity;
-            (ux[l], uy[l]) = (u.x, u.y);
-        }
-        if q == 0 {
-            limit[0] = first_max_force;
-        }
-        let (ux, uy, limit) = (f32x4::from(ux), f32x4::from(uy), f32x4::from(limit));
-        let norm = (ux * ux + uy * uy).sqrt();
-        let scale = limit / norm.max(limit);
-        let (fx, fy) = ((ux * scale).to_array(), (uy * scale).to_array());
-        for (l, i) in lanes {
-            force[i] = Vec2::new(fx[l], fy[l]);
-        }
+    let n = v_pref.len();
+    let (keep, per_velocity) = (f32x4::splat(1.0 - physics.damping), f32x4::splat(physics.mass / physics.dt));
+    let mut limit = lanes::per_agent(first_max_force, max_force);
+    let (vel2, force2) = (vel[..n].as_chunks::<2>().0, force[..n].as_chunks_mut::<2>().0);
+    for ((f, v), want) in force2.iter_mut().zip(vel2).zip(v_pref.as_chunks::<2>().0) {
+        let u = (lanes::load(want) - lanes::load(v) * keep) * per_velocity;
+        let norm = lanes::norm_squared(u).sqrt();
+        lanes::store(u * (limit / norm.max(limit)), f);
+        limit = f32x4::splat(max_force);
+    }
+    if n % 2 == 1 {
+        let i = n - 1;
+        force[i] =
+            steering_force(vel[i], v_pref[i], physics, if i == 0 { first_max_force } else { max_force });
     }
 }
 
@@ -103,28 +99,25 @@ impl Errand {
     }
 }
 
-/// `errands[b].intent(pos[b], dt)` for every bystander `b`, four lanes at a time (see
+/// `errands[b].intent(pos[b], dt)` for every bystander `b`, two per instruction (see
 /// `steering_forces`); the same bits as `Intent::toward`.
 pub fn errand_intents(pos: &[Vec2], errands: &[Errand], dt: f32, intents: &mut [Intent]) {
-    for q in 0..errands.len().div_ceil(4) {
-        let lanes = (4 * q..errands.len().min(4 * q + 4)).enumerate();
-        // Padding lanes stand on their target: a still intent, never written back.
-        let (mut x, mut y, mut speed) = ([0.0; 4], [0.0; 4], [0.0; 4]);
-        for (l, b) in lanes.clone() {
-            let to = errands[b].target - pos[b];
-            (x[l], y[l], speed[l]) = (to.x, to.y, errands[b].speed);
-        }
-        let (x, y, speed) = (f32x4::from(x), f32x4::from(y), f32x4::from(speed));
-        let dist = (x * x + y * y).sqrt();
+    let n = errands.len();
+    let (dt4, zero) = (f32x4::splat(dt), f32x4::ZERO);
+    let (pos2, intents2) = (pos[..n].as_chunks::<2>().0, intents[..n].as_chunks_mut::<2>().0);
+    for ((out, p), e) in intents2.iter_mut().zip(pos2).zip(errands.as_chunks::<2>().0) {
+        let to = lanes::load(&[e[0].target, e[1].target]) - lanes::load(p);
+        let dist = lanes::norm_squared(to).sqrt();
         let walks = dist.cmp_gt(f32x4::splat(1e-6));
-        let zero = f32x4::ZERO;
-        let dir_x = walks.blend(x / dist, zero).to_array();
-        let dir_y = walks.blend(y / dist, zero).to_array();
-        let speed = walks.blend(speed.min(dist / dt), zero).to_array();
-        for (l, b) in lanes {
-            let walking = Intent { dir: Vec2::new(dir_x[l], dir_y[l]), speed: speed[l] };
-            intents[b] = if errands[b].dwell_left > 0 { Intent::STILL } else { walking };
+        let dir = walks.blend(to / dist, zero).to_array();
+        let speed = walks.blend(lanes::per_agent(e[0].speed, e[1].speed).min(dist / dt4), zero).to_array();
+        for k in 0..2 {
+            let walking = Intent { dir: Vec2::new(dir[2 * k], dir[2 * k + 1]), speed: speed[2 * k] };
+            out[k] = if e[k].dwell_left > 0 { Intent::STILL } else { walking };
         }
+    }
+    if n % 2 == 1 {
+        intents[n - 1] = errands[n - 1].intent(pos[n - 1], dt);
     }
 }
 
@@ -295,6 +288,7 @@ pub fn give_way(
 }
 
 /// A bystander's preferred velocity: its intent, adjusted to whom it meets under the protocol.
+#[inline]
 pub fn bystander_preferred_velocity(
     me: Vec2,
     intent: Intent,
