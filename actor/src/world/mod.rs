@@ -129,6 +129,8 @@ pub struct World {
     near: proximity::Proximity,
     intents: Vec<Intent>,
     encounters: Vec<Encounter>,
+    /// Per bystander: within `arrive_radius` of its errand's target at the start of the step.
+    arrived: Vec<bool>,
     /// The preferred velocities the scripted agents steer toward this step.
     v_pref: Vec<Vec2>,
     /// Time spent per stage, when profiling (`actor bench --stages`).
@@ -173,6 +175,7 @@ impl World {
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
             encounters: vec![Encounter::default(); n],
+            arrived: Vec::with_capacity(nb),
             v_pref: vec![Vec2::zeros(); 1 + nb],
             timing: None,
             scenario,
@@ -292,16 +295,23 @@ impl World {
 
     /// Bystanders that arrived start dwelling; those done dwelling choose another store.
     fn advance_errands(&mut self) {
-        let s = Arc::clone(&self.scenario);
-        for b in 0..self.errands.len() {
+        let params = &self.scenario.bystander;
+        let (radius, dwell_steps) = (params.arrive_radius, params.dwell_min_steps..=params.dwell_max_steps);
+        let nb = self.errands.len();
+        steering::arrivals(&self.pos[1..=nb], &self.errands, radius, &mut self.arrived);
+        for b in 0..nb {
             let errand = self.errands[b];
+            // Most bystanders are on their way: one test, decided before the loop, skips them.
+            if errand.dwell_left == 0 && !self.arrived[b] {
+                continue;
+            }
             if errand.dwell_left > 0 {
                 self.errands[b].dwell_left -= 1;
                 if errand.dwell_left == 1 {
                     self.choose_next_store(b);
                 }
-            } else if (self.pos[1 + b] - errand.target).norm() <= s.bystander.arrive_radius {
-                let dwell = self.rng.random_range(s.bystander.dwell_min_steps..=s.bystander.dwell_max_steps);
+            } else {
+                let dwell = self.rng.random_range(dwell_steps.clone());
                 self.errands[b].dwell_left = dwell;
                 if dwell == 0 {
                     self.choose_next_store(b);
@@ -392,9 +402,8 @@ impl World {
     /// Stage 4: bystanders never leave the mall.
     fn confine_bystanders(&mut self) {
         let inner = self.scenario.mall_half_size - self.scenario.bystander.size;
-        for b in 1..=self.scenario.bystanders {
-            steering::confine(&mut self.pos[b], &mut self.vel[b], inner);
-        }
+        let bystanders = 1..=self.scenario.bystanders;
+        steering::confine_all(&mut self.pos[bystanders.clone()], &mut self.vel[bystanders], inner);
     }
 
     /// The residual and total threat now; `blocked` receives per-bystander flags if given.

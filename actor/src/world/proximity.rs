@@ -17,8 +17,8 @@ pub struct ClosePair {
 
 /// Up to this many agents take `compute_small`'s path.
 const SMALL: usize = 16;
-/// Where padding and inactive agents are put: farther from anyone than any radius (and its
-/// square still finite in f32).
+/// Where the padding lanes sit: farther from anyone than any radius, with its square still
+/// finite in f32. (Their bits are masked off anyway, as are inactive agents'.)
 const FAR: f32 = 1e15;
 
 #[derive(Debug, Clone, Default)]
@@ -41,31 +41,15 @@ impl Proximity {
         }
     }
 
-    /// `compute` for up to `SMALL` agents (the paper's mall has 14): the positions padded into
-    /// fixed-size arrays, so that each agent's row of tests has a trip count the compiler knows
+    /// `compute` for up to `SMALL` agents (the paper's mall has 14): the positions padded to a
+    /// fixed-size array, so that each agent's row of tests has a trip count the compiler knows
     /// and vectorises; the result is the same list as `compute_any`'s.
     fn compute_small(&mut self, pos: &[Vec2], active: &[bool], radius: f32) {
-        // Padding and inactive agents sit far away, never close to an active agent, and the
-        // mask drops their pairs with one another.
-        let (mut xs, mut ys) = ([FAR; SMALL], [FAR; SMALL]);
-        let mut active_mask = 0u32;
-        for (i, (p, &on)) in pos.iter().zip(active).enumerate() {
-            if on {
-                xs[i] = p.x;
-                ys[i] = p.y;
-                active_mask |= 1 << i;
-            }
-        }
-        let mut rows = [0u32; SMALL];
-        later_close_rows(&xs, &ys, pos.len(), radius * radius, &mut rows);
-        // Four rows to a word, so that walking the set bits ends a loop (and mispredicts its
-        // exit) once per four agents rather than once per agent.
+        let mut padded = [Vec2::new(FAR, FAR); SMALL];
+        padded[..pos.len()].copy_from_slice(pos);
+        let active_mask = active.iter().enumerate().fold(0u32, |mask, (i, &on)| mask | (on as u32) << i);
         let mut words = [0u64; SMALL / 4];
-        for a in 0..pos.len() {
-            // All ones when `a` is active, none when not: an inactive agent has no pairs.
-            let later = rows[a] & active_mask & 0u32.wrapping_sub((active_mask >> a) & 1);
-            words[a / 4] |= (later as u64) << (16 * (a % 4));
-        }
+        close_words(&padded, pos.len(), radius * radius, active_mask, &mut words);
         self.pairs.clear();
         for (w, &word) in words.iter().enumerate() {
             let mut bits = word;
@@ -116,34 +100,48 @@ impl Proximity {
     }
 }
 
-/// For the first `n` of `SMALL` lanes: bit `b` of `rows[a]` is set when `b > a` and lanes `a`
-/// and `b` are closer than `sqrt(radius2)`. Bits of lanes at or before `a` are clear.
-fn later_close_rows(xs: &[f32; SMALL], ys: &[f32; SMALL], n: usize, radius2: f32, rows: &mut [u32; SMALL]) {
+/// The close pairs of the first `n` of `SMALL` agents, four agents' rows to a word: bit
+/// `16·(a % 4) + b` of `words[a / 4]` is set when `a < b`, both are in `active_mask` and they
+/// are closer than `sqrt(radius2)`. Four rows to a word, so that walking the set bits ends a
+/// loop (and mispredicts its exit) once per four agents rather than once per agent.
+fn close_words(
+    padded: &[Vec2; SMALL],
+    n: usize,
+    radius2: f32,
+    active_mask: u32,
+    words: &mut [u64; SMALL / 4],
+) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: SSE2 is part of the x86_64 baseline: every x86_64 CPU has these instructions.
     unsafe {
-        later_close_rows_sse2(xs, ys, n, radius2, rows)
+        close_words_sse2(padded, n, radius2, active_mask, words)
     }
     #[cfg(not(target_arch = "x86_64"))]
-    later_close_rows_scalar(xs, ys, n, radius2, rows)
+    close_words_scalar(padded, n, radius2, active_mask, words)
 }
 
-/// The portable reference for `later_close_rows` (and its implementation off x86_64).
+/// Agent `a`'s bits of `close_words`, from its row of distance tests `row` (bit `b` set when
+/// `b` is close): only later, active agents, and none at all for an inactive `a`.
+fn later_active(row: u32, a: usize, active_mask: u32) -> u64 {
+    (row & (!0u32 << a << 1) & active_mask & 0u32.wrapping_sub((active_mask >> a) & 1)) as u64
+}
+
+/// The portable reference for `close_words` (and its implementation off x86_64).
 #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
-fn later_close_rows_scalar(
-    xs: &[f32; SMALL],
-    ys: &[f32; SMALL],
+fn close_words_scalar(
+    padded: &[Vec2; SMALL],
     n: usize,
     radius2: f32,
-    rows: &mut [u32; SMALL],
+    active_mask: u32,
+    words: &mut [u64; SMALL / 4],
 ) {
     for a in 0..n {
         let mut row = 0u32;
-        for b in a + 1..SMALL {
-            let (dx, dy) = (xs[b] - xs[a], ys[b] - ys[a]);
+        for (b, p) in padded.iter().enumerate() {
+            let (dx, dy) = (p.x - padded[a].x, p.y - padded[a].y);
             row |= ((dx * dx + dy * dy < radius2) as u32) << b;
         }
-        rows[a] = row;
+        words[a / 4] |= later_active(row, a, active_mask) << (16 * (a % 4));
     }
 }
 
@@ -151,30 +149,55 @@ fn later_close_rows_scalar(
 /// `movmskps`, and this is twice as fast (`cargo bench -p bodyguard-actor`).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "sse2")]
-fn later_close_rows_sse2(
-    xs: &[f32; SMALL],
-    ys: &[f32; SMALL],
+fn close_words_sse2(
+    padded: &[Vec2; SMALL],
     n: usize,
     radius2: f32,
-    rows: &mut [u32; SMALL],
+    active_mask: u32,
+    words: &mut [u64; SMALL / 4],
 ) {
     use std::arch::x86_64::*;
-    let quad = |v: &[f32; SMALL], q: usize| _mm_setr_ps(v[4 * q], v[4 * q + 1], v[4 * q + 2], v[4 * q + 3]);
-    let xq: [__m128; SMALL / 4] = std::array::from_fn(|q| quad(xs, q));
-    let yq: [__m128; SMALL / 4] = std::array::from_fn(|q| quad(ys, q));
-    let r2 = _mm_set1_ps(radius2);
-    for a in 0..n {
-        let (xa, ya) = (_mm_set1_ps(xs[a]), _mm_set1_ps(ys[a]));
-        let mut row = 0u32;
-        // Every quad, with a trip count the compiler unrolls: skipping the quads wholly at or
-        // before `a` saves arithmetic but varies the trip count from row to row.
-        for q in 0..SMALL / 4 {
-            let (dx, dy) = (_mm_sub_ps(xq[q], xa), _mm_sub_ps(yq[q], ya));
-            let d2 = _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy));
-            row |= (_mm_movemask_ps(_mm_cmplt_ps(d2, r2)) as u32) << (4 * q);
-        }
-        rows[a] = row & (!0u32 << a << 1);
+    // Two loads of `[x, y, x, y]` and two shuffles give a quad's xs and its ys.
+    let (mut xq, mut yq) = ([_mm_setzero_ps(); SMALL / 4], [_mm_setzero_ps(); SMALL / 4]);
+    let two = |i: usize| _mm_setr_ps(padded[i].x, padded[i].y, padded[i + 1].x, padded[i + 1].y);
+    for q in 0..SMALL / 4 {
+        let (lo, hi) = (two(4 * q), two(4 * q + 2));
+        xq[q] = _mm_shuffle_ps::<0b10_00_10_00>(lo, hi);
+        yq[q] = _mm_shuffle_ps::<0b11_01_11_01>(lo, hi);
     }
+    let r2 = _mm_set1_ps(radius2);
+    // Row `a` needs the lanes after `a` only, so the quads before its own can be skipped. Rows
+    // go in blocks of four, one word each, that share their first quad: within a block the
+    // quad loop has a trip count the compiler knows (and unrolls), where one per row would vary
+    // from row to row.
+    #[target_feature(enable = "sse2")]
+    #[allow(clippy::needless_range_loop)] // `a` also places the row's bits in the word
+    fn block<const FIRST: usize>(
+        quads: (&[__m128; SMALL / 4], &[__m128; SMALL / 4]),
+        padded: &[Vec2; SMALL],
+        n: usize,
+        r2: __m128,
+        active_mask: u32,
+    ) -> u64 {
+        let (xq, yq) = quads;
+        let mut word = 0u64;
+        for a in 4 * FIRST..n.min(4 * FIRST + 4) {
+            let (xa, ya) = (_mm_set1_ps(padded[a].x), _mm_set1_ps(padded[a].y));
+            let mut row = 0u32;
+            for q in FIRST..SMALL / 4 {
+                let (dx, dy) = (_mm_sub_ps(xq[q], xa), _mm_sub_ps(yq[q], ya));
+                let d2 = _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy));
+                row |= (_mm_movemask_ps(_mm_cmplt_ps(d2, r2)) as u32) << (4 * q);
+            }
+            word |= later_active(row, a, active_mask) << (16 * (a - 4 * FIRST));
+        }
+        word
+    }
+    let quads = (&xq, &yq);
+    words[0] = block::<0>(quads, padded, n, r2, active_mask);
+    words[1] = block::<1>(quads, padded, n, r2, active_mask);
+    words[2] = block::<2>(quads, padded, n, r2, active_mask);
+    words[3] = block::<3>(quads, padded, n, r2, active_mask);
 }
 
 #[cfg(test)]
@@ -231,19 +254,19 @@ mod tests {
     }
 
     #[test]
-    fn the_simd_rows_match_the_scalar_rows() {
+    fn the_simd_words_match_the_scalar_words() {
         use rand::{Rng as _, SeedableRng};
         let mut rng = crate::rng::Rng::seed_from_u64(3);
         for n in [1, 4, 5, 14, SMALL] {
             for _ in 0..200 {
-                let (mut xs, mut ys) = ([FAR; SMALL], [FAR; SMALL]);
-                for i in 0..n {
-                    xs[i] = rng.random_range(-1.0..1.0);
-                    ys[i] = rng.random_range(-1.0..1.0);
+                let mut padded = [Vec2::new(FAR, FAR); SMALL];
+                for p in &mut padded[..n] {
+                    *p = Vec2::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
                 }
-                let (mut simd, mut scalar) = ([0; SMALL], [0; SMALL]);
-                later_close_rows(&xs, &ys, n, 0.16, &mut simd);
-                later_close_rows_scalar(&xs, &ys, n, 0.16, &mut scalar);
+                let active_mask = rng.random::<u32>() | rng.random::<u32>();
+                let (mut simd, mut scalar) = ([0; SMALL / 4], [0; SMALL / 4]);
+                close_words(&padded, n, 0.16, active_mask, &mut simd);
+                close_words_scalar(&padded, n, 0.16, active_mask, &mut scalar);
                 assert_eq!(simd, scalar);
             }
         }

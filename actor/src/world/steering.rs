@@ -7,7 +7,7 @@ use super::proximity::ClosePair;
 use super::{lanes, Vec2};
 use proto::config::{Bystander, CrowdProtocol, Physics, Vip};
 use std::hint::select_unpredictable;
-use wide::{f32x4, CmpGt};
+use wide::{f32x4, CmpGt, CmpLe, CmpLt};
 
 /// The force that makes the next velocity equal `v_pref`: `u = m·(v_pref − (1 − damping)·v)/dt`,
 /// clipped to `max_force` in norm.
@@ -118,6 +118,23 @@ pub fn errand_intents(pos: &[Vec2], errands: &[Errand], dt: f32, intents: &mut [
     }
     if n % 2 == 1 {
         intents[n - 1] = errands[n - 1].intent(pos[n - 1], dt);
+    }
+}
+
+/// Whether each bystander is within `radius` of its errand's target (`arrived[b]`), two per
+/// instruction; the same bits as `(pos[b] − target).norm() <= radius`.
+pub fn arrivals(pos: &[Vec2], errands: &[Errand], radius: f32, arrived: &mut Vec<bool>) {
+    let n = errands.len();
+    arrived.resize(n, false);
+    let radius4 = f32x4::splat(radius);
+    let pairs = pos[..n].as_chunks::<2>().0.iter().zip(errands.as_chunks::<2>().0);
+    for ((p, e), out) in pairs.zip(arrived.as_chunks_mut::<2>().0) {
+        let to = lanes::load(p) - lanes::load(&[e[0].target, e[1].target]);
+        let within = lanes::norm_squared(to).sqrt().cmp_le(radius4).move_mask();
+        *out = [within & 1 != 0, within & 4 != 0];
+    }
+    if n % 2 == 1 {
+        arrived[n - 1] = (pos[n - 1] - errands[n - 1].target).norm() <= radius;
     }
 }
 
@@ -315,6 +332,22 @@ pub fn confine(pos: &mut Vec2, vel: &mut Vec2, half: f32) {
             pos[axis] = -half;
             vel[axis] = vel[axis].max(0.0);
         }
+    }
+}
+
+/// `confine` for every agent, two per instruction: each coordinate is clamped on its own, so
+/// the lanes need no pairing at all. Selects, not branches: who touches a wall is a coin toss.
+pub fn confine_all(pos: &mut [Vec2], vel: &mut [Vec2], half: f32) {
+    let n = pos.len();
+    let (high, low, zero) = (f32x4::splat(half), f32x4::splat(-half), f32x4::ZERO);
+    for (p, v) in pos.as_chunks_mut::<2>().0.iter_mut().zip(vel[..n].as_chunks_mut::<2>().0) {
+        let (x, w) = (lanes::load(p), lanes::load(v));
+        let (over, under) = (x.cmp_gt(high), x.cmp_lt(low));
+        lanes::store(over.blend(high, under.blend(low, x)), p);
+        lanes::store(over.blend(w.min(zero), under.blend(w.max(zero), w)), v);
+    }
+    if n % 2 == 1 {
+        confine(&mut pos[n - 1], &mut vel[n - 1], half);
     }
 }
 
