@@ -29,12 +29,32 @@ pub fn per_agent(s0: f32, s1: f32) -> f32x4 {
     f32x4::from([s0, s0, s1, s1])
 }
 
+/// `[y0, x0, y1, x1]`.
+#[inline]
+pub fn swap(v: f32x4) -> f32x4 {
+    let a = v.to_array();
+    f32x4::from([a[1], a[0], a[3], a[2]])
+}
+
+/// Each agent's first lane in both of its lanes, `[v0, v0, v2, v2]`.
+#[inline]
+pub fn first(v: f32x4) -> f32x4 {
+    let a = v.to_array();
+    f32x4::from([a[0], a[0], a[2], a[2]])
+}
+
+/// Each agent's `a.x·b.y − a.y·b.x`, in both of its lanes.
+#[inline]
+pub fn cross(a: f32x4, b: f32x4) -> f32x4 {
+    let t = a * swap(b);
+    first(t - swap(t))
+}
+
 /// Each agent's `x + y`, in both of its lanes. (The y lanes add `y + x`: IEEE addition
 /// commutes, so both lanes hold the same bits.)
 #[inline]
 pub fn sum_pairs(v: f32x4) -> f32x4 {
-    let a = v.to_array();
-    v + f32x4::from([a[1], a[0], a[3], a[2]])
+    v + swap(v)
 }
 
 /// Each agent's squared norm, `x² + y²`, in both of its lanes: the bits of

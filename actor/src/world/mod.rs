@@ -20,7 +20,7 @@ use crate::rng::{mix, Rng};
 use proto::config::Scenario;
 use rand::{Rng as _, SeedableRng};
 use std::sync::Arc;
-use steering::{Encounter, Errand, Intent, Neighbour};
+use steering::{Encounter, Errand, Intent};
 use threat::StepThreat;
 use timing::{Stage, StageTimes};
 
@@ -347,17 +347,16 @@ impl World {
             &mut self.encounters,
         );
         self.v_pref[0] = self.intents[0].velocity() * vip_factor;
-        for me in 1..=nb {
-            let met =
-                self.encounters[me].nearest_ahead().map(|j| Neighbour { pos: self.pos[j], vel: self.vel[j] });
-            self.v_pref[me] = steering::bystander_preferred_velocity(
-                self.pos[me],
-                self.intents[me],
-                met,
-                &self.tuning,
-                &s.bystander,
-            );
-        }
+        steering::bystanders_preferred_velocities(
+            &self.pos,
+            &self.vel,
+            &self.intents,
+            &self.encounters,
+            1..=nb,
+            &self.tuning,
+            &s.bystander,
+            &mut self.v_pref,
+        );
         steering::steering_forces(
             &self.vel,
             &self.v_pref,

@@ -304,6 +304,86 @@ pub fn give_way(
     select_unpredictable(veers, veer, select_unpredictable(same_way, follow, crossing))
 }
 
+/// `give_way` for two bystanders at once (see `lanes`): `me`, `dir` and the neighbours' `pos`
+/// and `vel` as pairs, `speed` per agent. The same IEEE operations in the same order, so the
+/// same bits; lanes whose neighbour is a stand-in compute garbage the caller does not select.
+fn give_way_lanes(
+    me: f32x4,
+    dir: f32x4,
+    speed: f32x4,
+    other_pos: f32x4,
+    other_vel: f32x4,
+    tuning: &CrowdTuning,
+    params: &Bystander,
+) -> f32x4 {
+    let splat = f32x4::splat;
+    let other_speed = lanes::norm_squared(other_vel).sqrt();
+    let heading = other_vel / other_speed;
+    let alignment = lanes::sum_pairs(heading * dir);
+    let (sin, cos) = tuning.veer;
+    let veer = (dir * splat(cos) + lanes::swap(dir) * f32x4::from([sin, -sin, sin, -sin])) * speed;
+    let follow = dir * speed.min(other_speed * alignment);
+    let rel = other_pos - me;
+    let denom = lanes::cross(dir, heading);
+    let s = lanes::cross(rel, heading) / denom;
+    let u = lanes::cross(rel, dir) / denom;
+    let zero = f32x4::ZERO;
+    let i_yield = denom.abs().cmp_gt(splat(1e-6)) & s.cmp_gt(zero) & u.cmp_gt(zero) & u.cmp_lt(s);
+    let crossing = dir * i_yield.blend(speed * splat(params.yield_speed_factor), speed);
+    let same_way = alignment.cmp_gt(splat(std::f32::consts::FRAC_1_SQRT_2));
+    let veers = other_speed.cmp_lt(splat(1e-3)) | alignment.cmp_lt(splat(-std::f32::consts::FRAC_1_SQRT_2));
+    veers.blend(veer, same_way.blend(follow, crossing))
+}
+
+/// `bystander_preferred_velocity` of every bystander (agents `bystanders`) into `v_pref`, each
+/// meeting its encounter, two per instruction: every pair computes `give_way` and selects it
+/// where the bystander walks and met someone, where one branch per bystander would be a coin
+/// toss. The same bits as `bystander_preferred_velocity`.
+#[allow(clippy::too_many_arguments)]
+pub fn bystanders_preferred_velocities(
+    pos: &[Vec2],
+    vel: &[Vec2],
+    intents: &[Intent],
+    encounters: &[Encounter],
+    bystanders: std::ops::RangeInclusive<usize>,
+    tuning: &CrowdTuning,
+    params: &Bystander,
+    v_pref: &mut [Vec2],
+) {
+    let (first, last) = (*bystanders.start(), *bystanders.end());
+    let keep_right = params.protocol == CrowdProtocol::KeepRight;
+    let mut me = first;
+    while me < last {
+        let pair = [me, me + 1];
+        let [i0, i1] = pair.map(|i| intents[i]);
+        let met = pair.map(|i| encounters[i].nearest_ahead());
+        // A bystander who met no one stands in as its own neighbour: the lanes compute
+        // nonsense for it, and the select below takes its intent instead.
+        let [o0, o1] = [0, 1].map(|k| met[k].unwrap_or(pair[k]));
+        let gives_way = [0, 1].map(|k| keep_right & met[k].is_some() & [i0, i1][k].walking());
+        let dir = lanes::load(&[i0.dir, i1.dir]);
+        let speed = lanes::per_agent(i0.speed, i1.speed);
+        let yielding = give_way_lanes(
+            lanes::load(&[pos[me], pos[me + 1]]),
+            dir,
+            speed,
+            lanes::load(&[pos[o0], pos[o1]]),
+            lanes::load(&[vel[o0], vel[o1]]),
+            tuning,
+            params,
+        );
+        let lane_mask = |on: bool| f32::from_bits(0u32.wrapping_sub(on as u32));
+        let mask = lanes::per_agent(lane_mask(gives_way[0]), lane_mask(gives_way[1]));
+        let v = mask.blend(yielding, dir * speed).to_array();
+        (v_pref[me], v_pref[me + 1]) = (Vec2::new(v[0], v[1]), Vec2::new(v[2], v[3]));
+        me += 2;
+    }
+    if me == last {
+        let met = encounters[me].nearest_ahead().map(|j| Neighbour { pos: pos[j], vel: vel[j] });
+        v_pref[me] = bystander_preferred_velocity(pos[me], intents[me], met, tuning, params);
+    }
+}
+
 /// A bystander's preferred velocity: its intent, adjusted to whom it meets under the protocol.
 #[inline]
 pub fn bystander_preferred_velocity(
@@ -497,6 +577,54 @@ mod tests {
                     steering_force(vel[i], v_pref[i], &physics, max_force),
                     "agent {i} of {n}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn batched_preferred_velocities_match_one_at_a_time() {
+        use rand::{Rng as _, SeedableRng};
+        let mut rng = crate::rng::Rng::seed_from_u64(14);
+        for protocol in [CrowdProtocol::KeepRight, CrowdProtocol::None] {
+            let params = Bystander { protocol, ..Bystander::default() };
+            for n in [2, 3, 6, 11] {
+                for _ in 0..100 {
+                    let pos: Vec<Vec2> = (0..n).map(|_| random_vec(&mut rng, 1.0)).collect();
+                    // Some stand still: a neighbour's heading is then 0/0.
+                    let vel: Vec<Vec2> =
+                        (0..n).map(|i| random_vec(&mut rng, 0.5) * (i % 4 != 1) as u8 as f32).collect();
+                    let intents: Vec<Intent> = (0..n)
+                        .map(|i| match i % 5 {
+                            0 => Intent::STILL,
+                            _ => Intent::toward(pos[i], random_vec(&mut rng, 1.0), 0.4, 0.1),
+                        })
+                        .collect();
+                    let encounters: Vec<Encounter> = (0..n)
+                        .map(|i| match rng.random_range(0..3) {
+                            0 => Encounter::default(),
+                            _ => Encounter { key: Encounter::candidate((i + 1 + i % 2) % n, 0.01) },
+                        })
+                        .collect();
+                    let mut v_pref = vec![Vec2::new(9.0, 9.0); n];
+                    bystanders_preferred_velocities(
+                        &pos,
+                        &vel,
+                        &intents,
+                        &encounters,
+                        1..=n - 1,
+                        &tuning(),
+                        &params,
+                        &mut v_pref,
+                    );
+                    for me in 1..n {
+                        let met =
+                            encounters[me].nearest_ahead().map(|j| Neighbour { pos: pos[j], vel: vel[j] });
+                        let want =
+                            bystander_preferred_velocity(pos[me], intents[me], met, &tuning(), &params);
+                        assert_eq!(v_pref[me], want, "bystander {me} of {n}");
+                    }
+                    assert_eq!(v_pref[0], Vec2::new(9.0, 9.0), "outside the range: untouched");
+                }
             }
         }
     }
