@@ -3,10 +3,11 @@
 //! scalars (a norm, a limit) are carried duplicated, `[s0, s0, s1, s1]`, so that they scale
 //! both coordinates of their agent lane by lane.
 //!
-//! The stages that are plain arithmetic per agent (steering forces, intents, integration) run
-//! two agents per instruction this way instead of gathering agents into lanes one coordinate
-//! at a time; the gathers cost as much as the arithmetic they fed. Every operation is the
-//! IEEE operation of the one-agent formula in the same order, so the results are the same bits.
+//! The per-agent arithmetic (steering forces, intents, arrivals, give-way, integration,
+//! confinement, the scripted bodyguards' driving) runs two agents per instruction this way
+//! instead of gathering agents into lanes one coordinate at a time; the gathers cost as much as
+//! the arithmetic they fed. Every operation is the IEEE operation of the one-agent formula in
+//! the same order, so the results are the same bits.
 
 use super::Vec2;
 use wide::f32x4;
