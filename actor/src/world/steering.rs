@@ -582,6 +582,37 @@ mod tests {
     }
 
     #[test]
+    fn batched_confinement_and_arrivals_match_one_at_a_time() {
+        use rand::SeedableRng;
+        let mut rng = crate::rng::Rng::seed_from_u64(16);
+        for n in [1, 2, 5, 10] {
+            // Positions up to 1.2 from the centre of a mall whose inner half-size is 0.95:
+            // some agents are past one wall or two.
+            let pos: Vec<Vec2> = (0..n).map(|_| random_vec(&mut rng, 1.2)).collect();
+            let vel: Vec<Vec2> = (0..n).map(|_| random_vec(&mut rng, 0.5)).collect();
+            let (mut p, mut v) = (pos.clone(), vel.clone());
+            confine_all(&mut p, &mut v, 0.95);
+            for i in 0..n {
+                let (mut p1, mut v1) = (pos[i], vel[i]);
+                confine(&mut p1, &mut v1, 0.95);
+                assert_eq!((p[i], v[i]), (p1, v1), "agent {i} of {n}");
+            }
+            let errands: Vec<Errand> = (0..n)
+                .map(|b| Errand {
+                    store: 0,
+                    target: pos[b] + random_vec(&mut rng, 0.2),
+                    speed: 0.3,
+                    dwell_left: 0,
+                })
+                .collect();
+            let mut arrived = Vec::new();
+            arrivals(&pos, &errands, 0.1, &mut arrived);
+            let want: Vec<bool> = (0..n).map(|b| (pos[b] - errands[b].target).norm() <= 0.1).collect();
+            assert_eq!(arrived, want, "{n} bystanders");
+        }
+    }
+
+    #[test]
     fn batched_preferred_velocities_match_one_at_a_time() {
         use rand::{Rng as _, SeedableRng};
         let mut rng = crate::rng::Rng::seed_from_u64(14);
