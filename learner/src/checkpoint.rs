@@ -13,6 +13,7 @@
 //! one would have. Files are written beside the target and renamed over it, so a crash while
 //! saving leaves the previous checkpoint whole.
 
+use crate::maddpg::stack::Nets;
 use crate::maddpg::{Maddpg, MaddpgConfig};
 use crate::replay::ReplayBuffer;
 use anyhow::{anyhow, bail, ensure, Context as _};
@@ -54,7 +55,7 @@ pub fn save(
         "checkpoint: the config given is not the one the learner was built from"
     );
     let mut tensors: Vec<(String, Blob)> = Vec::new();
-    for (role, nets) in [("actor", &learner.actors), ("critic", &learner.critics)] {
+    for (role, nets) in roles(learner) {
         for (part, flat) in [
             ("online", &nets.online),
             ("target", &nets.target),
@@ -93,6 +94,7 @@ pub fn save(
         ("rounds".to_string(), learner.rounds.to_string()),
         ("actor_adam_step".to_string(), learner.actors.adam.step.to_string()),
         ("critic_adam_step".to_string(), learner.critics.adam.step.to_string()),
+        ("twin_critic_adam_step".to_string(), learner.twin.as_ref().map_or(0, |t| t.adam.step).to_string()),
         ("replay_inserted".to_string(), replay.inserted.to_string()),
         ("episodes".to_string(), episodes.to_string()),
     ]);
@@ -145,7 +147,7 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
     let config = Config::parse(field("config")?).map_err(|e| anyhow!("its config: {}", e.0))?;
     let mut learner = Maddpg::from_config(&config, device)?;
     tch::no_grad(|| -> anyhow::Result<()> {
-        for (role, nets) in [("actor", &learner.actors), ("critic", &learner.critics)] {
+        for (role, nets) in roles(&learner) {
             for (part, flat) in [
                 ("online", &nets.online),
                 ("target", &nets.target),
@@ -165,6 +167,9 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
     learner.rounds = number("rounds")?;
     learner.actors.adam.step = number("actor_adam_step")? as i64;
     learner.critics.adam.step = number("critic_adam_step")? as i64;
+    if let Some(twin) = &mut learner.twin {
+        twin.adam.step = number("twin_critic_adam_step")? as i64;
+    }
 
     let hp = learner.config();
     let (a, o, u) = (config.scenario.bodyguards, config.scenario.obs_dim(), config.scenario.act_dim());
@@ -193,6 +198,13 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
     }
     let episodes = number("episodes")?;
     Ok(Checkpoint { config, learner, replay, replay_restored, episodes })
+}
+
+/// The learner's networks by checkpoint name.
+fn roles(learner: &Maddpg) -> Vec<(&'static str, &Nets)> {
+    let mut roles = vec![("actor", &learner.actors), ("critic", &learner.critics)];
+    roles.extend(learner.twin.as_ref().map(|t| ("twin_critic", t)));
+    roles
 }
 
 /// Tensor `key` as f32 values, checked to have `shape`.
@@ -267,9 +279,9 @@ mod tests {
     }
 
     fn parameters(learner: &Maddpg) -> Vec<Tensor> {
-        [&learner.actors, &learner.critics]
+        roles(learner)
             .iter()
-            .flat_map(|n| [n.online.copy(), n.target.copy(), n.adam.m.copy(), n.adam.v.copy()])
+            .flat_map(|(_, n)| [n.online.copy(), n.target.copy(), n.adam.m.copy(), n.adam.v.copy()])
             .collect()
     }
 
@@ -284,8 +296,22 @@ mod tests {
     /// A run stopped after 3 rounds and resumed makes the same next 3 updates as one that never stopped.
     #[test]
     fn resumed_run_makes_the_same_updates_as_an_uninterrupted_one() {
-        let config = config();
-        let dir = std::env::temp_dir().join(format!("bodyguard-checkpoint-{}", std::process::id()));
+        resumes_exactly(config(), "reference");
+    }
+
+    /// The same with every lever beyond the reference on (twin critics are a third network).
+    #[test]
+    fn resumed_run_with_every_lever_makes_the_same_updates() {
+        let mut config = config();
+        for key in ["reward_heads", "share_parameters", "twin_critics"] {
+            config.maddpg.insert(key.into(), toml::Value::Boolean(true));
+        }
+        config.maddpg.insert("train_threat_weight".into(), toml::Value::Float(2.0));
+        resumes_exactly(config, "levers");
+    }
+
+    fn resumes_exactly(config: Config, name: &str) {
+        let dir = std::env::temp_dir().join(format!("bodyguard-checkpoint-{name}-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         for with_replay in [true, false] {
             let replay = filled_replay(&config, 300);

@@ -20,7 +20,7 @@
 //!   differently).
 
 use anyhow::{anyhow, ensure};
-use proto::config::{Config, Scenario, MOVE_CHOICES};
+use proto::config::{Config, Reward, Scenario, MOVE_CHOICES};
 use proto::wire::{Layer, MlpWeights, PolicyWeights};
 use rand::{RngCore as _, SeedableRng as _};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -29,9 +29,11 @@ use std::time::{Duration, Instant};
 use tch::{Device, Kind, Tensor};
 
 use crate::replay::{Batch, ReplayBuffer};
+use blocking::ThreatGeometry;
 use stack::{backward, forward, Input, Layout, Nets, Stacking};
 
-mod stack;
+mod blocking;
+pub(crate) mod stack;
 #[cfg(test)]
 mod tests;
 
@@ -87,6 +89,45 @@ pub struct MaddpgConfig {
     pub logits_l2: f64,
     /// Gumbel-softmax temperature. (default: 1.0)
     pub gumbel_temperature: f64,
+
+    // Beyond the reference (each off by default; `configs/mall.toml` says which it turns on).
+    /// Critics with one output per reward term, each with its own TD target: the team's threat
+    /// term (`−threat_t`, the same for every bodyguard, small and sparse) and the bodyguard's
+    /// own term (ring `D_i` and speaking `p_i`, dense). The policy ascends their sum, so the
+    /// objective is unchanged; what changes is that the threat term's value is no longer
+    /// fitted inside the ring term's much larger error. (default: false)
+    pub reward_heads: bool,
+    /// One actor and one critic for the whole team (the bodyguards are identical): each network
+    /// trains on every bodyguard's samples, three times the data per network. Kept as tied
+    /// copies on the agent axis of the stack, updated with the mean of the agents' gradients.
+    /// A shared global critic reads the team starting from the bodyguard it values (agent i
+    /// sees `o_i, o_{i+1}, …` cyclically, actions likewise), so its own ring term always sits
+    /// in the same inputs; the actor needs nothing (its observation is relative to itself).
+    /// (default: false)
+    pub share_parameters: bool,
+    /// Weight of the threat term in the reward the learner trains on. The judge stays the
+    /// paper's reward (`[scenario.reward]`): this only reshapes what is optimised, as the
+    /// authors' code did (`−2·threat`). (default: 1)
+    pub train_threat_weight: f64,
+    /// Weight of the ring term `D_i` in the reward the learner trains on (the authors' code:
+    /// 0.5). (default: 1)
+    pub train_ring_weight: f64,
+    /// Twin critics (TD3's clipped double Q, as MATD3 does it for MADDPG): a second critic per
+    /// agent, trained on the same target, which is taken from whichever of the two target
+    /// critics values the next step lower. The actor follows the first critic. Counters the
+    /// critic's overestimation. (default: false)
+    pub twin_critics: bool,
+    /// Weight of each bodyguard's own share of the protection in the reward it trains on: how
+    /// much higher the residual threat would be without its disc (`blocking.rs`, a difference
+    /// reward), added to its own term. The team threat is mostly what bystanders do on their
+    /// own; this is the part one bodyguard's position changes, without that noise. (default: 0)
+    pub train_blocking_weight: f64,
+    /// The learning rate falls linearly from `lr` to `lr_final` over the first
+    /// `lr_decay_rounds` rounds, then stays there: large steps find the ring, small ones refine
+    /// what is worth a few hundredths per step. 0 rounds: constant `lr`. (default: 0)
+    pub lr_decay_rounds: u64,
+    /// Where the decay ends. (default: 0.001)
+    pub lr_final: f64,
 }
 
 impl Default for MaddpgConfig {
@@ -107,6 +148,14 @@ impl Default for MaddpgConfig {
             grad_clip: 0.5,
             logits_l2: 1e-3,
             gumbel_temperature: 1.0,
+            reward_heads: false,
+            share_parameters: false,
+            train_threat_weight: 1.0,
+            train_ring_weight: 1.0,
+            twin_critics: false,
+            train_blocking_weight: 0.0,
+            lr_decay_rounds: 0,
+            lr_final: 0.001,
         }
     }
 }
@@ -123,9 +172,21 @@ impl MaddpgConfig {
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
-        let positive = [("lr", self.lr), ("adam_eps", self.adam_eps), ("grad_clip", self.grad_clip)];
+        let positive = [
+            ("lr", self.lr),
+            ("lr_final", self.lr_final),
+            ("adam_eps", self.adam_eps),
+            ("grad_clip", self.grad_clip),
+        ];
         for (key, v) in positive.into_iter().chain([("gumbel_temperature", self.gumbel_temperature)]) {
             ensure!(v.is_finite() && v > 0.0, "maddpg.{key} must be a positive number, got {v}");
+        }
+        for (key, v) in [
+            ("train_threat_weight", self.train_threat_weight),
+            ("train_ring_weight", self.train_ring_weight),
+            ("train_blocking_weight", self.train_blocking_weight),
+        ] {
+            ensure!(v.is_finite() && v >= 0.0, "maddpg.{key} must be zero or positive, got {v}");
         }
         for (key, v) in [("adam_betas[0]", self.adam_betas[0]), ("adam_betas[1]", self.adam_betas[1])] {
             ensure!((0.0..1.0).contains(&v), "maddpg.{key} must be in [0, 1), got {v}");
@@ -199,9 +260,15 @@ pub struct Maddpg {
     pub(crate) act_dim: usize,
     /// Soft one-hot groups of an action: movement choices, then utterance symbols.
     action_groups: Vec<i64>,
+    /// The paper's reward, to split a stored reward into its terms (`reward_terms`).
+    pub(crate) reward: Reward,
+    /// What `train_blocking_weight` needs to redo the threat from an observation.
+    geometry: ThreatGeometry,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
+    /// The second critics, with `twin_critics`.
+    pub(crate) twin: Option<Nets>,
     pub(crate) rounds: u64,
     /// Batch slices of the stack (see `Stacking`); `None` picks them from the thread count.
     pub(crate) slices: Option<i64>,
@@ -227,7 +294,10 @@ impl Maddpg {
             CriticKind::Global => (agents * obs_dim, agents * act_dim),
             CriticKind::Local => (obs_dim, act_dim),
         };
-        let critic_layout = Layout::mlp(agents, &[("obs", obs_in), ("act", act_in)], &hp.critic_hidden, 1);
+        let critic_inputs = [("obs", obs_in), ("act", act_in)];
+        let heads = if hp.reward_heads { 2 } else { 1 };
+        let critic_layout = Layout::mlp(agents, &critic_inputs, &hp.critic_hidden, heads);
+        let twin = hp.twin_critics.then(|| Nets::new(critic_layout.clone(), &mut init, hp, device));
         let critics = Nets::new(critic_layout, &mut init, hp, device);
         Ok(Maddpg {
             hp: hp.clone(),
@@ -235,9 +305,12 @@ impl Maddpg {
             agents,
             act_dim,
             action_groups: vec![MOVE_CHOICES as i64, (act_dim - MOVE_CHOICES) as i64],
+            reward: scenario.reward.clone(),
+            geometry: ThreatGeometry::new(scenario),
             device,
             actors,
             critics,
+            twin,
             rounds: 0,
             slices: None,
             timings: Timings::default(),
@@ -301,6 +374,12 @@ impl Maddpg {
     /// the actors' own.
     pub(crate) fn update_with_noise(&mut self, batch: &Batch, uniforms: &[f32]) -> RoundStats {
         let hp = self.hp.clone();
+        let lr = self.learning_rate();
+        for nets in
+            [Some(&mut self.actors), Some(&mut self.critics), self.twin.as_mut()].into_iter().flatten()
+        {
+            nets.adam.lr = lr;
+        }
         let (a, b, u) = (self.agents as i64, batch.obs.size()[0], self.act_dim as i64);
         let st = match self.slices {
             Some(slices) => Stacking::sliced(a, b, slices),
@@ -316,7 +395,8 @@ impl Maddpg {
         let noise = -(-Tensor::from_slice(uniforms).to_device(self.device).view([2, a, u, b]).log()).log();
         // Each agent's own observation and action, `[S·A, dim, B/S]` (see `Stacking`).
         let (obs, act) = (st.per_agent(&batch.obs), st.per_agent(&batch.act));
-        let reward = st.per_agent(&batch.rew.unsqueeze(-1));
+        let reward = st.per_agent(&self.training_reward(batch));
+        let view = self.team_view();
         let not_done = st.per_agent(&(1.0f64 - &batch.done).view([b, 1, 1]).expand([b, a, 1], false));
 
         // Critic target, no gradient: y_i = r_i + γ(1 − done)·Q'_i(o', a'_1..a'_N), with the
@@ -325,31 +405,36 @@ impl Maddpg {
         let next_logits =
             forward(&self.actors.target_views, vec![Input::Own(next_obs.shallow_clone())], &st).out;
         let next_act = self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0)));
-        let next_inputs = match hp.critic {
-            CriticKind::Global => {
-                vec![Input::Shared(st.shared(&batch.next_obs)), Input::Shared(st.join(&next_act))]
-            }
-            CriticKind::Local => vec![Input::Own(next_obs), Input::Own(next_act)],
-        };
-        let y = reward + hp.gamma * not_done * forward(&self.critics.target_views, next_inputs, &st).out;
+        let next_inputs =
+            || vec![view.input(&st, Some(&batch.next_obs), &next_obs), view.input(&st, None, &next_act)];
+        let mut next_q = forward(&self.critics.target_views, next_inputs(), &st).out;
+        if let Some(twin) = &self.twin {
+            // The pessimistic target critic, chosen per sample on its whole Q (all heads).
+            let other = forward(&twin.target_views, next_inputs(), &st).out;
+            let sum = |q: &Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
+            next_q = other.where_self(&sum(&other).lt_tensor(&sum(&next_q)), &next_q);
+        }
+        let y = reward + hp.gamma * not_done * next_q;
         timings.critic_target = lap();
 
         // Critic: minimise mean((Q_i(o, a_1..a_N) − y_i)²), a_j the batch's actions.
-        let critic_inputs = |act: Input| match hp.critic {
-            CriticKind::Global => vec![Input::Shared(st.shared(&batch.obs)), act],
-            CriticKind::Local => vec![Input::Own(obs.shallow_clone()), act],
-        };
-        let batch_act = match hp.critic {
-            CriticKind::Global => Input::Shared(st.shared(&batch.act)),
-            CriticKind::Local => Input::Own(act.shallow_clone()),
-        };
-        let pass = forward(&self.critics.views, critic_inputs(batch_act), &st);
+        let critic_inputs =
+            || vec![view.input(&st, Some(&batch.obs), &obs), view.input(&st, Some(&batch.act), &act)];
+        let pass = forward(&self.critics.views, critic_inputs(), &st);
         let td = &pass.out - &y;
-        let critic_loss = st.agent_mean(&td.square());
-        let q_mean = st.agent_mean(&pass.out);
+        // Summed over heads: the loss of each head, and Q itself, is the sum of its terms'.
+        let heads = pass.out.size()[1] as f64;
+        let critic_loss = st.agent_mean(&td.square()) * heads;
+        let q_mean = st.agent_mean(&pass.out) * heads;
         let (grads, _) = backward(&self.critics.views, &pass, td * (2.0 / b as f64), &st, true, None);
         timings.critic_forward_backward = lap();
         self.critics.apply(&grads, hp.grad_clip);
+        if let Some(twin) = &mut self.twin {
+            let pass = forward(&twin.views, critic_inputs(), &st);
+            let (grads, _) =
+                backward(&twin.views, &pass, (&pass.out - &y) * (2.0 / b as f64), &st, true, None);
+            twin.apply(&grads, hp.grad_clip);
+        }
         timings.critic_step = lap();
 
         // Actor: a_i = gumbel_softmax(actor_i(o_i)), the other agents' actions from the batch;
@@ -360,17 +445,23 @@ impl Maddpg {
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
         let (inputs, own_input) = match hp.critic {
             // Q_i's first layer on (…, a_i, …) is its first layer on the batch's joint action
-            // plus W_i·(a_i − a_i^batch), W_i being the columns that read agent i's action.
+            // plus W_i·(a_i − a_i^batch), W_i being the columns that read agent i's action
+            // (a rotated critic reads its own agent's action first).
             CriticKind::Global => {
-                critic_params.insert(2, own_action_columns(&critic_params[1], a, u));
-                let mut inputs = critic_inputs(Input::Shared(st.shared(&batch.act)));
+                let mut inputs = critic_inputs();
+                let own_columns = if view == TeamView::Rotated {
+                    critic_params[1].narrow(2, 0, u).contiguous()
+                } else {
+                    own_action_columns(&critic_params[1], a, u)
+                };
+                critic_params.insert(2, own_columns);
                 inputs.push(Input::Own(&own - &act));
                 (inputs, 2)
             }
-            CriticKind::Local => (critic_inputs(Input::Own(own.shallow_clone())), 1),
+            CriticKind::Local => (vec![Input::Own(obs.shallow_clone()), Input::Own(own.shallow_clone())], 1),
         };
         let q_pass = forward(&critic_params, inputs, &st);
-        let actor_loss = -st.agent_mean(&q_pass.out) + hp.logits_l2 * st.agent_mean(&logits.square());
+        let actor_loss = -st.agent_mean(&q_pass.out) * heads + hp.logits_l2 * st.agent_mean(&logits.square());
         let d_q = q_pass.out.full_like(-1.0 / b as f64);
         let d_own = backward(&critic_params, &q_pass, d_q, &st, false, Some(own_input)).1.expect("asked for");
         let d_logits =
@@ -383,6 +474,9 @@ impl Maddpg {
         // The targets follow the online networks.
         self.actors.polyak(hp.tau);
         self.critics.polyak(hp.tau);
+        if let Some(twin) = &mut self.twin {
+            twin.polyak(hp.tau);
+        }
         timings.target_update = lap();
 
         self.rounds += 1;
@@ -395,6 +489,76 @@ impl Maddpg {
             actor_loss: stats[n..2 * n].to_vec(),
             q_mean: stats[2 * n..].to_vec(),
         }
+    }
+
+    /// This round's learning rate (`lr_decay_rounds`).
+    pub fn learning_rate(&self) -> f64 {
+        let hp = &self.hp;
+        if hp.lr_decay_rounds == 0 {
+            return hp.lr;
+        }
+        let done = (self.rounds as f64 / hp.lr_decay_rounds as f64).min(1.0);
+        hp.lr + (hp.lr_final - hp.lr) * done
+    }
+
+    fn team_view(&self) -> TeamView {
+        match self.hp.critic {
+            CriticKind::Local => TeamView::Own,
+            // One network serves every bodyguard: it must find its own agent in the same inputs.
+            CriticKind::Global if self.hp.share_parameters => TeamView::Rotated,
+            CriticKind::Global => TeamView::Joint,
+        }
+    }
+
+    /// Every critic's Q of the team's `obs` and `act` (`[B, A, obs_dim]`, `[B, A, act_dim]`),
+    /// `[B, A, heads]`.
+    pub fn q_values(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        let (a, b) = (self.agents as i64, obs.size()[0]);
+        let st = Stacking::unsliced(a, b);
+        let (obs, act) = (obs.to_device(self.device), act.to_device(self.device));
+        let view = self.team_view();
+        let inputs = vec![
+            view.input(&st, Some(&obs), &st.per_agent(&obs)),
+            view.input(&st, Some(&act), &st.per_agent(&act)),
+        ];
+        tch::no_grad(|| {
+            forward(&self.critics.views, inputs, &st).out.permute([2, 0, 1]).to_device(Device::Cpu)
+        })
+    }
+
+    /// Observation size of one bodyguard.
+    pub fn obs_dim(&self) -> usize {
+        self.actors.layout.tensors[0].1[2] as usize
+    }
+
+    /// The reward the critics learn, `[B, A, heads]`: the stored reward as it is, or split
+    /// into its terms and reweighted (`reward_heads`, `train_*_weight`).
+    fn training_reward(&self, batch: &Batch) -> Tensor {
+        let hp = &self.hp;
+        let reweighted =
+            hp.train_threat_weight != 1.0 || hp.train_ring_weight != 1.0 || hp.train_blocking_weight != 0.0;
+        if !hp.reward_heads && !reweighted {
+            return batch.rew.unsqueeze(-1);
+        }
+        let (threat, own) = self.training_terms(batch);
+        if hp.reward_heads {
+            Tensor::stack(&[threat, own], 2)
+        } else {
+            (threat + own).unsqueeze(-1)
+        }
+    }
+
+    /// The trained reward's two terms, `[B, A]` each: the team's (`train_threat_weight` times
+    /// the threat term) and the bodyguard's own (ring, speaking, and its share of the blocking).
+    pub(crate) fn training_terms(&self, batch: &Batch) -> (Tensor, Tensor) {
+        let hp = &self.hp;
+        let (threat, ring, speak) = reward_terms(batch, &self.reward);
+        let mut own = ring * hp.train_ring_weight + speak;
+        if hp.train_blocking_weight != 0.0 {
+            let (with, without) = self.geometry.threat_with_and_without(&batch.next_obs);
+            own += (without - with) * hp.train_blocking_weight;
+        }
+        (threat * hp.train_threat_weight, own)
     }
 
     /// `softmax((logits + g)/T)`, separately over the movement choices and the utterance
@@ -447,6 +611,46 @@ impl Maddpg {
             })
             .collect();
         PolicyWeights { version, agents }
+    }
+}
+
+/// A stored reward `r_i = −w·threat_t + D_i + p_i` split into its terms, each `[B, A]`: the
+/// team's `−w·threat_t`, the ring term `D_i` and the speaking term `p_i`. `D_i` is recomputed
+/// from the next observation (its "own position − VIP position", where the world measured the
+/// ring after the step) and `p_i` from the action's utterance, both as `world::reward` does;
+/// the threat term is what remains. This keeps the wire format one reward per bodyguard.
+pub(crate) fn reward_terms(batch: &Batch, reward: &Reward) -> (Tensor, Tensor, Tensor) {
+    let offset = actor::world::observe::OWN_MINUS_VIP as i64;
+    let distance =
+        batch.next_obs.narrow(2, offset, 2).square().sum_dim_intlist(&[2i64][..], false, Kind::Float).sqrt();
+    let inside = distance.ge(reward.ring_min as f64).logical_and(&distance.le(reward.ring_max as f64));
+    let ring = inside.to_kind(Kind::Float) - 1.0;
+    let speak = (batch.act.select(2, MOVE_CHOICES as i64) - 1.0) * reward.speak_penalty as f64;
+    let threat = &batch.rew - &ring - &speak;
+    (threat, ring, speak)
+}
+
+/// What a critic reads of the team.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TeamView {
+    /// A local critic: its own agent only.
+    Own,
+    /// Every agent, in agent order.
+    Joint,
+    /// Every agent from the one it values on, cyclically (`Stacking::rotate`).
+    Rotated,
+}
+
+impl TeamView {
+    /// A critic's layer-0 input for one team quantity (observations or actions), given in the
+    /// stack layout `[S·A, f, B/S]` and, where the caller has it, sample-major `[B, A, f]`
+    /// (which the joint view reads without a copy).
+    fn input(self, st: &Stacking, sample_major: Option<&Tensor>, stacked: &Tensor) -> Input {
+        match self {
+            TeamView::Own => Input::Own(stacked.shallow_clone()),
+            TeamView::Rotated => Input::Own(st.rotate(stacked)),
+            TeamView::Joint => Input::Shared(sample_major.map_or_else(|| st.join(stacked), |t| st.shared(t))),
+        }
     }
 }
 

@@ -15,6 +15,9 @@
 
 use super::Vec2;
 
+/// Where "own position − VIP position" sits: the learner reads the ring term off it.
+pub const OWN_MINUS_VIP: usize = 2;
+
 pub fn obs_dim(guards: usize, nearest: usize, dim_c: usize) -> usize {
     8 + 2 * (guards - 1) + 4 * nearest + dim_c * (guards - 1)
 }

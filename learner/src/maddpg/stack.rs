@@ -131,6 +131,15 @@ impl Stacking {
         t.view([self.slices, -1, self.width])
     }
 
+    /// Each agent's `[S·A, f, B/S]` → every agent's features from agent i's on, cyclically,
+    /// `[S·A, A·f, B/S]`: entry `s·A + i` holds agents `i, i+1, …, i−1` (a copy).
+    pub(crate) fn rotate(&self, t: &Tensor) -> Tensor {
+        let (a, f) = (self.agents, t.size()[1]);
+        let order: Vec<i64> = (0..a).flat_map(|i| (0..a).map(move |k| (i + k) % a)).collect();
+        let order = Tensor::from_slice(&order).to_device(t.device());
+        t.view([self.slices, a, f, self.width]).index_select(1, &order).view([-1, a * f, self.width])
+    }
+
     /// Agent-major `[A, f, B]` → `[S·A, f, B/S]`.
     pub(crate) fn columns(&self, t: &Tensor) -> Tensor {
         let f = t.size()[1];
@@ -263,6 +272,9 @@ pub(crate) struct Nets {
     pub(crate) target: Tensor,
     pub(crate) target_views: Vec<Tensor>,
     pub(crate) adam: Adam,
+    /// One network for every agent (`share_parameters`): the agents' copies start equal and
+    /// take the same step, the mean of their gradients, so they stay equal bit for bit.
+    shared: bool,
 }
 
 impl Nets {
@@ -274,18 +286,33 @@ impl Nets {
     ) -> Nets {
         let online = Tensor::from_slice(&layout.init(rng)).to_device(device);
         let views = layout.views(&online);
+        let shared = hp.share_parameters;
+        if shared {
+            tch::no_grad(|| {
+                for view in &views {
+                    let first = view.narrow(0, 0, 1).copy();
+                    view.shallow_clone().copy_(&first.expand_as(view));
+                }
+            });
+        }
         // The targets start as copies of the online networks (the reference's initial τ = 1 update).
         let target = online.copy();
         let target_views = layout.views(&target);
         let adam = Adam::new(&online, hp);
-        Nets { layout, online, views, target, target_views, adam }
+        Nets { layout, online, views, target, target_views, adam, shared }
     }
 
     /// One optimiser step: each agent's gradient of each reference variable clipped to norm
     /// `max_norm` (TF's `clip_by_norm`, `g · c / max(‖g‖, c)`, which the reference applies per
     /// variable), then Adam.
     pub(crate) fn apply(&mut self, grads: &[Tensor], max_norm: f64) {
-        let per_agent: Vec<Tensor> = grads.iter().map(|g| g.flatten(1, -1)).collect();
+        let mut per_agent: Vec<Tensor> = grads.iter().map(|g| g.flatten(1, -1)).collect();
+        if self.shared {
+            // The gradient of the shared network under the mean of the agents' losses.
+            for g in &mut per_agent {
+                *g = g.mean_dim(&[0i64][..], true, Kind::Float).expand_as(g);
+            }
+        }
         let mut clipped = Vec::with_capacity(grads.len());
         for group in &self.layout.clip_groups {
             let squares = per_agent[group.clone()]
@@ -312,7 +339,7 @@ pub(crate) struct Adam {
     pub(crate) m: Tensor,
     pub(crate) v: Tensor,
     pub(crate) step: i64,
-    lr: f64,
+    pub(crate) lr: f64,
     betas: [f64; 2],
     eps: f64,
 }

@@ -46,11 +46,14 @@ struct Agent {
 
 /// Agent `i`'s networks out of the stacked learner, the critic's first layer re-joined.
 fn unstack(learner: &Maddpg, i: i64) -> Agent {
+    // The critic's first layer is one weight per input (observation, action, and a shared
+    // critic's index), joined back into one matrix over their concatenation.
+    let inputs = learner.critics.layout.tensors.iter().filter(|t| t.0.starts_with("0.weight")).count();
     let take = |views: &[Tensor], joined: bool| -> Vec<Tensor> {
         let mut out: Vec<Tensor> = views.iter().map(|v| v.get(i).copy()).collect();
         if joined {
-            let w0 = Tensor::cat(&[&out[0], &out[1]], 1);
-            out.splice(0..2, [w0]);
+            let w0 = Tensor::cat(&out[..inputs], 1);
+            out.splice(0..inputs, [w0]);
         }
         out.into_iter().enumerate().map(|(k, t)| if k % 2 == 1 { t.view(-1) } else { t }).collect()
     };
@@ -277,4 +280,206 @@ fn exported_weights_run_the_same_in_the_actor_crate() {
     for (k, (r, t)) in rust.iter().zip(&tch_logits).enumerate() {
         assert!((r - t).abs() <= 1e-5 * r.abs().max(1.0), "logit {k}: actor crate {r}, learner {t}");
     }
+}
+
+/// The round with `share_parameters` and `reward_heads`, by autograd: one actor and one critic
+/// for the team, trained on the mean of the bodyguards' losses; a global critic reads the team
+/// starting from the bodyguard it values, and has one output per reward term.
+fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &MaddpgConfig, reward: &Reward) {
+    let (b, n, u) = (batch.obs.size()[0], batch.obs.size()[1], batch.act.size()[2]);
+    let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
+    let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
+        CriticKind::Global => {
+            let from_i: Vec<i64> = (0..n).map(|k| (i + k) % n).collect();
+            let obs = obs.index_select(1, &Tensor::from_slice(&from_i)).reshape([b, -1]);
+            let act: Vec<&Tensor> = from_i.iter().map(|&k| &act[k as usize]).collect();
+            Tensor::cat(&[obs, Tensor::cat(&act, 1)], 1)
+        }
+        CriticKind::Local => Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1),
+    };
+    let (threat, ring, speak) = reward_terms(batch, reward);
+    let rewards = Tensor::stack(&[threat * hp.train_threat_weight, ring * hp.train_ring_weight + speak], 2);
+    let batch_act: Vec<Tensor> = (0..n).map(|j| batch.act.select(1, j)).collect();
+    let next_act: Vec<Tensor> = (0..n)
+        .map(|j| {
+            tch::no_grad(|| {
+                gumbel_softmax(
+                    &mlp(&agent.target_actor, &batch.next_obs.select(1, j)),
+                    &g.get(0).get(j).transpose(0, 1),
+                    hp.gumbel_temperature,
+                )
+            })
+        })
+        .collect();
+    agent.step += 1;
+    let critic: Vec<Tensor> = agent.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+    let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+    for i in 0..n {
+        let y = tch::no_grad(|| {
+            let next_q = mlp(&agent.target_critic, &critic_input(i, &batch.next_obs, &next_act));
+            rewards.select(1, i) + hp.gamma * (1.0f64 - &batch.done).unsqueeze(1) * next_q
+        });
+        let q = mlp(&critic, &critic_input(i, &batch.obs, &batch_act));
+        loss +=
+            (q - y).square().sum_dim_intlist(&[1i64][..], false, Kind::Float).mean(Kind::Float) / n as f64;
+    }
+    let grads = Tensor::run_backward(&[loss], &critic, false, false);
+    let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
+    adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
+    let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+    let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+    for i in 0..n {
+        let logits = mlp(&actor, &batch.obs.select(1, i));
+        let own = gumbel_softmax(&logits, &g.get(1).get(i).transpose(0, 1), hp.gumbel_temperature);
+        let mut act: Vec<Tensor> = batch_act.iter().map(Tensor::shallow_clone).collect();
+        act[i as usize] = own;
+        let q = mlp(&agent.critic, &critic_input(i, &batch.obs, &act)).sum_dim_intlist(
+            &[1i64][..],
+            false,
+            Kind::Float,
+        );
+        loss += (-q.mean(Kind::Float) + hp.logits_l2 * logits.square().mean(Kind::Float)) / n as f64;
+    }
+    let grads = Tensor::run_backward(&[loss], &actor, false, false);
+    adam_step(&mut agent.actor, &grads, actor_state, agent.step, hp);
+    tch::no_grad(|| {
+        for (t, p) in agent
+            .target_actor
+            .iter_mut()
+            .zip(&agent.actor)
+            .chain(agent.target_critic.iter_mut().zip(&agent.critic))
+        {
+            *t = &*t * (1.0 - hp.tau) + p * hp.tau;
+        }
+    });
+}
+
+fn shared_matches_naive(critic: CriticKind, slices: i64) {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig {
+        critic,
+        share_parameters: true,
+        reward_heads: true,
+        train_threat_weight: 2.0,
+        train_ring_weight: 0.5,
+        // Adam's first step is lr·g/(|g| + ε): for a unit that is dead on the whole batch, g is
+        // rounding noise of order 1e-9 and ε = 1e-8 would turn that noise into steps of ±lr,
+        // different in the two computations. A larger ε keeps the comparison about the maths.
+        adam_eps: 1e-3,
+        ..MaddpgConfig::default()
+    };
+    let mut learner = Maddpg::new(&hp, &scenario, 12, Device::Cpu).unwrap();
+    learner.slices = Some(slices);
+    let mut naive = unstack(&learner, 0);
+    let b = 64;
+    for round in 0..4 {
+        let batch = random_batch(b, &scenario, 300 + round);
+        let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 400 + round);
+        tch::no_grad(|| learner.update_with_noise(&batch, &noise));
+        naive_shared_round(&mut naive, &batch, &noise, &hp, &scenario.reward);
+    }
+    for i in 0..scenario.bodyguards as i64 {
+        let stacked = unstack(&learner, i);
+        for (what, got, want) in [
+            ("actor", &stacked.actor, &naive.actor),
+            ("critic", &stacked.critic, &naive.critic),
+            ("target actor", &stacked.target_actor, &naive.target_actor),
+            ("target critic", &stacked.target_critic, &naive.target_critic),
+        ] {
+            let diff = max_difference(got, want);
+
+            assert!(
+                diff < 1e-5,
+                "{critic:?} shared critic, {slices} slices: agent {i}'s {what} differs by {diff}"
+            );
+        }
+    }
+}
+
+#[test]
+fn shared_global_round_with_reward_heads_equals_naive_shared_round() {
+    shared_matches_naive(CriticKind::Global, 2);
+}
+
+#[test]
+fn shared_local_round_with_reward_heads_equals_naive_shared_round() {
+    shared_matches_naive(CriticKind::Local, 2);
+}
+
+/// The reward split recovers the world's terms: on real rollouts every bodyguard's threat
+/// term is the team's one residual threat, and the ring term counts the violations.
+#[test]
+fn reward_terms_recover_the_worlds_threat_and_ring_terms() {
+    use actor::experience::BatchBuilder;
+    use actor::rollout::Rollout;
+    use actor::vec_env::VecEnv;
+    let scenario = std::sync::Arc::new(paper_scenario());
+    let config = Config { scenario: (*scenario).clone(), ..Config::default() };
+    let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 8, 5, true));
+    let mut policy = actor::policy::PolicySpec::Random.build(&config, 9).unwrap();
+    let mut builder = BatchBuilder::new("test", &rollout);
+    let mut violations = 0u64;
+    for _ in 0..60 {
+        rollout.step(policy.as_mut());
+        violations += (0..8).map(|e| rollout.envs().report(e).ring_violations as u64).sum::<u64>();
+        builder.record(&rollout, 0);
+    }
+    let wire = builder.take(0, 0);
+    let mut replay = ReplayBuffer::new(wire.len(), 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
+    replay.insert_batch(&wire).unwrap();
+    let everything = Batch {
+        obs: Tensor::from_slice(&replay.obs).view([wire.len() as i64, 3, -1]),
+        act: Tensor::from_slice(&replay.act).view([wire.len() as i64, 3, -1]),
+        rew: Tensor::from_slice(&replay.rew).view([wire.len() as i64, 3]),
+        next_obs: Tensor::from_slice(&replay.next_obs).view([wire.len() as i64, 3, -1]),
+        done: Tensor::from_slice(&replay.done),
+    };
+    let (threat, ring, speak) = reward_terms(&everything, &scenario.reward);
+    let spread = f64::try_from((&threat - threat.select(1, 0).unsqueeze(1)).abs().max()).unwrap();
+    assert!(spread < 1e-6, "bodyguards' threat terms differ by {spread}");
+    let max_threat = f64::try_from(threat.max()).unwrap();
+    let min_threat = f64::try_from(threat.min()).unwrap();
+    assert!(max_threat <= 1e-6 && min_threat >= -1.0 - 1e-6, "threat term outside [-1, 0]");
+    assert!(min_threat < -1e-3, "no step of the rollout was threatened: the test proves nothing");
+    let counted = f64::try_from(-ring.sum(Kind::Float)).unwrap();
+    assert_eq!(counted as u64, violations);
+    assert!(f64::try_from(speak.min()).unwrap() < 0.0, "the random team never spoke");
+}
+
+/// The threat redone from each bodyguard's observation is the world's own: the threat term of
+/// the reward, on real rollouts, for every bodyguard's view.
+#[test]
+fn the_threat_from_an_observation_is_the_worlds() {
+    use actor::experience::BatchBuilder;
+    use actor::rollout::Rollout;
+    use actor::vec_env::VecEnv;
+    let scenario = std::sync::Arc::new(paper_scenario());
+    let config = Config { scenario: (*scenario).clone(), ..Config::default() };
+    let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 16, 3, true));
+    let mut policy = actor::policy::PolicySpec::ThreatVector.build(&config, 9).unwrap();
+    let mut builder = BatchBuilder::new("test", &rollout);
+    for _ in 0..100 {
+        rollout.step(policy.as_mut());
+        builder.record(&rollout, 0);
+    }
+    let wire = builder.take(0, 0);
+    let n = wire.len() as i64;
+    let mut replay = ReplayBuffer::new(wire.len(), 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
+    replay.insert_batch(&wire).unwrap();
+    let batch = Batch {
+        obs: Tensor::from_slice(&replay.obs).view([n, 3, -1]),
+        act: Tensor::from_slice(&replay.act).view([n, 3, -1]),
+        rew: Tensor::from_slice(&replay.rew).view([n, 3]),
+        next_obs: Tensor::from_slice(&replay.next_obs).view([n, 3, -1]),
+        done: Tensor::from_slice(&replay.done),
+    };
+    let (threat, _, _) = reward_terms(&batch, &scenario.reward);
+    let (with, without) = blocking::ThreatGeometry::new(&scenario).threat_with_and_without(&batch.next_obs);
+    let error = (&with + &threat).abs();
+    let close = f64::try_from(error.le(1e-4).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+    assert!(close > 0.999, "only {close} of the bodyguard-steps agree with the world's threat");
+    let shares = &without - &with;
+    assert!(f64::try_from(shares.min()).unwrap() >= -1e-6, "a bodyguard's share of the blocking is negative");
+    let helped = f64::try_from(shares.gt(1e-3).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+    assert!(helped > 0.05, "threat-vector's bodyguards blocked on only {helped} of their steps");
 }
