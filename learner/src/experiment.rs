@@ -1,10 +1,16 @@
-//! `learner experiment`: the paper's question answered with figures. MADDPG and DDPG are each
-//! trained for several seeds (in-process: deterministic, and the fastest way on one machine),
-//! every trained team and every scripted baseline plays the same fixed evaluation episodes,
-//! and `docs/RESULTS.md` is written with the table, the training curves, an episode of each
-//! algorithm, and a measure of the trained behaviour.
+//! `learner experiment`: the paper's question answered with figures. Every *arm* (a learner
+//! configuration) is trained for several seeds in-process (deterministic, and the fastest way on
+//! one machine), every trained team and every scripted baseline plays the same fixed evaluation
+//! episodes, and `docs/RESULTS.md` is written (`experiment/page.rs`).
+//!
+//! The arms: the best learner (`--config`, `configs/mall.toml`) as MADDPG and as DDPG (the
+//! same learner with a local critic: the paper's comparison on equal terms), the reference
+//! MADDPG and DDPG (`--reference`), the authors' reward weighting (`--authors`), and one
+//! ablation per lever: the best MADDPG with that lever set back to the reference's value.
 
-use crate::report::{self, baselines, Curve, EvalTable};
+use crate::critic_check::{self, CriticCheck};
+use crate::maddpg::MaddpgConfig;
+use crate::report::{self, baselines};
 use crate::run_log::{self, LogRow};
 use crate::settings::LearnerSettings;
 use crate::trainer::Trainer;
@@ -14,16 +20,24 @@ use actor::policy::PolicySpec;
 use actor::world::EpisodeStats;
 use plotters::style::RGBColor;
 use proto::config::Config;
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
+
+mod page;
 
 /// What an experiment runs.
 #[derive(Debug, Clone)]
 pub struct Plan {
+    /// The best learner: its MADDPG and DDPG arms, and the ablations.
     pub config_path: PathBuf,
+    /// The reference learner (Lowe et al.'s hyperparameters), if compared.
+    pub reference_path: Option<PathBuf>,
+    /// The authors' reward weighting, if compared.
+    pub authors_path: Option<PathBuf>,
+    /// Train one ablation per lever of the best learner.
+    pub ablations: bool,
     pub seeds: Vec<u64>,
-    /// Training episodes per run (default: the config's).
+    /// Training episodes per run (default: each config's).
     pub episodes: Option<u64>,
     pub eval_episodes: u64,
     /// The evaluation seed: distinct from the training seeds.
@@ -36,118 +50,241 @@ pub struct Plan {
     pub command: String,
 }
 
-/// One algorithm's trained runs.
-struct Algorithm {
-    name: &'static str,
-    critic: &'static str,
-    colour: RGBColor,
-    runs: Vec<Run>,
+/// The learner's departures from the reference, each named and listed by the `[maddpg]` keys
+/// that make it (keys that only make sense together are one lever). An ablation removes the
+/// lever's keys, which puts them back to the reference defaults.
+pub const LEVERS: &[(&str, &[&str])] = &[
+    ("reward heads", &["reward_heads"]),
+    ("parameter sharing", &["share_parameters"]),
+    ("reweighted training reward", &["train_threat_weight", "train_ring_weight"]),
+    ("learning rate", &["lr"]),
+    ("update rate", &["env_steps_per_round"]),
+    ("batch size", &["batch_size"]),
+    ("critic width", &["critic_hidden"]),
+    ("exploration temperature", &["gumbel_temperature"]),
+    ("target step", &["tau"]),
+];
+
+/// What an arm is, for the page's sections.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Role {
+    Best,
+    Reference,
+    Authors,
+    Ablation,
 }
 
-struct Run {
-    seed: u64,
-    dir: PathBuf,
-    episodes: Vec<EpisodeStats>,
-    log: Vec<LogRow>,
-    seconds: f64,
+/// One learner configuration and its trained runs.
+pub(crate) struct Arm {
+    pub(crate) name: String,
+    pub(crate) role: Role,
+    /// One line: what differs from the best MADDPG.
+    pub(crate) what: String,
+    pub(crate) config: Config,
+    pub(crate) colour: RGBColor,
+    pub(crate) runs: Vec<Run>,
+    /// Mean over the seeds' runs.
+    pub(crate) behaviour: Option<Behaviour>,
+    /// The first seed's critic against Monte-Carlo returns.
+    pub(crate) critic: Option<CriticCheck>,
+}
+
+pub(crate) struct Run {
+    pub(crate) seed: u64,
+    pub(crate) dir: PathBuf,
+    /// Evaluation episodes in episode order (paired across arms: episode k is one world).
+    pub(crate) episodes: Vec<EpisodeStats>,
+    pub(crate) log: Vec<LogRow>,
+    pub(crate) seconds: f64,
+}
+
+impl Arm {
+    /// Pooled over every seed's evaluation episodes.
+    pub(crate) fn pooled(&self) -> EvalSummary {
+        let all: Vec<EpisodeStats> = self.runs.iter().flat_map(|r| r.episodes.iter().copied()).collect();
+        EvalSummary::of(&self.name, 0, &all)
+    }
+}
+
+/// Everything the page shows besides the arms.
+pub(crate) struct Scripted {
+    pub(crate) table: Vec<(String, EvalSummary, Vec<EpisodeStats>)>,
+    pub(crate) behaviours: Vec<(String, Behaviour)>,
 }
 
 /// Runs the plan and writes the results file; returns its path.
 pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
     let base = Config::load(&plan.config_path)?;
-    let mut algorithms = vec![
-        Algorithm { name: "maddpg", critic: "global", colour: RGBColor(31, 119, 180), runs: vec![] },
-        Algorithm { name: "ddpg", critic: "local", colour: RGBColor(214, 39, 40), runs: vec![] },
-    ];
-    for algorithm in &mut algorithms {
+    let mut arms = arms(plan, &base)?;
+    let total = arms.len() * plan.seeds.len();
+    let mut done = 0;
+    let started = std::time::Instant::now();
+    for arm in &mut arms {
         for &seed in &plan.seeds {
-            let mut config = base.clone();
-            config.run.seed = seed;
-            if let Some(n) = plan.episodes {
-                config.run.episodes = n;
-            }
-            config.maddpg.insert("critic".into(), toml::Value::String(algorithm.critic.into()));
-            let dir = plan.runs_dir.join(format!("{}-seed{seed}", algorithm.name));
-            if dir.exists() {
-                std::fs::remove_dir_all(&dir)?;
-            }
-            tracing::info!("training {} seed {seed} into {}", algorithm.name, dir.display());
-            let started = std::time::Instant::now();
-            let settings = LearnerSettings::from_config(&config)?;
-            let mut trainer = Trainer::new(config.clone(), settings, &dir)?;
-            crate::in_process::train(&mut trainer, true, &AtomicBool::new(false))?;
-            trainer.checkpoint()?;
-            let policy = trainer.write_policy()?;
-            let seconds = started.elapsed().as_secs_f64();
-            let episodes = play_episodes(
-                &config,
-                &PolicySpec::Weights(policy),
-                plan.eval_episodes,
-                plan.eval_seed,
-                false,
-            )?;
-            let log = run_log::read(&trainer.run_dir.metrics())?;
-            algorithm.runs.push(Run { seed, dir, episodes, log, seconds });
+            let elapsed = started.elapsed().as_secs_f64();
+            let eta = if done > 0 { elapsed / done as f64 * (total - done) as f64 } else { f64::NAN };
+            eprintln!(
+                "experiment: run {}/{total}: {} seed {seed} ({elapsed:.0} s so far, ETA {eta:.0} s)",
+                done + 1,
+                arm.name
+            );
+            arm.runs.push(train_and_evaluate(plan, arm, seed)?);
+            done += 1;
+        }
+        let mut sum = Behaviour::default();
+        for r in &arm.runs {
+            let spec = PolicySpec::Weights(r.dir.join("policy.bin"));
+            let b = behaviour::measure(&arm.config, &spec, plan.eval_episodes, plan.eval_seed)?;
+            sum.threatened_steps += b.threatened_steps;
+            sum.angle_to_threat_deg += b.angle_to_threat_deg / arm.runs.len() as f64;
+            sum.threat_blocked += b.threat_blocked / arm.runs.len() as f64;
+            sum.guard_distance += b.guard_distance / arm.runs.len() as f64;
+        }
+        arm.behaviour = Some(sum);
+        if matches!(arm.role, Role::Best | Role::Reference) {
+            arm.critic = Some(critic_check::check(&arm.runs[0].dir, 200, plan.eval_seed + 1)?);
         }
     }
-    let mut scripted = EvalTable::default();
-    let mut behaviours: Vec<(String, Behaviour)> = Vec::new();
+    let mut scripted = Scripted { table: Vec::new(), behaviours: Vec::new() };
     for (name, spec) in baselines() {
-        scripted.policies.insert(
-            name.into(),
-            actor::eval::evaluate(&base, &spec, plan.eval_episodes, plan.eval_seed, false)?,
-        );
-        behaviours.push((name.into(), behaviour::measure(&base, &spec, plan.eval_episodes, plan.eval_seed)?));
+        let episodes = play_episodes(&base, &spec, plan.eval_episodes, plan.eval_seed, false)?;
+        scripted.table.push((name.into(), EvalSummary::of(name, plan.eval_seed, &episodes), episodes));
+        let b = behaviour::measure(&base, &spec, plan.eval_episodes, plan.eval_seed)?;
+        scripted.behaviours.push((name.into(), b));
     }
-    for a in &algorithms {
-        let policy = PolicySpec::Weights(a.runs[0].dir.join("policy.bin"));
-        behaviours.insert(
-            0,
-            (
-                format!("{} (seed {})", a.name, a.runs[0].seed),
-                behaviour::measure(&base, &policy, plan.eval_episodes, plan.eval_seed)?,
-            ),
-        );
-    }
-    behaviours.sort_by_key(|(n, _)| !(n.starts_with("maddpg") || n.starts_with("ddpg")));
-
     let pictures = plan.results.parent().unwrap_or(Path::new(".")).join("results");
     std::fs::create_dir_all(&pictures)?;
-    let curves_png = pictures.join("curves.png");
-    let curves: Vec<(String, Vec<LogRow>, RGBColor)> = algorithms
-        .iter()
-        .map(|a| {
-            (format!("{} (training, mean of {} seeds)", a.name, a.runs.len()), mean_log(&a.runs), a.colour)
-        })
-        .collect();
-    let curve_refs: Vec<Curve> = curves
-        .iter()
-        .map(|(label, rows, colour)| Curve { label: label.clone(), rows, colour: *colour })
-        .collect();
-    report::draw_curves(&curve_refs, &scripted, &curves_png)?;
-    let mut episode_pngs = Vec::new();
-    for a in &algorithms {
-        let png = pictures.join(format!("{}-episode.png", a.name));
-        let run_config = Config::load(&a.runs[0].dir.join("config.toml"))?;
-        report::render_episode(
-            &run_config,
-            &PolicySpec::Weights(a.runs[0].dir.join("policy.bin")),
-            plan.eval_seed,
-            &png,
-        )?;
-        episode_pngs.push((a.name, png));
-    }
-    let tv_png = pictures.join("threat-vector-episode.png");
-    report::render_episode(&base, &PolicySpec::ThreatVector, plan.eval_seed, &tv_png)?;
-
-    let text =
-        write_results(plan, &base, &algorithms, &scripted, &behaviours, &curves_png, &episode_pngs, &tv_png)?;
-    std::fs::write(&plan.results, text)?;
+    let figures = page::draw(plan, &base, &arms, &scripted, &pictures)?;
+    std::fs::write(&plan.results, page::write(plan, &base, &arms, &scripted, &figures)?)?;
     Ok(plan.results.clone())
 }
 
+/// The arms of the plan, untrained.
+fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
+    let with_critic = |config: &Config, critic: &str| {
+        let mut c = config.clone();
+        c.maddpg.insert("critic".into(), toml::Value::String(critic.into()));
+        c
+    };
+    let arm = |name: &str, role, what: &str, config: Config, colour| Arm {
+        name: name.into(),
+        role,
+        what: what.into(),
+        config,
+        colour,
+        runs: Vec::new(),
+        behaviour: None,
+        critic: None,
+    };
+    let mut arms = vec![
+        arm(
+            "maddpg",
+            Role::Best,
+            "the best learner, global critic",
+            with_critic(base, "global"),
+            RGBColor(31, 119, 180),
+        ),
+        arm(
+            "ddpg",
+            Role::Best,
+            "the best learner, local critic",
+            with_critic(base, "local"),
+            RGBColor(214, 39, 40),
+        ),
+    ];
+    if let Some(path) = &plan.reference_path {
+        let reference = Config::load(path)?;
+        let what = format!("`{}`, global critic", path.display());
+        arms.push(arm(
+            "maddpg-reference",
+            Role::Reference,
+            &what,
+            with_critic(&reference, "global"),
+            RGBColor(23, 190, 207),
+        ));
+        let what = format!("`{}`, local critic", path.display());
+        arms.push(arm(
+            "ddpg-reference",
+            Role::Reference,
+            &what,
+            with_critic(&reference, "local"),
+            RGBColor(255, 127, 14),
+        ));
+    }
+    if let Some(path) = &plan.authors_path {
+        let authors = Config::load(path)?;
+        let hp = MaddpgConfig::from_config(&authors)?;
+        let what = format!(
+            "`{}` (trained on threat ×{}, ring ×{}), global critic",
+            path.display(),
+            hp.train_threat_weight,
+            hp.train_ring_weight
+        );
+        arms.push(arm(
+            "maddpg-authors",
+            Role::Authors,
+            &what,
+            with_critic(&authors, "global"),
+            RGBColor(148, 103, 189),
+        ));
+    }
+    if plan.ablations {
+        for (lever, keys) in LEVERS {
+            if !keys.iter().any(|k| base.maddpg.contains_key(*k)) {
+                continue;
+            }
+            let mut config = with_critic(base, "global");
+            for k in *keys {
+                config.maddpg.remove(*k);
+            }
+            MaddpgConfig::from_config(&config)?;
+            let name = format!("maddpg without {lever}");
+            let what = format!("`{}` back to the reference", keys.join("`, `"));
+            arms.push(arm(&name, Role::Ablation, &what, config, RGBColor(127, 127, 127)));
+        }
+    }
+    Ok(arms)
+}
+
+/// Trains `arm` for `seed` and plays its policy on the evaluation episodes.
+fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64) -> anyhow::Result<Run> {
+    let mut config = arm.config.clone();
+    config.run.seed = seed;
+    if let Some(n) = plan.episodes {
+        config.run.episodes = n;
+    }
+    let slug: String = arm.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
+    let dir = plan.runs_dir.join(format!("{slug}-seed{seed}"));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    let started = std::time::Instant::now();
+    let settings = LearnerSettings::from_config(&config)?;
+    let mut trainer = Trainer::new(config.clone(), settings, &dir)?;
+    crate::in_process::train(&mut trainer, true, &AtomicBool::new(false))?;
+    trainer.checkpoint()?;
+    let policy = trainer.write_policy()?;
+    let seconds = started.elapsed().as_secs_f64();
+    let episodes =
+        play_episodes(&config, &PolicySpec::Weights(policy), plan.eval_episodes, plan.eval_seed, false)?;
+    let log = run_log::read(&trainer.run_dir.metrics())?;
+    Ok(Run { seed, dir, episodes, log, seconds })
+}
+
+/// The first evaluation-style seed from `from` on whose episode 0 a bystander comes close to the
+/// VIP with `circle` guarding (total threat of at least 3): the episode the pictures show.
+pub(crate) fn closing_in_seed(config: &Config, from: u64) -> anyhow::Result<u64> {
+    for seed in from..from + 200 {
+        let stats = play_episodes(config, &PolicySpec::Circle, 1, seed, false)?;
+        if stats[0].total_threat >= 3.0 && stats[0].contacts > 0 {
+            return Ok(seed);
+        }
+    }
+    Ok(from)
+}
+
 /// The log rows of several runs averaged row by row (rows align: same logging interval).
-fn mean_log(runs: &[Run]) -> Vec<LogRow> {
+pub(crate) fn mean_log(runs: &[Run]) -> Vec<LogRow> {
     let n = runs.iter().map(|r| r.log.len()).min().unwrap_or(0);
     (0..n)
         .map(|i| {
@@ -163,148 +300,7 @@ fn mean_log(runs: &[Run]) -> Vec<LogRow> {
         .collect()
 }
 
-/// Pooled over every seed's evaluation episodes.
-fn pooled(a: &Algorithm) -> EvalSummary {
-    let all: Vec<EpisodeStats> = a.runs.iter().flat_map(|r| r.episodes.iter().copied()).collect();
-    EvalSummary::of(a.name, 0, &all)
-}
-
-fn relative(path: &Path, from: &Path) -> String {
-    let base = from.parent().unwrap_or(Path::new("."));
-    path.strip_prefix(base).unwrap_or(path).display().to_string()
-}
-
-#[allow(clippy::too_many_arguments)]
-fn write_results(
-    plan: &Plan,
-    config: &Config,
-    algorithms: &[Algorithm],
-    scripted: &EvalTable,
-    behaviours: &[(String, Behaviour)],
-    curves_png: &Path,
-    episode_pngs: &[(&str, PathBuf)],
-    tv_png: &Path,
-) -> anyhow::Result<String> {
-    let mut out = String::new();
-    let seeds: Vec<String> = plan.seeds.iter().map(u64::to_string).collect();
-    writeln!(out, "# Results: MADDPG and DDPG bodyguards against the scripted baselines\n")?;
-    writeln!(
-        out,
-        "Scenario `{}` ({} bodyguards, {} bystanders, {} stores, {}-step episodes); {} training episodes per run; \
-         training seeds {}; every policy evaluated on the same {} episodes (evaluation seed {}).\n",
-        plan.config_path.display(),
-        config.scenario.bodyguards,
-        config.scenario.bystanders,
-        config.scenario.stores.len(),
-        config.scenario.episode_steps,
-        plan.episodes.unwrap_or(config.run.episodes),
-        seeds.join(", "),
-        plan.eval_episodes,
-        plan.eval_seed
-    )?;
-    writeln!(out, "Regenerate everything on this page with:\n\n```sh\n{}\n```\n", plan.command)?;
-    writeln!(out, "## Table\n")?;
-    writeln!(
-        out,
-        "Per episode, mean ± 95% CI; a trained algorithm's row pools its seeds' evaluation episodes.\n"
-    )?;
-    writeln!(out, "| policy | residual threat | total threat | ring violations | goal reached | return |")?;
-    writeln!(out, "| --- | --- | --- | --- | --- | --- |")?;
-    let cell = |m: &actor::eval::MetricSummary| format!("{:.3} ± {:.3}", m.mean, m.ci95);
-    let mut rows: Vec<(String, EvalSummary)> =
-        algorithms.iter().map(|a| (a.name.to_string(), pooled(a))).collect();
-    rows.extend(scripted.policies.iter().map(|(n, s)| (n.clone(), s.clone())));
-    for (name, s) in &rows {
-        writeln!(
-            out,
-            "| {name} | {} | {} | {} | {} | {} |",
-            cell(&s.residual_threat),
-            cell(&s.total_threat),
-            cell(&s.ring_violations),
-            cell(&s.goal_reached),
-            cell(&s.return_)
-        )?;
-    }
-    writeln!(
-        out,
-        "\nPer seed (mean residual threat over the evaluation episodes; training time in-process):\n"
-    )?;
-    writeln!(out, "| algorithm | seed | residual threat | ring violations | training time |")?;
-    writeln!(out, "| --- | --- | --- | --- | --- |")?;
-    for a in algorithms {
-        for r in &a.runs {
-            let s = EvalSummary::of(a.name, 0, &r.episodes);
-            writeln!(
-                out,
-                "| {} | {} | {} | {} | {:.0} s |",
-                a.name,
-                r.seed,
-                cell(&s.residual_threat),
-                cell(&s.ring_violations),
-                r.seconds
-            )?;
-        }
-    }
-    let best = scripted
-        .policies
-        .iter()
-        .min_by(|a, b| a.1.residual_threat.mean.total_cmp(&b.1.residual_threat.mean))
-        .map(|(n, s)| (n.clone(), s.residual_threat.mean))
-        .expect("baselines");
-    let maddpg = pooled(&algorithms[0]).residual_threat.mean;
-    let ddpg = pooled(&algorithms[1]).residual_threat.mean;
-    writeln!(out, "\n## Against the targets\n")?;
-    writeln!(
-        out,
-        "- Best scripted baseline on residual threat: `{}` at {:.3}. MADDPG: {:.3}, {:+.1}% relative to it (the goal is −30%).",
-        best.0,
-        best.1,
-        maddpg,
-        100.0 * (maddpg / best.1 - 1.0)
-    )?;
-    writeln!(
-        out,
-        "- MADDPG against DDPG: {maddpg:.3} vs {ddpg:.3} ({:+.1}%).\n",
-        100.0 * (maddpg / ddpg - 1.0)
-    )?;
-    writeln!(out, "## Training curves\n\n![training curves]({})\n", relative(curves_png, &plan.results))?;
-    writeln!(out, "## Episodes\n")?;
-    for (name, png) in episode_pngs {
-        writeln!(
-            out,
-            "{name} (seed {} run, evaluation episode 0):\n\n![{name} episode]({})\n",
-            plan.seeds[0],
-            relative(png, &plan.results)
-        )?;
-    }
-    writeln!(
-        out,
-        "threat-vector, the same episode:\n\n![threat-vector episode]({})\n",
-        relative(tv_png, &plan.results)
-    )?;
-    writeln!(out, "## Behaviour\n")?;
-    writeln!(
-        out,
-        "Measured on the evaluation episodes. *Angle to threat*: on steps where a bystander is within the safe distance, the angle \
-         seen from the VIP between the nearest bystander and the bodyguard closest to it in angle (evenly spread bodyguards that \
-         ignore the crowd average 30°). *Blocked*: how often that bystander's sight line is cut.\n"
-    )?;
-    writeln!(out, "| policy | angle to threat | threat blocked | bodyguard distance from VIP |")?;
-    writeln!(out, "| --- | --- | --- | --- |")?;
-    for (name, b) in behaviours {
-        writeln!(
-            out,
-            "| {name} | {:.1}° | {:.1}% | {:.3} |",
-            b.angle_to_threat_deg,
-            100.0 * b.threat_blocked,
-            b.guard_distance
-        )?;
-    }
-    // What was found while getting here is written by hand, kept beside the pictures, and
-    // included so that regenerating the page keeps it.
-    let notes = plan.results.parent().unwrap_or(Path::new(".")).join("results").join("notes.md");
-    if let Ok(text) = std::fs::read_to_string(&notes) {
-        writeln!(out, "\n{}", text.trim_end())?;
-    }
-    Ok(out)
+/// Renders `policy` on episode 0 of `seed` into `png`.
+pub(crate) fn picture(config: &Config, policy: &PolicySpec, seed: u64, png: &Path) -> anyhow::Result<()> {
+    report::render_episode(config, policy, seed, png)
 }

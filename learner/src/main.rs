@@ -5,7 +5,7 @@ use actor::cli;
 use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
-use learner::{bench, distributed, experiment, in_process, report, transport_bench, watch};
+use learner::{bench, critic_check, distributed, experiment, in_process, report, transport_bench, watch};
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -65,11 +65,22 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
-    /// Train MADDPG and DDPG for several seeds, evaluate them with every scripted baseline on
-    /// fixed episodes, and write the results page (docs/RESULTS.md and docs/results/).
+    /// Train MADDPG and DDPG (best and reference learners, the authors' weighting, one ablation
+    /// per lever) for several seeds, evaluate them with every scripted baseline on fixed
+    /// episodes, and write the results page (docs/RESULTS.md and docs/results/).
     Experiment {
+        /// The best learner.
         #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
+        /// The reference learner (Lowe et al.'s hyperparameters).
+        #[arg(long, default_value = "configs/mall-reference.toml")]
+        reference: PathBuf,
+        /// The authors' reward weighting.
+        #[arg(long, default_value = "configs/mall-authors.toml")]
+        authors: PathBuf,
+        /// Only the best learner's MADDPG and DDPG: no reference, authors or ablation arms.
+        #[arg(long)]
+        only_best: bool,
         /// Training seeds per algorithm: 1..=N.
         #[arg(long, default_value_t = 3)]
         seeds: u64,
@@ -88,6 +99,19 @@ enum Command {
         /// libtorch threads (default: one per core).
         #[arg(long)]
         threads: Option<usize>,
+    },
+    /// The trained critic against Monte-Carlo returns on held-out episodes, per reward term.
+    CriticCheck {
+        /// A run directory (its checkpoint).
+        #[arg(long)]
+        run_dir: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        episodes: u64,
+        /// Evaluation seed, distinct from the training seeds.
+        #[arg(long, default_value_t = 2000)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -221,6 +245,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         Command::Watch { run, until_done, connect } => watch::watch(&connect, &run, until_done)?,
         Command::Experiment {
             config,
+            reference,
+            authors,
+            only_best,
             seeds,
             episodes,
             eval_episodes,
@@ -239,6 +266,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             let command = command.replacen(&std::env::args().next().unwrap_or_default(), "learner", 1);
             let plan = experiment::Plan {
                 config_path: config,
+                reference_path: (!only_best).then_some(reference),
+                authors_path: (!only_best).then_some(authors),
+                ablations: !only_best,
                 seeds: (1..=seeds).collect(),
                 episodes,
                 eval_episodes,
@@ -249,6 +279,14 @@ fn run(args: Args) -> anyhow::Result<()> {
             };
             let written = experiment::run(&plan)?;
             eprintln!("wrote {}", written.display());
+        }
+        Command::CriticCheck { run_dir, episodes, seed, json } => {
+            let check = critic_check::check(&run_dir, episodes, seed)?;
+            if json {
+                println!("{}", serde_json::to_string(&check)?);
+            } else {
+                print!("{}", check.table());
+            }
         }
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");

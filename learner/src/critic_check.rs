@@ -1,0 +1,210 @@
+//! `learner critic-check`: does a trained critic know what the team's actions are worth? Its Q
+//! on held-out episodes against the discounted Monte-Carlo return, for the whole reward and for
+//! each of its terms: the team's threat term and each bodyguard's own term (ring and speaking).
+//!
+//! The episodes are played with the trained policy and its training exploration (Gumbel
+//! sampling), since that is the policy whose value the critic's target estimates. They run
+//! `tail` steps past the episode limit T so that the return of each of the first T steps is
+//! complete up to `γ^tail` (the learner bootstraps through truncation, so its Q of a step near T
+//! includes what follows T). Only those first T steps are scored.
+//!
+//! A critic with one output has no threat head; its threat figure is `Q − G_own` against
+//! `G_threat` (the part of Q not explained by the true own-term return), which is how well it
+//! resolves the threat term inside the sum.
+
+use crate::maddpg::Maddpg;
+use crate::replay::Batch;
+use actor::policy::mlp::{Exploration, MlpPolicy};
+use actor::rng::{mix, Rng};
+use actor::rollout::Rollout;
+use actor::vec_env::VecEnv;
+use rand::SeedableRng as _;
+use serde::Serialize;
+use std::path::Path;
+use std::sync::Arc;
+use tch::{Device, Kind, Tensor};
+
+/// How well Q fits the Monte-Carlo return of one reward term over the scored steps.
+#[derive(Debug, Clone, Serialize)]
+pub struct TermFit {
+    pub term: &'static str,
+    pub q_mean: f64,
+    pub return_mean: f64,
+    /// Standard deviation of the return over steps: what there is to explain.
+    pub return_std: f64,
+    pub rmse: f64,
+    /// `1 − mean((Q − G)²)/var(G)`: the fraction of the return's variance Q accounts for.
+    pub explained: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CriticCheck {
+    pub episodes: u64,
+    /// Bodyguard-steps scored.
+    pub samples: usize,
+    pub reward_heads: bool,
+    pub fits: Vec<TermFit>,
+}
+
+impl CriticCheck {
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "critic against Monte-Carlo returns: {} episodes, {} bodyguard-steps ({})\n",
+            self.episodes,
+            self.samples,
+            if self.reward_heads { "one head per term" } else { "one head: threat is Q − G_own" }
+        );
+        out += &format!(
+            "{:<8} {:>9} {:>9} {:>9} {:>9} {:>10}\n",
+            "term", "Q mean", "G mean", "G std", "RMSE", "explained"
+        );
+        for f in &self.fits {
+            out += &format!(
+                "{:<8} {:>9.4} {:>9.4} {:>9.4} {:>9.4} {:>9.1}%\n",
+                f.term,
+                f.q_mean,
+                f.return_mean,
+                f.return_std,
+                f.rmse,
+                100.0 * f.explained
+            );
+        }
+        out
+    }
+}
+
+/// One step of one env: what the critic is asked about, and what it was paid.
+struct Step {
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    rew: Vec<f32>,
+    next_obs: Vec<f32>,
+    terminal: bool,
+}
+
+/// Checks the critic of the run in `run_dir` on `episodes` episodes of evaluation seed `seed`.
+pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticCheck> {
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    let restored = crate::checkpoint::load(&run_dir.join("checkpoint"), Device::Cpu)?;
+    let (config, learner) = (restored.config, restored.learner);
+    let gamma = learner.config().gamma;
+    let limit = config.scenario.episode_steps as usize;
+    let tail = if gamma < 1.0 { (1e-3f64.ln() / gamma.ln()).ceil() as usize } else { 200 };
+    let mut scenario = config.scenario.clone();
+    scenario.episode_steps = (limit + tail) as u32;
+    let scenario = Arc::new(scenario);
+
+    let envs = VecEnv::new(Arc::clone(&scenario), episodes.min(64) as usize, seed, true)
+        .with_episode_limit(episodes);
+    let mut rollout = Rollout::new(envs);
+    let exploration = Exploration::Gumbel(Rng::seed_from_u64(mix(seed, 0xc1_7c)));
+    let mut policy = MlpPolicy::new(&learner.export(0), &scenario, exploration)?;
+    let mut open: Vec<Vec<Step>> = (0..rollout.envs().len()).map(|_| Vec::new()).collect();
+    let mut played: Vec<Vec<Step>> = Vec::new();
+    while rollout.envs().any_active() {
+        rollout.step(&mut policy);
+        let envs = rollout.envs();
+        for (e, steps) in open.iter_mut().enumerate() {
+            if !envs.is_active(e) && !envs.finished().iter().any(|f| f.env == e) {
+                continue;
+            }
+            let report = envs.report(e);
+            steps.push(Step {
+                obs: envs.prev_obs(e).to_vec(),
+                act: rollout.actions_of(e).to_vec(),
+                rew: envs.rewards(e).to_vec(),
+                next_obs: envs.next_obs(e).to_vec(),
+                terminal: report.terminal,
+            });
+            if report.ended() {
+                played.push(std::mem::take(steps));
+            }
+        }
+    }
+    score(&learner, &played, limit, gamma, episodes)
+}
+
+/// Q and the discounted returns of every step `t < limit` of every episode, compared per term.
+fn score(
+    learner: &Maddpg,
+    played: &[Vec<Step>],
+    limit: usize,
+    gamma: f64,
+    episodes: u64,
+) -> anyhow::Result<CriticCheck> {
+    let flat = |pick: fn(&Step) -> &[f32]| -> Vec<f32> {
+        played.iter().flat_map(|ep| ep.iter().flat_map(pick).copied()).collect()
+    };
+    let n = played.iter().map(Vec::len).sum::<usize>() as i64;
+    let (a, o, u) = (learner.agents as i64, learner.obs_dim() as i64, learner.act_dim as i64);
+    let batch = Batch {
+        obs: Tensor::from_slice(&flat(|s| &s.obs)).view([n, a, o]),
+        act: Tensor::from_slice(&flat(|s| &s.act)).view([n, a, u]),
+        rew: Tensor::from_slice(&flat(|s| &s.rew)).view([n, a]),
+        next_obs: Tensor::from_slice(&flat(|s| &s.next_obs)).view([n, a, o]),
+        done: Tensor::from_slice(
+            &played.iter().flatten().map(|s| s.terminal as u8 as f32).collect::<Vec<_>>(),
+        ),
+    };
+    // Rewards as the critic was trained on them, per term: [n, a] each.
+    let terms = learner.training_terms(&batch);
+    let terms = [terms.0, terms.1];
+    let q = learner.q_values(&batch.obs, &batch.act); // [n, a, heads]
+
+    // Returns, episode by episode, backwards: G_t = r_t + γ·G_{t+1} (0 past a terminal).
+    let returns = |r: &Tensor| -> Vec<f32> {
+        let r = Vec::<f32>::try_from(r.flatten(0, -1)).expect("f32 rewards");
+        let mut g = vec![0.0f32; r.len()];
+        let mut start = 0;
+        for ep in played {
+            let mut next = vec![0.0f32; a as usize];
+            for t in (0..ep.len()).rev() {
+                for i in 0..a as usize {
+                    let k = (start + t) * a as usize + i;
+                    next[i] = r[k] + gamma as f32 * next[i];
+                    g[k] = next[i];
+                }
+            }
+            start += ep.len();
+        }
+        g
+    };
+    let scored: Vec<bool> = played
+        .iter()
+        .flat_map(|ep| (0..ep.len()).map(move |t| t < limit))
+        .flat_map(|keep| std::iter::repeat_n(keep, a as usize))
+        .collect();
+    let column = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 values");
+    let (g_threat, g_own) = (returns(&terms[0]), returns(&terms[1]));
+    let g_total: Vec<f32> = g_threat.iter().zip(&g_own).map(|(x, y)| x + y).collect();
+    let heads = q.size()[2];
+    let q_total = column(&q.sum_dim_intlist(&[2i64][..], false, Kind::Float));
+    let (q_threat, q_own) = if heads == 2 {
+        (column(&q.select(2, 0)), column(&q.select(2, 1)))
+    } else {
+        (q_total.iter().zip(&g_own).map(|(q, g)| q - g).collect(), q_total.clone())
+    };
+    let mut fits =
+        vec![fit("total", &q_total, &g_total, &scored), fit("threat", &q_threat, &g_threat, &scored)];
+    if heads == 2 {
+        fits.push(fit("own", &q_own, &g_own, &scored));
+    }
+    Ok(CriticCheck {
+        episodes,
+        samples: scored.iter().filter(|&&k| k).count(),
+        reward_heads: heads == 2,
+        fits,
+    })
+}
+
+fn fit(term: &'static str, q: &[f32], g: &[f32], keep: &[bool]) -> TermFit {
+    let pairs: Vec<(f64, f64)> =
+        q.iter().zip(g).zip(keep).filter(|(_, &k)| k).map(|((&q, &g), _)| (q as f64, g as f64)).collect();
+    let n = pairs.len().max(1) as f64;
+    let q_mean = pairs.iter().map(|p| p.0).sum::<f64>() / n;
+    let return_mean = pairs.iter().map(|p| p.1).sum::<f64>() / n;
+    let variance = pairs.iter().map(|p| (p.1 - return_mean).powi(2)).sum::<f64>() / n;
+    let mse = pairs.iter().map(|p| (p.0 - p.1).powi(2)).sum::<f64>() / n;
+    let explained = if variance > 0.0 { 1.0 - mse / variance } else { 0.0 };
+    TermFit { term, q_mean, return_mean, return_std: variance.sqrt(), rmse: mse.sqrt(), explained }
+}

@@ -1,0 +1,379 @@
+//! `docs/RESULTS.md` and its pictures, from a finished experiment.
+
+use super::{closing_in_seed, mean_log, picture, Arm, Plan, Role, Scripted};
+use crate::report::{self, Curve, EvalTable};
+use crate::run_log::LogRow;
+use actor::eval::{EvalSummary, MetricSummary};
+use actor::policy::PolicySpec;
+use actor::world::EpisodeStats;
+use plotters::style::RGBColor;
+use proto::config::Config;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+pub(crate) struct Figures {
+    curves: PathBuf,
+    /// The seed whose episode 0 the pictures show.
+    episode_seed: u64,
+    episodes: Vec<(String, PathBuf)>,
+}
+
+pub(crate) fn draw(
+    plan: &Plan,
+    base: &Config,
+    arms: &[Arm],
+    scripted: &Scripted,
+    pictures: &Path,
+) -> anyhow::Result<Figures> {
+    let curves = pictures.join("curves.png");
+    let logs: Vec<(String, Vec<LogRow>, RGBColor)> = arms
+        .iter()
+        .filter(|a| a.role != Role::Ablation)
+        .map(|a| {
+            (format!("{} (training, mean of {} seeds)", a.name, a.runs.len()), mean_log(&a.runs), a.colour)
+        })
+        .collect();
+    let refs: Vec<Curve> = logs
+        .iter()
+        .map(|(label, rows, colour)| Curve { label: label.clone(), rows, colour: *colour })
+        .collect();
+    report::draw_curves(&refs, &baseline_table(scripted), &curves)?;
+
+    let episode_seed = closing_in_seed(base, plan.eval_seed)?;
+    let mut episodes = Vec::new();
+    for a in arms.iter().filter(|a| a.role != Role::Ablation) {
+        let png = pictures.join(format!("{}-episode.png", a.name));
+        let policy = PolicySpec::Weights(a.runs[0].dir.join("policy.bin"));
+        picture(&a.config, &policy, episode_seed, &png)?;
+        episodes.push((format!("{} (seed {} run)", a.name, a.runs[0].seed), png));
+    }
+    for (name, spec) in crate::report::baselines() {
+        if matches!(spec, PolicySpec::None | PolicySpec::Random) {
+            continue;
+        }
+        let png = pictures.join(format!("{name}-episode.png"));
+        picture(base, &spec, episode_seed, &png)?;
+        episodes.push((name.to_string(), png));
+    }
+    Ok(Figures { curves, episode_seed, episodes })
+}
+
+fn baseline_table(scripted: &Scripted) -> EvalTable {
+    let mut table = EvalTable::default();
+    for (name, summary, _) in &scripted.table {
+        table.policies.insert(name.clone(), summary.clone());
+    }
+    table
+}
+
+fn cell(m: &MetricSummary) -> String {
+    format!("{:.3} ± {:.3}", m.mean, m.ci95)
+}
+
+/// Per-episode differences `f(a) − f(b)` over paired episodes: each seed's run of arm `a`
+/// against the same seed's run of `b` (or, for a scripted `b`, its one set of episodes).
+fn paired(a: &Arm, b: &[&[EpisodeStats]], f: fn(&EpisodeStats) -> f64) -> MetricSummary {
+    let mut d = Vec::new();
+    for (s, run) in a.runs.iter().enumerate() {
+        let other = b[s.min(b.len() - 1)];
+        d.extend(run.episodes.iter().zip(other).map(|(x, y)| f(x) - f(y)));
+    }
+    MetricSummary::of(&d)
+}
+
+fn runs_of(arm: &Arm) -> Vec<&[EpisodeStats]> {
+    arm.runs.iter().map(|r| r.episodes.as_slice()).collect()
+}
+
+fn residual(e: &EpisodeStats) -> f64 {
+    e.residual_threat
+}
+
+fn episode_return(e: &EpisodeStats) -> f64 {
+    e.return_mean
+}
+
+fn check(ok: bool) -> &'static str {
+    if ok {
+        "**yes**"
+    } else {
+        "no"
+    }
+}
+
+pub(crate) fn write(
+    plan: &Plan,
+    config: &Config,
+    arms: &[Arm],
+    scripted: &Scripted,
+    figures: &Figures,
+) -> anyhow::Result<String> {
+    let mut out = String::new();
+    let seeds: Vec<String> = plan.seeds.iter().map(u64::to_string).collect();
+    writeln!(out, "# Results: MADDPG and DDPG bodyguards against the scripted baselines\n")?;
+    writeln!(
+        out,
+        "Scenario `{}` ({} bodyguards, {} bystanders, {} stores, {}-step episodes); training seeds {}; every policy \
+         evaluated on the same {} episodes (evaluation seed {}). Every figure is under the paper's reward \
+         (`[scenario.reward]`: threat weight {}, ring {}–{}, speaking penalty {}), whatever reward an arm trained on.\n",
+        plan.config_path.display(),
+        config.scenario.bodyguards,
+        config.scenario.bystanders,
+        config.scenario.stores.len(),
+        config.scenario.episode_steps,
+        seeds.join(", "),
+        plan.eval_episodes,
+        plan.eval_seed,
+        config.scenario.reward.threat_weight,
+        config.scenario.reward.ring_min,
+        config.scenario.reward.ring_max,
+        config.scenario.reward.speak_penalty,
+    )?;
+    writeln!(out, "Regenerate everything on this page with:\n\n```sh\n{}\n```\n", plan.command)?;
+
+    let scripted_of = |name: &str| scripted.table.iter().find(|(n, _, _)| n == name);
+    let maddpg = &arms[0];
+    let ddpg = &arms[1];
+    writeln!(out, "## Against the targets\n")?;
+    writeln!(out, "| target | measured | reached |")?;
+    writeln!(out, "| --- | --- | --- |")?;
+    let m = maddpg.pooled();
+    if let Some((_, circle, circle_eps)) = scripted_of("circle") {
+        let gain = paired(maddpg, &[circle_eps], episode_return);
+        writeln!(
+            out,
+            "| MADDPG's return beats circle's by ≥ 0.25 | {:+.3} ± {:.3} per episode (paired) | {} |",
+            gain.mean,
+            gain.ci95,
+            check(gain.mean >= 0.25)
+        )?;
+        let cut = 1.0 - m.residual_threat.mean / circle.residual_threat.mean;
+        writeln!(
+            out,
+            "| MADDPG's residual threat ≥ 25% below circle's | {:.3} vs {:.3}: {:.1}% below | {} |",
+            m.residual_threat.mean,
+            circle.residual_threat.mean,
+            100.0 * cut,
+            check(cut >= 0.25)
+        )?;
+    }
+    writeln!(
+        out,
+        "| ring violations ≤ 1 per episode | {} | {} |",
+        cell(&m.ring_violations),
+        check(m.ring_violations.mean <= 1.0)
+    )?;
+    let d = ddpg.pooled();
+    let separate =
+        m.residual_threat.mean + m.residual_threat.ci95 < d.residual_threat.mean - d.residual_threat.ci95;
+    writeln!(
+        out,
+        "| MADDPG's residual threat below DDPG's, 95% intervals apart | {} vs {} | {} |",
+        cell(&m.residual_threat),
+        cell(&d.residual_threat),
+        check(separate)
+    )?;
+    if let Some(b) = &maddpg.behaviour {
+        writeln!(
+            out,
+            "| turns toward the threat: angle ≤ 25° | {:.1}° | {} |",
+            b.angle_to_threat_deg,
+            check(b.angle_to_threat_deg <= 25.0)
+        )?;
+        writeln!(
+            out,
+            "| blocks the threat on ≥ 25% of threatened steps | {:.1}% | {} |",
+            100.0 * b.threat_blocked,
+            check(b.threat_blocked >= 0.25)
+        )?;
+    }
+    let best_scripted_return = scripted
+        .table
+        .iter()
+        .max_by(|a, b| a.1.return_.mean.total_cmp(&b.1.return_.mean))
+        .expect("baselines");
+    let gain = paired(maddpg, &[&best_scripted_return.2], episode_return);
+    writeln!(
+        out,
+        "| goal: MADDPG's return beats the best hand-written team's (`{}`) | {:+.3} ± {:.3} (paired) | {} |",
+        best_scripted_return.0,
+        gain.mean,
+        gain.ci95,
+        check(gain.mean - gain.ci95 > 0.0)
+    )?;
+    if let Some((_, _, tv_eps)) = scripted_of("threat-vector") {
+        let diff = paired(maddpg, &[tv_eps], residual);
+        writeln!(
+            out,
+            "| goal: MADDPG's residual threat below threat-vector's | {:+.3} ± {:.3} (paired) | {} |",
+            diff.mean,
+            diff.ci95,
+            check(diff.mean + diff.ci95 < 0.0)
+        )?;
+    }
+
+    writeln!(out, "\n## Table\n")?;
+    writeln!(out, "Per episode, mean ± 95% CI; a trained arm's row pools its seeds' evaluation episodes.\n")?;
+    writeln!(
+        out,
+        "| policy | residual threat | total threat | ring violations | contacts | goal reached | return |"
+    )?;
+    writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |")?;
+    let mut rows: Vec<(String, EvalSummary)> =
+        arms.iter().filter(|a| a.role != Role::Ablation).map(|a| (a.name.clone(), a.pooled())).collect();
+    rows.extend(scripted.table.iter().map(|(n, s, _)| (n.clone(), s.clone())));
+    for (name, s) in &rows {
+        writeln!(
+            out,
+            "| {name} | {} | {} | {} | {} | {} | {} |",
+            cell(&s.residual_threat),
+            cell(&s.total_threat),
+            cell(&s.ring_violations),
+            cell(&s.contacts),
+            cell(&s.goal_reached),
+            cell(&s.return_)
+        )?;
+    }
+    writeln!(out, "\nWhat each trained arm is:\n")?;
+    for a in arms.iter().filter(|a| a.role != Role::Ablation) {
+        writeln!(out, "- `{}`: {}.", a.name, a.what)?;
+    }
+
+    writeln!(out, "\nPer seed (evaluation episodes; training time in-process on this machine):\n")?;
+    writeln!(out, "| arm | seed | residual threat | return | ring violations | training time |")?;
+    writeln!(out, "| --- | --- | --- | --- | --- | --- |")?;
+    for a in arms {
+        for r in &a.runs {
+            let s = EvalSummary::of(&a.name, 0, &r.episodes);
+            writeln!(
+                out,
+                "| {} | {} | {} | {} | {} | {:.0} s |",
+                a.name,
+                r.seed,
+                cell(&s.residual_threat),
+                cell(&s.return_),
+                cell(&s.ring_violations),
+                r.seconds
+            )?;
+        }
+    }
+
+    let ablations: Vec<&Arm> = arms.iter().filter(|a| a.role != Role::Best || a.name == "maddpg").collect();
+    writeln!(out, "\n## Ablations\n")?;
+    writeln!(
+        out,
+        "Each row is the best MADDPG with one lever changed, on the same training seeds; Δ is the row minus `maddpg`, \
+         per evaluation episode paired by seed and episode (mean ± 95% CI): a lever earns its place when turning it off \
+         raises the residual threat or lowers the return.\n"
+    )?;
+    writeln!(
+        out,
+        "| arm | what changes | residual threat | Δ residual threat | return | Δ return | ring violations |"
+    )?;
+    writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |")?;
+    for a in ablations {
+        let s = a.pooled();
+        let (dr, dg) = if a.name == "maddpg" {
+            ("—".to_string(), "—".to_string())
+        } else {
+            let runs = runs_of(maddpg);
+            (
+                format!("{:+.3} ± {:.3}", paired(a, &runs, residual).mean, paired(a, &runs, residual).ci95),
+                format!(
+                    "{:+.3} ± {:.3}",
+                    paired(a, &runs, episode_return).mean,
+                    paired(a, &runs, episode_return).ci95
+                ),
+            )
+        };
+        writeln!(
+            out,
+            "| {} | {} | {} | {dr} | {} | {dg} | {} |",
+            a.name,
+            if a.name == "maddpg" { "all levers on" } else { &a.what },
+            cell(&s.residual_threat),
+            cell(&s.return_),
+            cell(&s.ring_violations)
+        )?;
+    }
+
+    writeln!(out, "\n## Behaviour\n")?;
+    writeln!(
+        out,
+        "Measured on the evaluation episodes (trained arms: mean over seeds). *Angle to threat*: on steps where a bystander \
+         is within the safe distance, the angle seen from the VIP between the nearest bystander and the bodyguard closest \
+         to it in angle (evenly spread bodyguards that ignore the crowd average 30°). *Blocked*: how often that \
+         bystander's sight line is cut.\n"
+    )?;
+    writeln!(out, "| policy | angle to threat | threat blocked | bodyguard distance from VIP |")?;
+    writeln!(out, "| --- | --- | --- | --- |")?;
+    let behaviours = arms
+        .iter()
+        .filter_map(|a| a.behaviour.map(|b| (a.name.clone(), b)))
+        .chain(scripted.behaviours.iter().cloned());
+    for (name, b) in behaviours {
+        writeln!(
+            out,
+            "| {name} | {:.1}° | {:.1}% | {:.3} |",
+            b.angle_to_threat_deg,
+            100.0 * b.threat_blocked,
+            b.guard_distance
+        )?;
+    }
+
+    writeln!(out, "\n## The critic against Monte-Carlo returns\n")?;
+    writeln!(
+        out,
+        "`learner critic-check` on each arm's first seed: 200 held-out episodes (seed {}) played with the trained policy \
+         and its training exploration, each run past T so that every scored step's discounted return is complete; Q of \
+         the step's state and actions against that return, per reward term, in the reward the arm trained on. \
+         *Explained*: `1 − MSE/Var(G)`. A one-output critic's threat figure is `Q − G_own` against `G_threat`.\n",
+        plan.eval_seed + 1
+    )?;
+    writeln!(out, "| arm | term | Q mean | G mean | G std | RMSE | explained |")?;
+    writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |")?;
+    for a in arms {
+        if let Some(c) = &a.critic {
+            for f in &c.fits {
+                writeln!(
+                    out,
+                    "| {} | {} | {:.3} | {:.3} | {:.3} | {:.3} | {:.1}% |",
+                    a.name,
+                    f.term,
+                    f.q_mean,
+                    f.return_mean,
+                    f.return_std,
+                    f.rmse,
+                    100.0 * f.explained
+                )?;
+            }
+        }
+    }
+
+    writeln!(
+        out,
+        "\n## Training curves\n\n![training curves]({})\n",
+        relative(&figures.curves, &plan.results)
+    )?;
+    writeln!(
+        out,
+        "## An episode where a bystander closes in\n\nEpisode 0 of seed {} (the first seed from {} on which a bystander \
+         reaches the VIP past `circle`), the same world for every team:\n",
+        figures.episode_seed, plan.eval_seed
+    )?;
+    for (name, png) in &figures.episodes {
+        writeln!(out, "{name}:\n\n![{name}]({})\n", relative(png, &plan.results))?;
+    }
+    // What was found while getting here is written by hand, kept beside the pictures, and
+    // included so that regenerating the page keeps it.
+    let notes = plan.results.parent().unwrap_or(Path::new(".")).join("results").join("notes.md");
+    if let Ok(text) = std::fs::read_to_string(&notes) {
+        writeln!(out, "\n{}", text.trim_end())?;
+    }
+    Ok(out)
+}
+
+fn relative(path: &Path, from: &Path) -> String {
+    let base = from.parent().unwrap_or(Path::new("."));
+    path.strip_prefix(base).unwrap_or(path).display().to_string()
+}
