@@ -2,6 +2,7 @@
 //! Episode `k` of seed `S` is always the world of seed `mix(S, k)`, so every policy is scored
 //! on the same episodes.
 
+use crate::behaviour::{self, EpisodeBehaviour};
 use crate::policy::PolicySpec;
 use crate::progress::Progress;
 use crate::rng::mix;
@@ -37,7 +38,8 @@ impl MetricSummary {
     }
 }
 
-/// Per-episode figures of an evaluation (threats are cumulative sums over the episode).
+/// Per-episode figures of an evaluation (threats are cumulative sums over the episode), and
+/// how the team behaved (see `behaviour`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
     pub policy: String,
@@ -50,6 +52,18 @@ pub struct EvalSummary {
     pub ring_violations: MetricSummary,
     pub contacts: MetricSummary,
     pub goal_reached: MetricSummary,
+    /// The behaviour figures are pooled over steps, not averaged over episodes: the angle
+    /// (degrees) between the nearest threatening bystander and the bodyguard closest to it in
+    /// angle, and whether that bystander is blocked (a fraction), over every threatened step
+    /// of every episode; the bodyguards' distance from the VIP over every step. Their `ci95`
+    /// treats episodes as clusters (`behaviour::pooled_ratio`). Absent from summaries made of
+    /// episode statistics alone (`EvalSummary::of`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub angle_to_threat_deg: Option<MetricSummary>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub threat_blocked: Option<MetricSummary>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub guard_distance: Option<MetricSummary>,
 }
 
 impl EvalSummary {
@@ -66,32 +80,58 @@ impl EvalSummary {
             ring_violations: metric(|e| e.ring_violations as f64),
             contacts: metric(|e| e.contacts as f64),
             goal_reached: metric(|e| e.goal_reached as u8 as f64),
+            angle_to_threat_deg: None,
+            threat_blocked: None,
+            guard_distance: None,
+        }
+    }
+
+    /// `of`, with the behaviour figures of the same episodes.
+    pub fn measured(policy: &str, seed: u64, episodes: &[(EpisodeStats, EpisodeBehaviour)]) -> EvalSummary {
+        let stats: Vec<EpisodeStats> = episodes.iter().map(|(s, _)| *s).collect();
+        let ratio = |f: fn(&EpisodeBehaviour) -> (f64, f64)| {
+            let (mean, ci95) = behaviour::pooled_ratio(episodes.iter().map(|(_, b)| f(b)));
+            Some(MetricSummary { mean, ci95 })
+        };
+        EvalSummary {
+            angle_to_threat_deg: ratio(|b| (b.angle_sum, b.threatened_steps as f64)),
+            threat_blocked: ratio(|b| (b.blocked_steps as f64, b.threatened_steps as f64)),
+            guard_distance: ratio(|b| (b.distance_sum, b.steps as f64)),
+            ..EvalSummary::of(policy, seed, &stats)
         }
     }
 
     /// The rows of the human-readable table: name, summary.
-    pub fn rows(&self) -> [(&'static str, MetricSummary); 6] {
-        [
+    pub fn rows(&self) -> Vec<(&'static str, MetricSummary)> {
+        let mut rows = vec![
             ("residual_threat", self.residual_threat),
             ("total_threat", self.total_threat),
             ("return", self.return_),
             ("ring_violations", self.ring_violations),
             ("contacts", self.contacts),
             ("goal_reached", self.goal_reached),
-        ]
+        ];
+        let behaviour = [
+            ("angle_to_threat_deg", self.angle_to_threat_deg),
+            ("threat_blocked", self.threat_blocked),
+            ("guard_distance", self.guard_distance),
+        ];
+        rows.extend(behaviour.into_iter().filter_map(|(name, m)| Some((name, m?))));
+        rows
     }
 
     pub fn table(&self) -> String {
         let mut out = format!("policy {}: {} episodes, seed {}\n", self.policy, self.episodes, self.seed);
-        out += &format!("{:<16} {:>10} {:>10}\n", "metric", "mean", "±95% CI");
+        out += &format!("{:<20} {:>10} {:>10}\n", "metric", "mean", "±95% CI");
         for (name, m) in self.rows() {
-            out += &format!("{name:<16} {:>10.4} {:>10.4}\n", m.mean, m.ci95);
+            out += &format!("{name:<20} {:>10.4} {:>10.4}\n", m.mean, m.ci95);
         }
         out
     }
 }
 
-/// Plays episodes `0..episodes` of `seed` under `policy` and summarises them.
+/// Plays episodes `0..episodes` of `seed` under `policy` and summarises them, behaviour
+/// included.
 pub fn evaluate(
     config: &Config,
     policy: &PolicySpec,
@@ -99,8 +139,8 @@ pub fn evaluate(
     seed: u64,
     show_progress: bool,
 ) -> anyhow::Result<EvalSummary> {
-    let stats = play_episodes(config, policy, episodes, seed, show_progress)?;
-    Ok(EvalSummary::of(&policy.name(), seed, &stats))
+    let played = play_episodes_measured(config, policy, episodes, seed, show_progress)?;
+    Ok(EvalSummary::measured(&policy.name(), seed, &played))
 }
 
 /// The figures of episodes `0..episodes` of `seed`, in episode order.
@@ -111,32 +151,48 @@ pub fn play_episodes(
     seed: u64,
     show_progress: bool,
 ) -> anyhow::Result<Vec<EpisodeStats>> {
-    play_episodes_observed(config, policy, episodes, seed, show_progress, |_| {})
+    let played = play(config, policy, episodes, seed, show_progress, false)?;
+    Ok(played.into_iter().map(|(stats, _)| stats).collect())
 }
 
-/// `play_episodes`, calling `observe` after every step with the envs as they stand (envs that
-/// have finished their last episode are inactive).
-pub fn play_episodes_observed(
+/// `play_episodes`, with each episode's behaviour (measured after every step).
+pub fn play_episodes_measured(
     config: &Config,
     policy: &PolicySpec,
     episodes: u64,
     seed: u64,
     show_progress: bool,
-    mut observe: impl FnMut(&VecEnv),
-) -> anyhow::Result<Vec<EpisodeStats>> {
+) -> anyhow::Result<Vec<(EpisodeStats, EpisodeBehaviour)>> {
+    play(config, policy, episodes, seed, show_progress, true)
+}
+
+fn play(
+    config: &Config,
+    policy: &PolicySpec,
+    episodes: u64,
+    seed: u64,
+    show_progress: bool,
+    measure: bool,
+) -> anyhow::Result<Vec<(EpisodeStats, EpisodeBehaviour)>> {
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let scenario = Arc::new(config.scenario.clone());
     let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
         .with_episode_limit(episodes);
+    let mut current = vec![EpisodeBehaviour::default(); envs.len()];
     let mut rollout = Rollout::new(envs);
     let mut acting = policy.build(config, mix(seed, u64::MAX))?;
-    let mut finished: Vec<(u64, EpisodeStats)> = Vec::with_capacity(episodes as usize);
+    let mut finished: Vec<(u64, EpisodeStats, EpisodeBehaviour)> = Vec::with_capacity(episodes as usize);
     let mut progress =
         show_progress.then(|| Progress::new(&format!("eval {}", policy.name()), episodes, "episodes"));
     while rollout.envs().any_active() {
-        rollout.step(acting.as_mut());
-        observe(rollout.envs());
-        finished.extend(rollout.envs().finished().iter().map(|f| (f.index, f.stats)));
+        if measure {
+            rollout.step_observed(acting.as_mut(), |e, world| current[e].record(world));
+        } else {
+            rollout.step(acting.as_mut());
+        }
+        for f in rollout.envs().finished() {
+            finished.push((f.index, f.stats, std::mem::take(&mut current[f.env])));
+        }
         if let Some(p) = progress.as_mut() {
             p.set(finished.len() as u64, String::new);
         }
@@ -144,8 +200,8 @@ pub fn play_episodes_observed(
     if let Some(p) = progress.as_mut() {
         p.finish(finished.len() as u64, "done");
     }
-    finished.sort_by_key(|(index, _)| *index);
-    Ok(finished.into_iter().map(|(_, s)| s).collect())
+    finished.sort_by_key(|(index, _, _)| *index);
+    Ok(finished.into_iter().map(|(_, stats, behaviour)| (stats, behaviour)).collect())
 }
 
 #[cfg(test)]

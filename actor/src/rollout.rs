@@ -4,6 +4,7 @@
 
 use crate::policy::Policy;
 use crate::vec_env::VecEnv;
+use crate::world::World;
 
 pub struct Rollout {
     envs: VecEnv,
@@ -20,6 +21,13 @@ impl Rollout {
     pub fn step(&mut self, policy: &mut dyn Policy) {
         policy.act(&self.envs, &mut self.actions);
         self.envs.step(&self.actions);
+    }
+
+    /// `step`, calling `stepped(e, world)` for every env stepped, right after its step (see
+    /// `VecEnv::step_observed`).
+    pub fn step_observed(&mut self, policy: &mut dyn Policy, stepped: impl FnMut(usize, &World)) {
+        policy.act(&self.envs, &mut self.actions);
+        self.envs.step_observed(&self.actions, stepped);
     }
 
     pub fn envs(&self) -> &VecEnv {

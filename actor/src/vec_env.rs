@@ -88,6 +88,12 @@ impl VecEnv {
     /// Steps every active env with `actions` (`envs × guards × act_dim`; inactive envs'
     /// actions are ignored), then resets the envs whose episode ended.
     pub fn step(&mut self, actions: &[f32]) {
+        self.step_observed(actions, |_, _| {});
+    }
+
+    /// `step`, calling `stepped(e, world)` for every env stepped, as its world stands right
+    /// after the step (before a reset replaces an ended episode).
+    pub fn step_observed(&mut self, actions: &[f32], mut stepped: impl FnMut(usize, &World)) {
         assert_eq!(
             actions.len(),
             self.worlds.len() * self.guards * self.act_dim,
@@ -104,6 +110,7 @@ impl VecEnv {
             let report =
                 self.worlds[e].step(&actions[e * per_env..(e + 1) * per_env], &mut self.rewards[rewards]);
             self.worlds[e].observe(&mut self.obs[row.clone()]);
+            stepped(e, &self.worlds[e]);
             self.reports[e] = report;
             self.stepped_episode[e] = self.episode_index[e];
             if report.ended() {
