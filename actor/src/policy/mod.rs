@@ -3,6 +3,7 @@
 
 pub mod mlp;
 pub mod scripted;
+pub mod shield;
 
 use crate::rng::Rng;
 use crate::vec_env::VecEnv;
@@ -23,25 +24,33 @@ pub enum PolicySpec {
     Random,
     Circle,
     ThreatVector,
+    Shield,
     /// Exported learned weights (`PolicyWeights`, e.g. a run's `policy.bin`).
     Weights(PathBuf),
 }
 
 impl PolicySpec {
-    pub const SCRIPTED: [PolicySpec; 4] =
-        [PolicySpec::None, PolicySpec::Random, PolicySpec::Circle, PolicySpec::ThreatVector];
+    pub const SCRIPTED: [PolicySpec; 5] = [
+        PolicySpec::None,
+        PolicySpec::Random,
+        PolicySpec::Circle,
+        PolicySpec::ThreatVector,
+        PolicySpec::Shield,
+    ];
 
-    /// `none`, `random`, `circle`, `threat-vector`, or the path of an existing weights file.
+    /// `none`, `random`, `circle`, `threat-vector`, `shield`, or the path of an existing
+    /// weights file.
     pub fn parse(text: &str) -> Result<PolicySpec, String> {
         Ok(match text {
             "none" => PolicySpec::None,
             "random" => PolicySpec::Random,
             "circle" => PolicySpec::Circle,
             "threat-vector" => PolicySpec::ThreatVector,
+            "shield" => PolicySpec::Shield,
             path if std::path::Path::new(path).is_file() => PolicySpec::Weights(path.into()),
             other => {
                 return Err(format!(
-                    "unknown policy {other:?}: expected none, random, circle, threat-vector or a weights file"
+                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield or a weights file"
                 ))
             }
         })
@@ -53,6 +62,7 @@ impl PolicySpec {
             PolicySpec::Random => "random".into(),
             PolicySpec::Circle => "circle".into(),
             PolicySpec::ThreatVector => "threat-vector".into(),
+            PolicySpec::Shield => "shield".into(),
             PolicySpec::Weights(path) => path.display().to_string(),
         }
     }
@@ -79,6 +89,7 @@ impl PolicySpec {
             PolicySpec::Random => Box::new(scripted::Random::new(seed)),
             PolicySpec::Circle => Box::new(scripted::Circle::default()),
             PolicySpec::ThreatVector => Box::new(scripted::ThreatVector::default()),
+            PolicySpec::Shield => Box::new(shield::Shield::default()),
             PolicySpec::Weights(path) => {
                 let weights = mlp::load_weights(path, config)?;
                 let exploration = if explore {

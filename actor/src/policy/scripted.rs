@@ -18,7 +18,7 @@ pub fn movement_for_force(force: Vec2, sensitivity: f32, out: &mut [f32]) {
 }
 
 /// The movement action for a force already divided by the sensitivity, `|fx| + |fy| ≤ 1`.
-fn write_movement(fx: f32, fy: f32, out: &mut [f32]) {
+pub(super) fn write_movement(fx: f32, fy: f32, out: &mut [f32]) {
     out[..MOVE_CHOICES].copy_from_slice(&[
         1.0 - fx.abs() - fy.abs(),
         fx.max(0.0),
@@ -29,7 +29,7 @@ fn write_movement(fx: f32, fy: f32, out: &mut [f32]) {
 }
 
 /// Silence: utterance symbol 0.
-fn silent(out: &mut [f32]) {
+pub(super) fn silent(out: &mut [f32]) {
     out.fill(0.0);
     out[0] = 1.0;
 }
@@ -79,11 +79,11 @@ fn drive_to(world: &World, targets: &[Vec2], out: &mut [f32]) {
 }
 
 /// The ring's middle radius, `(m + d)/2`: where scripted bodyguards stand.
-fn ring_mid(s: &Scenario) -> f32 {
+pub(super) fn ring_mid(s: &Scenario) -> f32 {
     0.5 * (s.reward.ring_min + s.reward.ring_max)
 }
 
-fn for_each_world(envs: &VecEnv, actions: &mut [f32], mut act: impl FnMut(&World, &mut [f32])) {
+pub(super) fn for_each_world(envs: &VecEnv, actions: &mut [f32], mut act: impl FnMut(&World, &mut [f32])) {
     let per_env = envs.guards() * envs.act_dim();
     for (world, out) in envs.worlds().iter().zip(actions.chunks_exact_mut(per_env)) {
         act(world, out);
@@ -128,7 +128,7 @@ impl Policy for Random {
 }
 
 /// The points around the VIP that `circle` holds: the starting directions, at the ring's middle.
-fn circle_offsets(s: &Scenario) -> Vec<Vec2> {
+pub(super) fn circle_offsets(s: &Scenario) -> Vec<Vec2> {
     (0..s.bodyguards).map(|i| spawn_direction(i, s.bodyguards) * ring_mid(s)).collect()
 }
 
