@@ -33,7 +33,8 @@ pub struct Tuning {
     /// first touch a bodyguard standing at the outer edge of the band, with room to spare).
     pub meet_radius: f32,
     /// The force a bodyguard adds toward a bystander pushing it inward, in units of its
-    /// largest force.
+    /// largest force (more than 1 outweighs its drive along the ring; from 1.4 on it chases
+    /// bystanders out of the ring).
     pub lean: f32,
     /// A bystander this much beyond touching already counts as pushing.
     pub lean_margin: f32,
@@ -54,7 +55,7 @@ impl Default for Tuning {
             lead: 0.15,
             horizon_steps: 5.0,
             meet_radius: 0.5,
-            lean: 1.0,
+            lean: 1.2,
             lean_margin: 0.03,
             hold: 1.5,
             hold_band: 0.015,
