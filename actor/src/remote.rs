@@ -1,9 +1,14 @@
 //! `actor run`: roll out for a learner over Zenoh.
 //!
-//! The actor introduces itself (`hello`), fetches the newest weights, then loops: roll out a
-//! batch, publish it on `tx/<id>`, within the credit the learner grants. Weights and credit
-//! arrive by subscription at any time. When the learner's liveliness token disappears the actor
-//! pauses; when one appears again it introduces itself anew and carries on.
+//! The actor introduces itself (`hello`) to a learner whose liveliness token it sees, fetches
+//! the newest weights, then loops: roll out a batch, publish it on `tx/<id>`, within the credit
+//! the learner grants. Weights and credit arrive by subscription at any time, and count only
+//! when they come from the learner that welcomed it (`inbox`). Every batch carries that
+//! learner's incarnation, the session it gave this actor and a sequence number. When the
+//! learner's token disappears the actor pauses; when one appears it introduces itself anew and
+//! carries on.
+
+mod inbox;
 
 use crate::experience::BatchBuilder;
 use crate::policy::mlp::{Exploration, MlpPolicy};
@@ -11,15 +16,16 @@ use crate::rng::{mix_str, Rng};
 use crate::rollout::Rollout;
 use crate::vec_env::VecEnv;
 use anyhow::bail;
+use inbox::{Binding, Inbox, Shapes};
 use proto::config::Config;
-use proto::envelope::{self, WireError};
+use proto::envelope;
 use proto::keys::{self, Keys};
 use proto::metrics::ActorMetrics;
 use proto::session::{ConnectArgs, Role};
-use proto::wire::{Credit, Hello, PolicyWeights, Welcome};
+use proto::wire::{Hello, WeightsRequest, Welcome};
 use rand::SeedableRng;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::sample::SampleKind;
@@ -39,18 +45,6 @@ pub struct RunOptions {
 const METRICS_EVERY: Duration = Duration::from_secs(1);
 const QUERY_TIMEOUT: Duration = Duration::from_secs(5);
 
-/// What the subscriptions have delivered, shared with Zenoh's callback threads.
-#[derive(Default)]
-struct Inbox {
-    learner_alive: AtomicBool,
-    /// Bumped whenever a learner (re)appears, so the actor knows to introduce itself again.
-    learner_epoch: AtomicU64,
-    granted: AtomicU64,
-    finished: AtomicBool,
-    weights: Mutex<Option<PolicyWeights>>,
-    rejected: AtomicU64,
-}
-
 /// Runs until the learner says training is finished (or the process is killed).
 pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
     anyhow::ensure!(
@@ -61,22 +55,29 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
     anyhow::ensure!(options.envs > 0, "--envs must be at least 1");
     let keys = Keys::new(&config.run.name);
     let fingerprint = config.fingerprint();
+    let per_batch = (options.envs * config.actor.batch_steps) as u64;
     let session = options.connect.open(Role::Actor)?;
-    let inbox = Arc::new(Inbox::default());
+    let inbox = Arc::new(Inbox::new(Shapes {
+        actor: options.id.clone(),
+        fingerprint,
+        agents: config.scenario.bodyguards,
+        obs_dim: config.scenario.obs_dim(),
+        hidden: config.policy.hidden.clone(),
+        act_dim: config.scenario.act_dim(),
+        per_batch,
+    }));
 
     let _token = session.liveliness().declare_token(keys.actor_alive(&options.id)).wait().map_err(zerr)?;
     let _learner_watch = {
-        let inbox = Arc::clone(&inbox);
+        let (inbox, keys) = (Arc::clone(&inbox), keys.clone());
         session
             .liveliness()
-            .declare_subscriber(keys.learner_alive())
+            .declare_subscriber(keys.all_learners_alive())
             .history(true)
             .callback(move |sample| {
-                let alive = sample.kind() == SampleKind::Put;
-                if alive {
-                    inbox.learner_epoch.fetch_add(1, Ordering::SeqCst);
+                if let Some(incarnation) = keys.learner_of(sample.key_expr().as_str()) {
+                    inbox.learner_alive(incarnation, sample.kind() == SampleKind::Put);
                 }
-                inbox.learner_alive.store(alive, Ordering::SeqCst);
             })
             .wait()
             .map_err(zerr)?
@@ -85,15 +86,7 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
         let inbox = Arc::clone(&inbox);
         session
             .declare_subscriber(keys.credit(&options.id))
-            .callback(move |sample| {
-                match envelope::decode::<Credit>(&sample.payload().to_bytes(), fingerprint) {
-                    Ok(credit) => {
-                        inbox.granted.fetch_max(credit.granted, Ordering::SeqCst);
-                        inbox.finished.fetch_or(credit.finished, Ordering::SeqCst);
-                    }
-                    Err(e) => note_rejected(&inbox, "credit", &e),
-                }
-            })
+            .callback(move |sample| inbox.on_credit(&sample.payload().to_bytes()))
             .wait()
             .map_err(zerr)?
     };
@@ -101,12 +94,7 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
         let inbox = Arc::clone(&inbox);
         session
             .declare_subscriber(keys.weights())
-            .callback(move |sample| {
-                match envelope::decode::<PolicyWeights>(&sample.payload().to_bytes(), fingerprint) {
-                    Ok(w) => offer_weights(&inbox, w),
-                    Err(e) => note_rejected(&inbox, "weights", &e),
-                }
-            })
+            .callback(move |sample| inbox.on_weights(&sample.payload().to_bytes()))
             .wait()
             .map_err(zerr)?
     };
@@ -123,62 +111,78 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
     let mut rollout = Rollout::new(VecEnv::new(Arc::clone(&scenario), options.envs, seed, true));
     let mut builder = BatchBuilder::new(&options.id, &rollout);
     let mut policy: Option<MlpPolicy> = None;
+    // The learner whose weights the policy holds: a new learner's are taken whatever their
+    // version (a resumed learner may be behind the one that died).
+    let mut policy_from = None;
     let mut exploration_seed = Some(Rng::seed_from_u64(seed ^ 0x5eed));
-    let per_batch = (options.envs * config.actor.batch_steps) as u64;
 
     let mut totals = Totals { start: Instant::now(), env_steps: 0, episodes: 0, sent: 0 };
     let mut seq = 0u64;
-    let mut introduced_epoch = 0u64;
+    let mut attempts = 0usize;
+    // Tells this process from another one under the same id (see `Hello::instance`).
+    let instance: u64 = rand::random();
     let mut window = Window::new();
     let mut state = "waiting-for-learner";
     tracing::info!(actor = %options.id, envs = options.envs, "actor started; looking for the learner of run {:?}", config.run.name);
     loop {
+        let version = policy.as_ref().map_or(0, MlpPolicy::version);
         if window.started.elapsed() >= METRICS_EVERY {
-            let version = policy.as_ref().map_or(0, MlpPolicy::version);
-            let report =
-                window.close(&options.id, state, &totals, inbox.granted.load(Ordering::SeqCst), version);
+            let report = window.close(&options.id, state, &totals, &inbox, version);
             let _ = metrics_pub.put(serde_json::to_vec(&report)?).wait();
         }
         if inbox.finished.load(Ordering::SeqCst) {
-            let version = policy.as_ref().map_or(0, MlpPolicy::version);
-            let report =
-                window.close(&options.id, "done", &totals, inbox.granted.load(Ordering::SeqCst), version);
+            let report = window.close(&options.id, "done", &totals, &inbox, version);
             let _ = metrics_pub.put(serde_json::to_vec(&report)?).wait();
             tracing::info!(actor = %options.id, sent = totals.sent, "the learner finished training; stopping");
             // Let the last report leave before the session closes.
             std::thread::sleep(Duration::from_millis(100));
             return Ok(());
         }
-        if !inbox.learner_alive.load(Ordering::SeqCst) {
-            if state != "waiting-for-learner" {
-                tracing::warn!(actor = %options.id, "the learner is gone; pausing until one comes back");
+        let Some(binding) = inbox.binding() else {
+            let learners = inbox.learners();
+            if learners.is_empty() {
+                if state != "waiting-for-learner" {
+                    tracing::warn!(actor = %options.id, "the learner is gone; pausing until one comes back");
+                }
+                state = "waiting-for-learner";
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
             }
-            state = "waiting-for-learner";
-            std::thread::sleep(Duration::from_millis(50));
-            continue;
-        }
-        let epoch = inbox.learner_epoch.load(Ordering::SeqCst);
-        if epoch != introduced_epoch {
+            // One learner normally; with several, try each in turn until one welcomes.
+            let learner = learners[attempts % learners.len()];
+            attempts += 1;
             let hello = Hello {
+                learner,
+                instance,
                 actor: options.id.clone(),
                 sent: totals.sent,
                 envs: options.envs as u32,
                 batch: per_batch as u32,
             };
-            match introduce(&session, &keys, &hello, fingerprint)? {
-                Some(welcome) => {
-                    inbox.granted.fetch_max(welcome.granted, Ordering::SeqCst);
-                    if let Some(w) = fetch_latest_weights(&session, &keys, fingerprint) {
-                        offer_weights(&inbox, w);
-                    }
-                    introduced_epoch = epoch;
-                    tracing::info!(actor = %options.id, granted = welcome.granted, weights = welcome.weights_version, "joined the learner");
-                }
-                None => continue,
+            state = "waiting-for-learner";
+            let Some(welcome) = introduce(&session, &keys, &hello, fingerprint)? else {
+                std::thread::sleep(Duration::from_millis(50));
+                continue;
+            };
+            let binding = Binding {
+                learner,
+                incarnation: welcome.incarnation,
+                session: welcome.session,
+                told_version: welcome.weights_version,
+                told_at: Instant::now(),
+            };
+            if !inbox.bind(binding, welcome.granted) {
+                continue;
             }
-        }
-        if let Some(w) = inbox.weights.lock().expect("weights lock").take() {
-            if policy.as_ref().is_none_or(|p| w.version > p.version()) {
+            fetch_latest_weights(&session, &keys, &inbox, &options.id, welcome.session);
+            tracing::info!(actor = %options.id, granted = welcome.granted, weights = welcome.weights_version, learner = %format!("{learner:016x}"), "joined the learner");
+            continue;
+        };
+        if let Some(update) = inbox.take_weights() {
+            let w = update.weights;
+            if policy_from != Some(update.incarnation)
+                || policy.as_ref().is_some_and(|p| w.version > p.version())
+            {
                 match policy.as_mut() {
                     Some(p) => p.set_weights(&w, &scenario)?,
                     None => {
@@ -186,9 +190,10 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
                         policy = Some(MlpPolicy::new(&w, &scenario, Exploration::Gumbel(rng))?);
                     }
                 }
+                policy_from = Some(update.incarnation);
             }
         }
-        let Some(acting) = policy.as_mut() else {
+        let Some(acting) = policy.as_mut().filter(|_| policy_from == Some(binding.incarnation)) else {
             state = "waiting-for-weights";
             std::thread::sleep(Duration::from_millis(10));
             continue;
@@ -208,14 +213,16 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
         }
         totals.env_steps += per_batch;
         totals.sent += builder.len() as u64;
-        let batch = builder.take(seq, totals.sent);
+        let mut batch = builder.take(seq, totals.sent);
+        (batch.incarnation, batch.session) = (binding.incarnation, binding.session);
         seq += 1;
+        inbox.sent.store(totals.sent, Ordering::SeqCst);
         transitions.put(envelope::encode(&batch, fingerprint)).wait().map_err(zerr)?;
     }
 }
 
-/// Asks the learner to take this actor on. `Ok(None)` means no answer yet (try again);
-/// a refusal is an error that stops the actor, with the learner's reason.
+/// Asks the learner `hello.incarnation` to take this actor on. `Ok(None)` means no welcome
+/// from it (try again); a refusal is an error that stops the actor, with the learner's reason.
 fn introduce(
     session: &zenoh::Session,
     keys: &Keys,
@@ -231,7 +238,12 @@ fn introduce(
     while let Ok(reply) = replies.recv() {
         match reply.result() {
             Ok(sample) => match envelope::decode::<Welcome>(&sample.payload().to_bytes(), fingerprint) {
-                Ok(welcome) => return Ok(Some(welcome)),
+                Ok(welcome) if welcome.learner == hello.learner => return Ok(Some(welcome)),
+                Ok(welcome) => tracing::warn!(
+                    "a welcome from learner {:016x}, not the {:016x} addressed; ignored",
+                    welcome.learner,
+                    hello.learner
+                ),
                 Err(e) => tracing::warn!("the learner's welcome did not decode: {e}"),
             },
             Err(refusal) => {
@@ -243,32 +255,23 @@ fn introduce(
     Ok(None)
 }
 
-fn fetch_latest_weights(session: &zenoh::Session, keys: &Keys, fingerprint: u64) -> Option<PolicyWeights> {
-    let replies = session.get(keys.latest_weights()).timeout(QUERY_TIMEOUT).wait().ok()?;
+/// Asks the learner that welcomed this actor for its newest weights (they are judged like
+/// the broadcast ones).
+fn fetch_latest_weights(session: &zenoh::Session, keys: &Keys, inbox: &Inbox, actor: &str, token: u64) {
+    let request = WeightsRequest { actor: actor.into(), session: token };
+    let payload = envelope::encode(&request, inbox.shapes.fingerprint);
+    let Ok(replies) = session.get(keys.latest_weights()).payload(payload).timeout(QUERY_TIMEOUT).wait()
+    else {
+        return;
+    };
     while let Ok(reply) = replies.recv() {
-        if let Ok(sample) = reply.result() {
-            match envelope::decode::<PolicyWeights>(&sample.payload().to_bytes(), fingerprint) {
-                Ok(w) => return Some(w),
-                Err(e) => tracing::warn!("the latest weights did not decode: {e}"),
-            }
+        match reply.result() {
+            Ok(sample) => inbox.on_weights(&sample.payload().to_bytes()),
+            Err(e) => tracing::warn!(
+                "the learner did not hand over its weights: {}",
+                String::from_utf8_lossy(&e.payload().to_bytes())
+            ),
         }
-    }
-    None
-}
-
-/// Keeps the newest weights offered, for the rollout loop to pick up between batches.
-fn offer_weights(inbox: &Inbox, weights: PolicyWeights) {
-    let mut slot = inbox.weights.lock().expect("weights lock");
-    if slot.as_ref().is_none_or(|w| weights.version > w.version) {
-        *slot = Some(weights);
-    }
-}
-
-fn note_rejected(inbox: &Inbox, topic: &str, e: &WireError) {
-    if inbox.rejected.fetch_add(1, Ordering::SeqCst) == 0 {
-        tracing::warn!(
-            "dropped a {topic} message that does not fit: {e} (further ones are counted, not logged)"
-        );
     }
 }
 
@@ -298,7 +301,7 @@ impl Window {
     }
 
     /// The report for the window now closing; a new window starts.
-    fn close(&mut self, id: &str, state: &str, totals: &Totals, granted: u64, version: u64) -> ActorMetrics {
+    fn close(&mut self, id: &str, state: &str, totals: &Totals, inbox: &Inbox, version: u64) -> ActorMetrics {
         let secs = self.started.elapsed().as_secs_f64();
         let report = ActorMetrics {
             actor: id.into(),
@@ -309,27 +312,13 @@ impl Window {
             episodes: totals.episodes,
             policy_version: version,
             transitions_sent: totals.sent,
-            credit_granted: granted,
+            credit_granted: inbox.granted.load(Ordering::SeqCst),
             residual_threat_mean: (!self.residual.is_empty())
                 .then(|| self.residual.iter().sum::<f64>() / self.residual.len() as f64),
+            learner: inbox.binding().map(|b| format!("{:016x}", b.learner)),
+            rejected: inbox.rejected(),
         };
         *self = Window { started: Instant::now(), env_steps: totals.env_steps, residual: Vec::new() };
         report
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn only_newer_weights_replace_older_ones() {
-        let inbox = Inbox::default();
-        let w = |version| PolicyWeights { version, agents: vec![] };
-        offer_weights(&inbox, w(3));
-        offer_weights(&inbox, w(2));
-        assert_eq!(inbox.weights.lock().unwrap().as_ref().unwrap().version, 3);
-        offer_weights(&inbox, w(5));
-        assert_eq!(inbox.weights.lock().unwrap().as_ref().unwrap().version, 5);
     }
 }

@@ -15,7 +15,7 @@ use proto::envelope;
 use proto::keys::Keys;
 use proto::metrics::{EpisodeMeans, LearnerMetrics, Spread};
 use proto::session::{ConnectArgs, Role};
-use proto::wire::{Credit, Hello, Welcome};
+use proto::wire::{Credit, Hello, WeightsRequest, WeightsUpdate, Welcome};
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -39,6 +39,17 @@ pub struct Options {
 /// Rounds run between two looks at the network, so ingest and credit keep flowing.
 const ROUNDS_PER_TURN: u64 = 4;
 
+/// A random, non-zero 64-bit value (a run incarnation or a session) from the OS-seeded
+/// generator: a peer that does not see the run's traffic cannot guess one.
+fn draw_token() -> u64 {
+    loop {
+        let token: u64 = rand::random();
+        if token != 0 {
+            return token;
+        }
+    }
+}
+
 /// Trains until the configured episodes have finished, or `stop` is raised (Ctrl-C).
 pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
     let config = trainer.config.clone();
@@ -46,12 +57,19 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     let fingerprint = config.fingerprint();
     let s = &config.scenario;
     let dims = Dims { agents: s.bodyguards, obs_dim: s.obs_dim(), act_dim: s.act_dim() };
+    // New ones for every learner process, resumed or not: whatever was bound to an earlier
+    // learner of this run is dropped by this one, and the other way round. The id is public
+    // (in the liveliness token); the incarnation is told only to the actors welcomed.
+    let (learner_id, incarnation) = (draw_token(), draw_token());
     let session = options.connect.open(Role::Learner)?;
+    refuse_if_another_learner(&session, &keys, &options.connect)?;
     let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
 
-    let ingest = ingest::subscribe(&session, &keys, fingerprint, dims)?;
     let roster = Arc::new(Mutex::new(Roster::default()));
-    let latest = Arc::new(Mutex::new(envelope::encode(&trainer.export(), fingerprint)));
+    let expect = ingest::Expect { keys: keys.clone(), fingerprint, dims, incarnation };
+    let ingest = ingest::subscribe(&session, expect, Arc::clone(&roster))?;
+    let update = |trainer: &Trainer| WeightsUpdate { incarnation, weights: trainer.export() };
+    let latest = Arc::new(Mutex::new(envelope::encode(&update(trainer), fingerprint)));
     let weights_pub = session
         .declare_publisher(keys.weights())
         .congestion_control(CongestionControl::Block)
@@ -59,12 +77,32 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         .wait()
         .map_err(zerr)?;
     let _latest_queryable = {
-        let (latest, key) = (Arc::clone(&latest), keys.latest_weights());
+        let (latest, roster, counters, key) =
+            (Arc::clone(&latest), Arc::clone(&roster), Arc::clone(&ingest.counters), keys.latest_weights());
         session
             .declare_queryable(keys.latest_weights())
             .callback(move |query| {
-                let bytes = latest.lock().expect("weights lock").clone();
-                if let Err(e) = query.reply(&key, bytes).wait() {
+                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                let asker = envelope::decode::<WeightsRequest>(&bytes, fingerprint)
+                    .map_err(|e| (e.label(), e.to_string()))
+                    .and_then(|request| {
+                        if roster.lock().expect("roster lock").welcomed(&request.actor, request.session) {
+                            Ok(request)
+                        } else {
+                            Err((
+                                "stale_session",
+                                format!("{:?} asked for weights without a session", request.actor),
+                            ))
+                        }
+                    });
+                let answer = match asker {
+                    Ok(_) => query.reply(&key, latest.lock().expect("weights lock").clone()).wait(),
+                    Err((reason, detail)) => {
+                        counters.reject(reason, &key, &detail);
+                        query.reply_err(format!("weights go to welcomed sessions only: {detail}")).wait()
+                    }
+                };
+                if let Err(e) = answer {
                     tracing::warn!("cannot answer a weights query: {e}");
                 }
             })
@@ -82,9 +120,26 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
             .callback(move |query| {
                 let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
                 let answer = match envelope::decode::<Hello>(&bytes, fingerprint) {
+                    // Unanswered (the actor tries again): meant for another learner of this run, or
+                    // under an id another actor process still works under.
+                    Ok(hello) if hello.learner != learner_id => {
+                        let detail =
+                            format!("a hello for learner {:016x} from {:?}", hello.learner, hello.actor);
+                        return counters.reject("other_learner", &key, &detail);
+                    }
                     Ok(hello) => {
-                        let granted = roster.lock().expect("roster lock").introduce(&hello);
-                        let welcome = Welcome { granted, weights_version: version.load(Ordering::SeqCst) };
+                        let session = draw_token();
+                        let Some(granted) = roster.lock().expect("roster lock").introduce(&hello, session)
+                        else {
+                            let detail = format!(
+                                "another process works as {:?}; its hello waits until that one is gone",
+                                hello.actor
+                            );
+                            return counters.reject("id_in_use", &key, &detail);
+                        };
+                        let weights_version = version.load(Ordering::SeqCst);
+                        let welcome =
+                            Welcome { learner: learner_id, incarnation, session, granted, weights_version };
                         tracing::info!(actor = %hello.actor, envs = hello.envs, "actor joined");
                         query.reply(&key, envelope::encode(&welcome, fingerprint)).wait()
                     }
@@ -128,23 +183,67 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
             .wait()
             .map_err(zerr)?
     };
+    let other_learners = Arc::new(Mutex::new(BTreeSet::<u64>::new()));
+    let _learners_sub = {
+        let (others, keys, run) = (Arc::clone(&other_learners), keys.clone(), config.run.name.clone());
+        session
+            .liveliness()
+            .declare_subscriber(keys.all_learners_alive())
+            .history(true)
+            .callback(move |sample| {
+                let Some(other) = keys.learner_of(sample.key_expr().as_str()).filter(|&i| i != learner_id) else {
+                    return;
+                };
+                let mut others = others.lock().expect("learners lock");
+                match sample.kind() {
+                    SampleKind::Put if others.insert(other) => tracing::warn!(
+                        "another learner of run {run:?} ({other:016x}) joined this Zenoh network; this learner's actors stay with it and whatever the other sends is dropped, but stop one of them"
+                    ),
+                    SampleKind::Put => {}
+                    SampleKind::Delete => {
+                        others.remove(&other);
+                    }
+                }
+            })
+            .wait()
+            .map_err(zerr)?
+    };
     let metrics_pub = session.declare_publisher(keys.learner_metrics()).wait().map_err(zerr)?;
     // Declared last: actors that see the learner alive find everything above ready.
-    let _alive = session.liveliness().declare_token(keys.learner_alive()).wait().map_err(zerr)?;
-    tracing::info!(run = %config.run.name, listen = ?options.connect.listen, "learner ready");
+    let _alive = session.liveliness().declare_token(keys.learner_alive(learner_id)).wait().map_err(zerr)?;
+    tracing::info!(run = %config.run.name, learner = %format!("{learner_id:016x}"), listen = ?options.connect.listen, "learner ready");
 
     let mut supervisor = start_local_actors(options, &config.run.name)?;
     let mut progress = options
         .show_progress
         .then(|| Progress::new("train", config.run.episodes, "episodes").resumed_at(trainer.episodes()));
-    let mut report = Report::new(trainer);
+    let mut report = Report::new(trainer, learner_id);
+    let others = || other_learners.lock().expect("learners lock").len() as u64;
     let started = Instant::now();
     let mut last_broadcast = trainer.rounds();
     let mut last_checkpoint = trainer.rounds();
+    let broadcast = |trainer: &Trainer| -> anyhow::Result<()> {
+        let bytes = envelope::encode(&update(trainer), fingerprint);
+        *latest.lock().expect("weights lock") = bytes.clone();
+        weights_version.store(trainer.rounds(), Ordering::SeqCst);
+        weights_pub.put(bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: cannot publish weights: {e}"))
+    };
+    let send_credit = |actor: &str, session_token: u64, granted: u64, finished: bool| {
+        let weights_version = weights_version.load(Ordering::SeqCst);
+        let credit = Credit {
+            incarnation,
+            session: session_token,
+            actor: actor.into(),
+            granted,
+            weights_version,
+            finished,
+        };
+        session.put(keys.credit(actor), envelope::encode(&credit, fingerprint)).wait().map_err(zerr)
+    };
     while !trainer.done() && !stop.load(Ordering::SeqCst) {
         let mut busy = false;
         while let Ok(batch) = ingest.batches.try_recv() {
-            roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+            roster.lock().expect("roster lock").received(&batch.actor, batch.session, batch.len() as u64);
             report
                 .lags
                 .extend(batch.policy_version.iter().map(|&v| trainer.rounds().saturating_sub(v) as f64));
@@ -158,7 +257,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         if trainer.train_due(ROUNDS_PER_TURN)? > 0 {
             busy = true;
             if trainer.rounds() - last_broadcast >= trainer.settings.weights_every_rounds {
-                broadcast(trainer, &weights_pub, &latest, &weights_version, fingerprint)?;
+                broadcast(trainer)?;
                 last_broadcast = trainer.rounds();
             }
             if trainer.rounds() - last_checkpoint >= trainer.settings.checkpoint_every_rounds {
@@ -168,11 +267,13 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         }
         let grants =
             roster.lock().expect("roster lock").grant(trainer.insert_allowance(), trainer.inserted());
-        for (actor, granted) in grants {
-            let credit = Credit { actor: actor.clone(), granted, finished: false };
-            session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait().map_err(zerr)?;
+        for (actor, session_token, granted) in grants {
+            send_credit(&actor, session_token, granted, false)?;
         }
         if report.due(trainer) {
+            for (actor, session_token, granted) in roster.lock().expect("roster lock").standing() {
+                send_credit(&actor, session_token, granted, false)?;
+            }
             let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
             let state = if trainer.rounds() > 0 { "training" } else { "warming-up" };
             let m = report.close(
@@ -180,7 +281,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
                 &ingest,
                 &roster.lock().expect("roster lock"),
                 state,
-                restarts,
+                (restarts, others()),
                 started,
             );
             let _ = metrics_pub.put(serde_json::to_vec(&m)?).wait();
@@ -192,7 +293,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         }
         if !busy {
             if let Ok(batch) = ingest.batches.recv_timeout(Duration::from_millis(2)) {
-                roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+                roster.lock().expect("roster lock").received(&batch.actor, batch.session, batch.len() as u64);
                 report.episodes.extend(batch.episodes.iter().copied());
                 trainer.ingest(&batch)?;
             }
@@ -200,28 +301,29 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     }
 
     // The end: final weights, the checkpoint, the exported policy, and every actor told.
-    broadcast(trainer, &weights_pub, &latest, &weights_version, fingerprint)?;
+    broadcast(trainer)?;
     trainer.checkpoint()?;
     let policy = trainer.write_policy()?;
     let finished = !stop.load(Ordering::SeqCst);
     if finished {
-        for actor in roster.lock().expect("roster lock").ids() {
-            let credit = Credit { actor: actor.clone(), granted: 0, finished: true };
-            let _ = session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait();
+        for (actor, session_token) in roster.lock().expect("roster lock").sessions() {
+            let _ = send_credit(&actor, session_token, 0, true);
         }
         // Let the actors hear it and their last batches arrive (counted, not trained on), so
         // the final figures account for every transition sent.
         let deadline = Instant::now() + Duration::from_secs(3);
         while roster.lock().expect("roster lock").alive() > 0 && Instant::now() < deadline {
             while let Ok(batch) = ingest.batches.try_recv() {
-                roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+                roster.lock().expect("roster lock").received(&batch.actor, batch.session, batch.len() as u64);
             }
             std::thread::sleep(Duration::from_millis(20));
         }
     }
     let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
     let state = if finished { "done" } else { "stopped" };
-    let m = report.close(trainer, &ingest, &roster.lock().expect("roster lock"), state, restarts, started);
+    let roster_now = roster.lock().expect("roster lock");
+    let m = report.close(trainer, &ingest, &roster_now, state, (restarts, others()), started);
+    drop(roster_now);
     let _ = metrics_pub.put(serde_json::to_vec(&m)?).wait();
     if let Some(p) = progress.as_mut() {
         p.finish(trainer.episodes(), &crate::in_process::status(trainer));
@@ -235,17 +337,49 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     Ok(())
 }
 
-fn broadcast(
-    trainer: &Trainer,
-    publisher: &zenoh::pubsub::Publisher<'_>,
-    latest: &Mutex<Vec<u8>>,
-    version: &std::sync::atomic::AtomicU64,
-    fingerprint: u64,
+/// How long a learner that connects to others waits for its first connection before it looks
+/// for another learner of its run, and how long it waits for their tokens.
+const CONNECT_WAIT: Duration = Duration::from_secs(5);
+const TOKEN_WAIT: Duration = Duration::from_secs(2);
+
+/// Stops before anything is declared when another learner of this run is already on the
+/// network (two learners with one run name would split its actors between them).
+fn refuse_if_another_learner(
+    session: &zenoh::Session,
+    keys: &Keys,
+    connect: &ConnectArgs,
 ) -> anyhow::Result<()> {
-    let bytes = envelope::encode(&trainer.export(), fingerprint);
-    *latest.lock().expect("weights lock") = bytes.clone();
-    version.store(trainer.rounds(), Ordering::SeqCst);
-    publisher.put(bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: cannot publish weights: {e}"))
+    let connects =
+        connect.zenoh_config(Role::Learner)?.get_json("connect/endpoints").is_ok_and(|e| e.contains('/'));
+    if connects {
+        let deadline = Instant::now() + CONNECT_WAIT;
+        let connected = || {
+            session.info().routers_zid().wait().next().is_some()
+                || session.info().peers_zid().wait().next().is_some()
+        };
+        while !connected() && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        // The tokens of what it just reached follow the connection closely.
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let replies = session
+        .liveliness()
+        .get(keys.all_learners_alive())
+        .timeout(TOKEN_WAIT)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            let token = sample.key_expr().as_str();
+            if let Some(other) = keys.learner_of(token) {
+                anyhow::bail!(
+                    "another learner of this run is already on this Zenoh network (learner {other:016x}, token {token}); stop it, resume its run directory instead, or give this run another run.name"
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The refusal an actor reads when its hello does not fit this learner.
@@ -284,6 +418,7 @@ fn local_endpoint(connect: &ConnectArgs) -> String {
 
 /// The figures gathered between two metrics reports.
 struct Report {
+    learner_id: u64,
     every: Duration,
     at: Instant,
     rounds: u64,
@@ -296,8 +431,9 @@ struct Report {
 }
 
 impl Report {
-    fn new(trainer: &Trainer) -> Report {
+    fn new(trainer: &Trainer, learner_id: u64) -> Report {
         Report {
+            learner_id,
             every: Duration::from_secs_f64(trainer.settings.metrics_every_secs),
             at: Instant::now(),
             rounds: trainer.rounds(),
@@ -318,7 +454,7 @@ impl Report {
         ingest: &ingest::Ingest,
         roster: &Roster,
         state: &str,
-        restarts: u64,
+        (restarts, other_learners): (u64, u64),
         started: Instant,
     ) -> LearnerMetrics {
         let secs = self.at.elapsed().as_secs_f64().max(1e-9);
@@ -329,6 +465,7 @@ impl Report {
         };
         let m = LearnerMetrics {
             run: trainer.config.run.name.clone(),
+            learner: format!("{:016x}", self.learner_id),
             elapsed_s: started.elapsed().as_secs_f64(),
             state: state.into(),
             rounds: trainer.rounds(),
@@ -352,6 +489,7 @@ impl Report {
             actor_joins: roster.joins,
             actor_leaves: roster.leaves,
             actor_restarts: restarts,
+            other_learners,
             recent: EpisodeMeans {
                 count: self.episodes.len() as u64,
                 return_mean: mean(|e| e.return_mean),

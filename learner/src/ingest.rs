@@ -1,8 +1,11 @@
 //! Receiving transitions over Zenoh. Every message on `tx/*` is decoded and checked on
 //! Zenoh's receive thread: whatever does not decode, has another protocol version or
 //! fingerprint, has the wrong dimensions or names another actor than its key is counted by
-//! reason, logged once per reason, and dropped. Only checked batches reach the trainer.
+//! reason, logged once per reason, and dropped; so is a batch bound to another learner's
+//! incarnation, or one the roster does not admit (another session, a replay, beyond credit).
+//! Only checked batches reach the trainer.
 
+use crate::roster::Roster;
 use proto::envelope::{self, WireError};
 use proto::keys::Keys;
 use proto::wire::TransitionBatch;
@@ -49,7 +52,7 @@ impl IngestCounters {
     }
 
     /// Counts a rejection; logs the first of each reason.
-    fn reject(&self, reason: &str, key: &str, detail: &dyn std::fmt::Display) {
+    pub fn reject(&self, reason: &str, key: &str, detail: &dyn std::fmt::Display) {
         let mut counts = self.rejected.lock().expect("counter lock");
         let count = counts.entry(reason.to_string()).or_insert(0);
         if *count == 0 {
@@ -63,21 +66,36 @@ impl IngestCounters {
     }
 }
 
-/// Checks one message from `key`; on success the batch, else why not.
-pub fn check(
-    bytes: &[u8],
-    key: &str,
-    keys: &Keys,
-    fingerprint: u64,
-    dims: Dims,
-) -> Result<TransitionBatch, (&'static str, String)> {
+/// What a batch must fit besides its bytes: the run's keys, fingerprint and dimensions, and
+/// the incarnation of the learner receiving it.
+#[derive(Debug, Clone)]
+pub struct Expect {
+    pub keys: Keys,
+    pub fingerprint: u64,
+    pub dims: Dims,
+    pub incarnation: u64,
+}
+
+/// Checks one message from `key` on its own (everything but the roster's admission); on
+/// success the batch, else why not.
+pub fn check(bytes: &[u8], key: &str, expect: &Expect) -> Result<TransitionBatch, (&'static str, String)> {
     let batch: TransitionBatch =
-        envelope::decode(bytes, fingerprint).map_err(|e: WireError| (e.label(), e.to_string()))?;
-    batch.validate(dims.agents, dims.obs_dim, dims.act_dim).map_err(|e| ("dimensions", e.to_string()))?;
-    match keys.actor_of(key) {
-        Some(id) if id == batch.actor => Ok(batch),
-        _ => Err(("wrong_actor", format!("batch from {:?} published on {key}", batch.actor))),
+        envelope::decode(bytes, expect.fingerprint).map_err(|e: WireError| (e.label(), e.to_string()))?;
+    let Dims { agents, obs_dim, act_dim } = expect.dims;
+    batch.validate(agents, obs_dim, act_dim).map_err(|e| ("dimensions", e.to_string()))?;
+    if expect.keys.actor_of(key) != Some(batch.actor.as_str()) {
+        return Err(("wrong_actor", format!("batch from {:?} published on {key}", batch.actor)));
     }
+    if batch.incarnation != expect.incarnation {
+        return Err((
+            "foreign_incarnation",
+            format!(
+                "batch for learner {:016x}, this learner is {:016x}: another learner of this run, or a forgery",
+                batch.incarnation, expect.incarnation
+            ),
+        ));
+    }
+    Ok(batch)
 }
 
 /// The subscription and the queue it fills.
@@ -87,23 +105,27 @@ pub struct Ingest {
     _subscriber: zenoh::pubsub::Subscriber<()>,
 }
 
-/// Subscribes to every actor's transitions.
+/// Subscribes to every actor's transitions; `roster` admits them.
 pub fn subscribe(
     session: &zenoh::Session,
-    keys: &Keys,
-    fingerprint: u64,
-    dims: Dims,
+    expect: Expect,
+    roster: Arc<Mutex<Roster>>,
 ) -> anyhow::Result<Ingest> {
     let (tx, rx): (SyncSender<TransitionBatch>, _) = std::sync::mpsc::sync_channel(QUEUE_BATCHES);
     let counters = Arc::new(IngestCounters::default());
+    let all = expect.keys.all_transitions();
     let subscriber = {
-        let (counters, own_keys) = (Arc::clone(&counters), keys.clone());
+        let counters = Arc::clone(&counters);
         session
-            .declare_subscriber(keys.all_transitions())
+            .declare_subscriber(&all)
             .callback(move |sample| {
                 counters.messages.fetch_add(1, Ordering::Relaxed);
                 let key = sample.key_expr().as_str();
-                match check(&sample.payload().to_bytes(), key, &own_keys, fingerprint, dims) {
+                let admitted = check(&sample.payload().to_bytes(), key, &expect).and_then(|batch| {
+                    roster.lock().expect("roster lock").admit(&batch)?;
+                    Ok(batch)
+                });
+                match admitted {
                     Ok(batch) => {
                         counters.transitions_received.fetch_add(batch.len() as u64, Ordering::Relaxed);
                         if let Err(TrySendError::Full(batch)) = tx.try_send(batch) {
@@ -114,7 +136,7 @@ pub fn subscribe(
                 }
             })
             .wait()
-            .map_err(|e| anyhow::anyhow!("cannot subscribe to {}: {e}", keys.all_transitions()))?
+            .map_err(|e| anyhow::anyhow!("cannot subscribe to {all}: {e}"))?
     };
     Ok(Ingest { batches: rx, counters, _subscriber: subscriber })
 }
@@ -127,6 +149,8 @@ mod tests {
     fn batch(actor: &str) -> TransitionBatch {
         TransitionBatch {
             actor: actor.into(),
+            incarnation: 5,
+            sent: 1,
             agents: 1,
             obs_dim: 2,
             act_dim: 1,
@@ -149,17 +173,22 @@ mod tests {
     fn every_kind_of_bad_message_is_refused_with_its_reason() {
         let keys = Keys::new("r");
         let key = keys.transitions("a");
+        let expect = Expect { keys: keys.clone(), fingerprint: 7, dims: DIMS, incarnation: 5 };
         let good = envelope::encode(&batch("a"), 7);
-        assert!(check(&good, &key, &keys, 7, DIMS).is_ok());
-        assert_eq!(check(&good, &key, &keys, 8, DIMS).unwrap_err().0, "fingerprint");
-        assert_eq!(check(&good[..10], &key, &keys, 7, DIMS).unwrap_err().0, "truncated");
-        assert_eq!(check(&good[..good.len() - 3], &key, &keys, 7, DIMS).unwrap_err().0, "undecodable");
-        assert_eq!(check(b"random bytes here!", &key, &keys, 7, DIMS).unwrap_err().0, "bad_magic");
+        let reason = |bytes: &[u8], key: &str, expect: &Expect| check(bytes, key, expect).unwrap_err().0;
+        assert!(check(&good, &key, &expect).is_ok());
+        assert_eq!(reason(&good, &key, &Expect { fingerprint: 8, ..expect.clone() }), "fingerprint");
+        assert_eq!(reason(&good[..10], &key, &expect), "truncated");
+        assert_eq!(reason(&good[..good.len() - 3], &key, &expect), "undecodable");
+        assert_eq!(reason(b"random bytes here!", &key, &expect), "bad_magic");
         let mut old = good.clone();
         old[2] = 0;
-        assert_eq!(check(&old, &key, &keys, 7, DIMS).unwrap_err().0, "version");
-        let wide = Dims { obs_dim: 3, ..DIMS };
-        assert_eq!(check(&good, &key, &keys, 7, wide).unwrap_err().0, "dimensions");
-        assert_eq!(check(&good, &keys.transitions("b"), &keys, 7, DIMS).unwrap_err().0, "wrong_actor");
+        assert_eq!(reason(&old, &key, &expect), "version");
+        assert_eq!(
+            reason(&good, &key, &Expect { dims: Dims { obs_dim: 3, ..DIMS }, ..expect.clone() }),
+            "dimensions"
+        );
+        assert_eq!(reason(&good, &keys.transitions("b"), &expect), "wrong_actor");
+        assert_eq!(reason(&good, &key, &Expect { incarnation: 6, ..expect.clone() }), "foreign_incarnation");
     }
 }

@@ -135,6 +135,11 @@ enum Command {
         id: String,
         #[arg(long)]
         batches: u64,
+        /// The receiving learner's incarnation and this publisher's session with it.
+        #[arg(long)]
+        incarnation: u64,
+        #[arg(long)]
+        session: u64,
         #[command(flatten)]
         connect: ConnectArgs,
     },
@@ -267,8 +272,9 @@ fn run(args: Args) -> anyhow::Result<()> {
                 println!("{report}");
             }
         }
-        Command::BenchPublisher { config, id, batches, connect } => {
-            transport_bench::publish(&cli::load_config(&config)?, &connect, &id, batches)?;
+        Command::BenchPublisher { config, id, batches, incarnation, session, connect } => {
+            let binding = transport_bench::Binding { incarnation, session };
+            transport_bench::publish(&cli::load_config(&config)?, &connect, &id, batches, binding)?;
         }
         Command::Bench { config, json, threads, rounds, device, .. } => {
             let config = cli::load_config(&config)?;

@@ -2,18 +2,22 @@
 //! learner's replay buffer over Zenoh on loopback, through the learner's own ingest path
 //! (decode, check, queue, insert). Each publisher sends paper-scale synthetic batches as fast
 //! as `Block` congestion control lets it; the figure counts only what reached the buffer, and
-//! `lost` is what was sent and never arrived.
+//! `lost` is what was sent and never arrived. Each publisher is a welcomed session of the
+//! receiver's roster (its incarnation and session on its command line, credit for all it
+//! sends), so every batch passes the same admission as an actor's.
 
 use crate::ingest::{self, Dims};
 use crate::replay::ReplayBuffer;
+use crate::roster::Roster;
 use anyhow::Context as _;
 use proto::config::Config;
 use proto::envelope;
 use proto::keys::Keys;
 use proto::session::{ConnectArgs, Role};
-use proto::wire::{F32s, TransitionBatch};
+use proto::wire::{F32s, Hello, TransitionBatch};
 use serde::Serialize;
 use std::process::{Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
@@ -58,6 +62,8 @@ pub fn synthetic_batch(config: &Config, actor: &str, envs: usize, steps: usize) 
     let wave = |len: usize, k: f32| F32s((0..len).map(|i| ((i as f32) * k).sin()).collect());
     TransitionBatch {
         actor: actor.into(),
+        incarnation: 0,
+        session: 0,
         seq: 0,
         sent: 0,
         agents: agents as u32,
@@ -76,9 +82,22 @@ pub fn synthetic_batch(config: &Config, actor: &str, envs: usize, steps: usize) 
     }
 }
 
+/// Who a publisher is to the receiving learner: its learner's incarnation and its session.
+#[derive(Debug, Clone, Copy)]
+pub struct Binding {
+    pub incarnation: u64,
+    pub session: u64,
+}
+
 /// The publishing side, run in its own process: `batches` batches, then prints how many
 /// transitions it sent.
-pub fn publish(config: &Config, connect: &ConnectArgs, id: &str, batches: u64) -> anyhow::Result<()> {
+pub fn publish(
+    config: &Config,
+    connect: &ConnectArgs,
+    id: &str,
+    batches: u64,
+    binding: Binding,
+) -> anyhow::Result<()> {
     let session = connect.open(Role::Actor)?;
     let keys = Keys::new(&config.run.name);
     let publisher = session
@@ -89,6 +108,7 @@ pub fn publish(config: &Config, connect: &ConnectArgs, id: &str, batches: u64) -
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     let fingerprint = config.fingerprint();
     let mut batch = synthetic_batch(config, id, config.actor.envs, config.actor.batch_steps);
+    (batch.incarnation, batch.session) = (binding.incarnation, binding.session);
     let mut sent = 0u64;
     for seq in 0..batches {
         sent += batch.len() as u64;
@@ -114,20 +134,32 @@ pub fn run(config: &Config, publishers: usize, batches: u64) -> anyhow::Result<T
     let keys = Keys::new(&config.run.name);
     let s = &config.scenario;
     let dims = Dims { agents: s.bodyguards, obs_dim: s.obs_dim(), act_dim: s.act_dim() };
-    let ingest = ingest::subscribe(&session, &keys, config.fingerprint(), dims)?;
     let per_batch = config.actor.envs * config.actor.batch_steps;
     let expected = publishers as u64 * batches * per_batch as u64;
+    let incarnation = 0x7e57_0000_0000_0001;
+    let roster = Arc::new(Mutex::new(Roster::default()));
+    let ids: Vec<String> = (0..publishers).map(|i| format!("bench-{i}")).collect();
+    for (i, id) in ids.iter().enumerate() {
+        let hello =
+            Hello { learner: 0, instance: 0, actor: id.clone(), sent: 0, envs: 1, batch: per_batch as u32 };
+        let mut roster = roster.lock().expect("roster lock");
+        roster.introduce(&hello, i as u64 + 1);
+        roster.open_credit(id, batches * per_batch as u64);
+    }
+    let expect = ingest::Expect { keys: keys.clone(), fingerprint: config.fingerprint(), dims, incarnation };
+    let ingest = ingest::subscribe(&session, expect, roster)?;
     let mut replay = ReplayBuffer::new((expected as usize).max(1), s.bodyguards, s.obs_dim(), s.act_dim())?;
 
     let me = std::env::current_exe().context("cannot locate this binary")?;
     let config_file = std::env::temp_dir().join(format!("bodyguard-transport-{}.toml", std::process::id()));
     std::fs::write(&config_file, toml::to_string(config)?)?;
     let mut children = Vec::new();
-    for i in 0..publishers {
+    for (i, id) in ids.iter().enumerate() {
         let child = Command::new(&me)
             .args(["bench-publisher", "--config"])
             .arg(&config_file)
-            .args(["--id", &format!("bench-{i}"), "--batches", &batches.to_string(), "--connect", &endpoint])
+            .args(["--id", id, "--batches", &batches.to_string(), "--connect", &endpoint])
+            .args(["--incarnation", &incarnation.to_string(), "--session", &(i + 1).to_string()])
             .stdout(Stdio::piped())
             .spawn()
             .context("cannot start a publisher process")?;
@@ -181,7 +213,8 @@ mod tests {
     #[test]
     fn synthetic_batches_are_valid_paper_scale_batches() {
         let config = Config::parse("").unwrap();
-        let b = synthetic_batch(&config, "x", 8, 8);
+        let mut b = synthetic_batch(&config, "x", 8, 8);
+        b.sent = b.len() as u64;
         b.validate(3, 60, 9).unwrap();
         assert_eq!(b.len(), 64);
         assert_eq!(b.observations.len(), 72 * 180);

@@ -11,10 +11,14 @@
 //! Decoding checks all three header fields before touching the body and reports each kind of
 //! failure as its own `WireError`, so receivers can count and log them separately. Moving to
 //! another bincode-compatible crate touches only this file.
+//!
+//! Version 2 bound every message of the protocol to the learner's run incarnation and the
+//! actor's session (see `wire`); a kind whose body has not changed since an older version
+//! (`Kind::since`) still decodes from it, so `policy.bin` files written by version 1 load.
 
 use serde::{de::DeserializeOwned, Serialize};
 
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;
 const MAGIC: [u8; 2] = *b"BG";
 pub const HEADER_LEN: usize = 13;
 /// The largest body a receiver will allocate for; a length prefix beyond it is an error.
@@ -33,6 +37,19 @@ pub enum Kind {
     Hello = 3,
     Welcome = 4,
     Credit = 5,
+    WeightsUpdate = 6,
+    WeightsRequest = 7,
+}
+
+impl Kind {
+    /// The oldest protocol version whose body of this kind reads as this build's.
+    pub fn since(self) -> u16 {
+        match self {
+            // `PolicyWeights` alone (policy files) is unchanged since version 1.
+            Kind::Weights => 1,
+            _ => 2,
+        }
+    }
 }
 
 /// A type that travels in the envelope.
@@ -58,6 +75,14 @@ impl Message for crate::wire::Welcome {
 
 impl Message for crate::wire::Credit {
     const KIND: Kind = Kind::Credit;
+}
+
+impl Message for crate::wire::WeightsUpdate {
+    const KIND: Kind = Kind::WeightsUpdate;
+}
+
+impl Message for crate::wire::WeightsRequest {
+    const KIND: Kind = Kind::WeightsRequest;
 }
 
 /// Why bytes were not accepted as a message.
@@ -133,7 +158,7 @@ pub fn header(bytes: &[u8]) -> Result<Header, WireError> {
 /// Decodes a message of type `M` sent by a peer of `fingerprint`.
 pub fn decode<M: Message>(bytes: &[u8], fingerprint: u64) -> Result<M, WireError> {
     let h = header(bytes)?;
-    if h.version != PROTOCOL_VERSION {
+    if !(M::KIND.since()..=PROTOCOL_VERSION).contains(&h.version) {
         return Err(WireError::Version { got: h.version, expected: PROTOCOL_VERSION });
     }
     if h.kind != M::KIND as u8 {
@@ -159,6 +184,8 @@ mod tests {
     fn batch() -> TransitionBatch {
         TransitionBatch {
             actor: "actor-1".into(),
+            incarnation: 0xfeed,
+            session: 0xbeef,
             seq: 9,
             sent: 1,
             agents: 1,
@@ -201,7 +228,21 @@ mod tests {
         bytes[2] = 99;
         assert_eq!(
             decode::<TransitionBatch>(&bytes, 42).unwrap_err(),
-            WireError::Version { got: 99, expected: 1 }
+            WireError::Version { got: 99, expected: PROTOCOL_VERSION }
+        );
+    }
+
+    #[test]
+    fn only_kinds_unchanged_since_an_older_version_decode_from_it() {
+        let w = PolicyWeights { version: 3, agents: vec![] };
+        let mut old = encode(&w, 7);
+        old[2..4].copy_from_slice(&1u16.to_le_bytes());
+        assert_eq!(decode::<PolicyWeights>(&old, 7).unwrap(), w, "a version-1 policy file");
+        let mut old = encode(&batch(), 42);
+        old[2..4].copy_from_slice(&1u16.to_le_bytes());
+        assert_eq!(
+            decode::<TransitionBatch>(&old, 42).unwrap_err(),
+            WireError::Version { got: 1, expected: PROTOCOL_VERSION }
         );
     }
 

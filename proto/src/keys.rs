@@ -3,12 +3,16 @@
 //! | key | from → to | payload |
 //! | --- | --- | --- |
 //! | `tx/<actor>` | actor → learner | `TransitionBatch` (envelope) |
-//! | `weights` | learner → actors | `PolicyWeights` (envelope) |
-//! | `weights/latest` | queryable on the learner | the newest `PolicyWeights` |
+//! | `weights` | learner → actors | `WeightsUpdate` (envelope) |
+//! | `weights/latest` | queryable on the learner | `WeightsRequest` in, the newest `WeightsUpdate` out |
 //! | `hello` | queryable on the learner | `Hello` in, `Welcome` or a refusal out |
 //! | `credit/<actor>` | learner → actor | `Credit` (envelope) |
 //! | `metrics/learner`, `metrics/actor/<actor>`, `metrics/eval` | → anyone | JSON |
-//! | `alive/learner`, `alive/actor/<actor>` | liveliness tokens | |
+//! | `alive/learner/<id>`, `alive/actor/<actor>` | liveliness tokens | |
+//!
+//! The learner's token carries a public id drawn at random for each learner process (16 hex
+//! digits), so actors can tell two learners of one run apart, address their hello to one, and
+//! stay with the one that welcomed them while its token lives.
 
 /// Builds the keys of one run.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -56,8 +60,17 @@ impl Keys {
     pub fn all_metrics(&self) -> String {
         format!("{}/metrics/**", self.prefix)
     }
-    pub fn learner_alive(&self) -> String {
-        format!("{}/alive/learner", self.prefix)
+    pub fn learner_alive(&self, id: u64) -> String {
+        format!("{}/alive/learner/{id:016x}", self.prefix)
+    }
+    pub fn all_learners_alive(&self) -> String {
+        format!("{}/alive/learner/*", self.prefix)
+    }
+
+    /// The learner id in an `alive/learner/<id>` key.
+    pub fn learner_of(&self, key: &str) -> Option<u64> {
+        let hex = key.strip_prefix(self.prefix.as_str())?.strip_prefix("/alive/learner/")?;
+        (hex.len() == 16).then(|| u64::from_str_radix(hex, 16).ok()).flatten()
     }
     pub fn actor_alive(&self, actor: &str) -> String {
         format!("{}/alive/actor/{actor}", self.prefix)
@@ -89,6 +102,11 @@ mod tests {
         assert_eq!(k.actor_of("bodyguard/mall/alive/actor/a2"), Some("a2"));
         assert_eq!(k.actor_of("bodyguard/other/tx/a1"), None);
         assert_eq!(k.actor_of("bodyguard/mall/weights"), None);
+        let token = k.learner_alive(0x00ab_cdef_0123_4567);
+        assert_eq!(token, "bodyguard/mall/alive/learner/00abcdef01234567");
+        assert_eq!(k.learner_of(&token), Some(0x00ab_cdef_0123_4567));
+        assert_eq!(k.learner_of("bodyguard/mall/alive/learner/xyz"), None);
+        assert_eq!(k.learner_of("bodyguard/other/alive/learner/00abcdef01234567"), None);
     }
 
     #[test]

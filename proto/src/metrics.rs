@@ -41,6 +41,9 @@ pub struct EpisodeMeans {
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct LearnerMetrics {
     pub run: String,
+    /// This learner process's public id (16 hex digits), as in its liveliness token.
+    #[serde(default)]
+    pub learner: String,
     /// Seconds since training started.
     pub elapsed_s: f64,
     /// `starting`, `warming-up`, `training`, `waiting-for-actors`, `done`.
@@ -54,7 +57,8 @@ pub struct LearnerMetrics {
     pub transitions_received: u64,
     pub transitions_accepted: u64,
     pub transitions_per_sec: f64,
-    /// Rejected messages by reason (`version`, `fingerprint`, `undecodable`, `dimensions`, …).
+    /// Rejected messages by reason (`version`, `fingerprint`, `undecodable`, `dimensions`,
+    /// `replayed`, `foreign_incarnation`, …; the README lists them all).
     pub rejected: BTreeMap<String, u64>,
     pub buffer_len: u64,
     pub buffer_capacity: u64,
@@ -69,6 +73,9 @@ pub struct LearnerMetrics {
     pub actor_joins: u64,
     pub actor_leaves: u64,
     pub actor_restarts: u64,
+    /// Liveliness tokens of other learners of this run seen on the network now.
+    #[serde(default)]
+    pub other_learners: u64,
     /// The episodes that ended since the last report.
     pub recent: EpisodeMeans,
 }
@@ -88,6 +95,12 @@ pub struct ActorMetrics {
     pub credit_granted: u64,
     /// Mean cumulative residual threat of the episodes that ended since the last report.
     pub residual_threat_mean: Option<f64>,
+    /// The public id of the learner this actor works for (16 hex digits), if any.
+    #[serde(default)]
+    pub learner: Option<String>,
+    /// Weights and credit messages dropped, by reason.
+    #[serde(default)]
+    pub rejected: BTreeMap<String, u64>,
 }
 
 #[cfg(test)]

@@ -2,18 +2,24 @@
 //! into a `zenoh::Config` in one place.
 //!
 //! Multicast scouting is off, so nothing is discovered by accident. The learner is a Zenoh
-//! router: it listens (default `tcp/0.0.0.0:7447`) and routes between everyone connected to it
+//! router: it listens (default `tcp/127.0.0.1:7447`) and routes between everyone connected to it
 //! (an actor's metrics reach a watcher through it). Actors and watchers are clients: they listen
 //! on nothing and connect (default `tcp/127.0.0.1:7447`), retrying for as long as it takes, so
 //! an actor started before its learner, or outliving one, carries on when a learner appears.
 //! With a `zenohd` router, point everyone's `--connect` at it (the learner's too).
+//!
+//! A learner refuses to listen beyond loopback without authentication (a usrpwd dictionary or
+//! mutual TLS) unless told `--allow-unauthenticated`: on an open endpoint any host that reaches
+//! it can feed the replay buffer, read the policy and pose as the learner to its actors.
 
 use anyhow::Context as _;
 use std::path::PathBuf;
 use zenoh::Wait;
 
-/// The learner's default listening endpoint (SPEC §5).
-pub const DEFAULT_LISTEN: &str = "tcp/0.0.0.0:7447";
+/// The learner's default listening endpoint: loopback, so that a learner started without
+/// flags is not open to the network (across machines: `--listen tcp/0.0.0.0:7447` with
+/// `--auth-dictionary`).
+pub const DEFAULT_LISTEN: &str = "tcp/127.0.0.1:7447";
 /// Where actors and watchers look for the learner by default.
 pub const DEFAULT_CONNECT: &str = "tcp/127.0.0.1:7447";
 /// Environment variables holding Zenoh user/password credentials (kept off command lines).
@@ -38,6 +44,10 @@ pub struct ConnectArgs {
     /// BODYGUARD_ZENOH_PASSWORD.
     #[arg(long, value_name = "FILE")]
     pub auth_dictionary: Option<PathBuf>,
+    /// Listen beyond loopback without authentication all the same: any host that reaches the
+    /// endpoint can then publish into the run, read its weights and pose as its learner.
+    #[arg(long)]
+    pub allow_unauthenticated: bool,
 }
 
 /// What a process does on the network, which sets its defaults.
@@ -98,14 +108,74 @@ impl ConnectArgs {
     }
 
     /// Opens the session. Zenoh needs a multi-threaded Tokio runtime, which it starts itself
-    /// when called, as here, from plain threads.
+    /// when called, as here, from plain threads. A learner that would listen beyond loopback
+    /// without authentication refuses, unless `--allow-unauthenticated`.
     pub fn open(&self, role: Role) -> anyhow::Result<zenoh::Session> {
         let config = self.zenoh_config(role)?;
+        if role == Role::Learner && !self.allow_unauthenticated {
+            if let Some(endpoint) = exposed_endpoint(&config) {
+                anyhow::bail!(
+                    "refusing to listen on {endpoint} without authentication: any host that reaches it could feed the replay buffer, read the policy and pose as the learner; pass --auth-dictionary FILE (README: Who may join), listen on 127.0.0.1, or pass --allow-unauthenticated to accept that"
+                );
+            }
+        }
         zenoh::open(config)
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))
             .context("cannot open the Zenoh session")
     }
+}
+
+/// The first endpoint `config` listens on beyond loopback, if it does so without
+/// authentication (neither a usrpwd dictionary nor mutual TLS).
+pub fn exposed_endpoint(config: &zenoh::Config) -> Option<String> {
+    let set = |key: &str| config.get_json(key).ok().filter(|v| v != "null" && v != "false");
+    if set("transport/auth/usrpwd/dictionary_file").is_some()
+        || set("transport/link/tls/enable_mtls").is_some()
+    {
+        return None;
+    }
+    listen_endpoints(config).into_iter().find(|e| !is_loopback(e))
+}
+
+/// The endpoints `config` listens on: its own list, or Zenoh's default for its mode.
+fn listen_endpoints(config: &zenoh::Config) -> Vec<String> {
+    let mode = config.get_json("mode").ok().map(|m| m.trim_matches('"').to_string());
+    let mode = mode.filter(|m| m != "null").unwrap_or_else(|| "peer".into());
+    let value: serde_json::Value = config
+        .get_json("listen/endpoints")
+        .ok()
+        .and_then(|j| serde_json::from_str(&j).ok())
+        .unwrap_or_default();
+    // A list, or one list per mode.
+    let list = match &value {
+        serde_json::Value::Object(per_mode) => per_mode.get(&mode).cloned().unwrap_or_default(),
+        other => other.clone(),
+    };
+    match list {
+        serde_json::Value::Array(items) => {
+            items.iter().filter_map(|i| i.as_str().map(String::from)).collect()
+        }
+        // Unset: Zenoh's defaults, `tcp/[::]:7447` for a router and `tcp/[::]:0` for a peer.
+        _ if mode == "client" => Vec::new(),
+        _ => vec!["tcp/[::]:7447".into()],
+    }
+}
+
+/// Whether an endpoint (`proto/address[?config][#metadata]`) can only be reached from this
+/// machine: a loopback address, `localhost`, or a Unix socket. Anything else, host names
+/// included, counts as reachable from the network.
+fn is_loopback(endpoint: &str) -> bool {
+    let endpoint = endpoint.split(['?', '#']).next().unwrap_or_default();
+    let Some((protocol, address)) = endpoint.split_once('/') else { return false };
+    if protocol.starts_with("unixsock") {
+        return true;
+    }
+    let host = match address.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or_default(),
+        None => address.rsplit_once(':').map_or(address, |(host, _)| host),
+    };
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
 }
 
 fn json_list(items: &[String]) -> String {
@@ -120,7 +190,7 @@ mod tests {
     fn roles_get_their_defaults_and_flags_override_them() {
         let args = ConnectArgs::default();
         let learner = args.zenoh_config(Role::Learner).unwrap();
-        assert!(learner.get_json("listen/endpoints").unwrap().contains("0.0.0.0:7447"));
+        assert!(learner.get_json("listen/endpoints").unwrap().contains("127.0.0.1:7447"));
         assert_eq!(learner.get_json("scouting/multicast/enabled").unwrap(), "false");
         let actor = args.zenoh_config(Role::Actor).unwrap();
         assert!(actor.get_json("connect/endpoints").unwrap().contains("127.0.0.1:7447"));
@@ -141,6 +211,45 @@ mod tests {
             let config = args.zenoh_config(Role::Actor).unwrap_or_else(|e| panic!("{name}: {e}"));
             assert_eq!(config.get_json("scouting/multicast/enabled").unwrap(), "false", "{name}");
         }
+    }
+
+    #[test]
+    fn loopback_endpoints_are_told_from_reachable_ones() {
+        for local in ["tcp/127.0.0.1:7447", "tcp/[::1]:7447", "tls/localhost:7447", "unixsock-stream//tmp/z"]
+        {
+            assert!(is_loopback(local), "{local}");
+        }
+        for open in ["tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/10.0.0.5:7447", "tcp/myhost:7447", "nonsense"]
+        {
+            assert!(!is_loopback(open), "{open}");
+        }
+        assert!(is_loopback("tcp/127.0.0.1:7447#iface=lo"));
+    }
+
+    #[test]
+    fn a_learner_open_to_the_network_needs_authentication_or_consent() {
+        let learner = |args: ConnectArgs| args.zenoh_config(Role::Learner).unwrap();
+        assert_eq!(exposed_endpoint(&learner(ConnectArgs::default())), None, "the default is loopback");
+        let open = ConnectArgs { listen: vec!["tcp/0.0.0.0:7447".into()], ..Default::default() };
+        assert_eq!(exposed_endpoint(&learner(open.clone())).as_deref(), Some("tcp/0.0.0.0:7447"));
+        let err = open.open(Role::Learner).err().expect("an open learner starts").to_string();
+        assert!(err.contains("refusing to listen on tcp/0.0.0.0:7447 without authentication"), "{err}");
+        assert!(err.contains("--auth-dictionary") && err.contains("--allow-unauthenticated"), "{err}");
+        let dictionary = std::env::temp_dir().join(format!("bodyguard-session-{}.txt", std::process::id()));
+        std::fs::write(&dictionary, "u:p\n").unwrap();
+        let authenticated = ConnectArgs { auth_dictionary: Some(dictionary.clone()), ..open };
+        assert_eq!(exposed_endpoint(&learner(authenticated)), None);
+        std::fs::remove_file(dictionary).ok();
+        // A Zenoh config file without endpoints listens where Zenoh's router default does.
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh");
+        let file = ConnectArgs { zenoh_config: Some(dir.join("learner.json5")), ..Default::default() };
+        assert!(exposed_endpoint(&learner(file)).is_some());
+        let mut bare = zenoh::Config::default();
+        bare.insert_json5("mode", "\"router\"").unwrap();
+        assert_eq!(exposed_endpoint(&bare).as_deref(), Some("tcp/[::]:7447"));
+        let behind =
+            ConnectArgs { zenoh_config: Some(dir.join("learner-behind-router.json5")), ..Default::default() };
+        assert_eq!(exposed_endpoint(&learner(behind)), None, "a client listens on nothing");
     }
 
     #[test]

@@ -91,7 +91,14 @@ pub struct EpisodeSummary {
 pub struct TransitionBatch {
     /// The sending actor's id.
     pub actor: String,
-    /// The actor's batch counter, from 0, for loss accounting.
+    /// The run incarnation of the learner that welcomed the actor (its `Welcome::incarnation`):
+    /// another learner of the same run drops the batch.
+    pub incarnation: u64,
+    /// The session that learner gave the actor: a batch of an earlier session of the same id
+    /// (a restarted or duplicated actor) is dropped.
+    pub session: u64,
+    /// The actor's batch counter, from 0; the learner accepts each session's batches only in
+    /// strictly increasing order, so a replayed batch is dropped.
     pub seq: u64,
     /// Transitions the actor has sent in all, this batch included (checked against credit).
     pub sent: u64,
@@ -133,6 +140,12 @@ impl TransitionBatch {
             format!("batch has {a} agents × obs {o} × act {u}, expected {agents} × {obs_dim} × {act_dim}")
         })?;
         let n = self.len();
+        check(n > 0, || "an empty batch".into())?;
+        check(self.sent >= n as u64, || format!("{n} transitions but {} sent in all", self.sent))?;
+        // Each episode summary closes an episode on one of this batch's transitions.
+        check(self.episodes.len() <= n, || {
+            format!("{} episodes ended within {n} transitions", self.episodes.len())
+        })?;
         let row = agents * obs_dim;
         check(self.observations.len().is_multiple_of(row), || {
             format!("{} observation floats are not whole rows of {row}", self.observations.len())
@@ -253,10 +266,39 @@ impl PolicyWeights {
     }
 }
 
+/// How many batches of credit a learner grants an actor beyond what it has received from it.
+/// An actor holding more credit than this beyond what it has sent knows the credit is not its
+/// learner's.
+pub const CREDIT_BATCHES_AHEAD: u64 = 2;
+
+/// The weights the learner broadcasts on `weights` and answers `weights/latest` with: the
+/// policy, and the run incarnation of the learner that trained it. An actor adopts only the
+/// weights of the learner that welcomed it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WeightsUpdate {
+    pub incarnation: u64,
+    pub weights: PolicyWeights,
+}
+
+/// An actor asks `weights/latest` for the newest weights: only a session the learner
+/// welcomed is answered.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WeightsRequest {
+    pub actor: String,
+    pub session: u64,
+}
+
 /// An actor introduces itself to the learner (a query on `hello`). The envelope carries the
 /// actor's fingerprint; a learner with another one refuses, saying why.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Hello {
+    /// The learner addressed: the id in its liveliness token `alive/learner/<id>`. Any other
+    /// learner of the run leaves the hello unanswered.
+    pub learner: u64,
+    /// Drawn at random when the actor process starts: while one process works under an id,
+    /// another one's hello under that id waits (a duplicate, or a restart before the old
+    /// process's token is gone).
+    pub instance: u64,
     pub actor: String,
     /// Transitions this actor process has sent so far (it may be rejoining).
     pub sent: u64,
@@ -268,6 +310,15 @@ pub struct Hello {
 /// The learner's answer to a `Hello` it accepts.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Welcome {
+    /// The public id of the learner's liveliness token, as addressed.
+    pub learner: u64,
+    /// The learner's run incarnation, drawn at random when the learner process starts and
+    /// told only to the actors it welcomes: its weights and credit carry it, and so must the
+    /// actor's batches.
+    pub incarnation: u64,
+    /// The actor's session with this learner, drawn at random for each welcome and told to
+    /// that actor alone: its credit carries it, and so must its batches.
+    pub session: u64,
     /// The actor may have sent this many transitions in all (its first credit).
     pub granted: u64,
     /// The newest weights' version (the actor fetches them from `weights/latest`).
@@ -278,8 +329,14 @@ pub struct Welcome {
 /// it training is over and it should stop.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Credit {
+    /// The learner's run incarnation and the actor's session, as in the `Welcome`.
+    pub incarnation: u64,
+    pub session: u64,
     pub actor: String,
     pub granted: u64,
+    /// The newest weights' version when the credit was sent: weights claiming far more are
+    /// not this learner's.
+    pub weights_version: u64,
     pub finished: bool,
 }
 
@@ -290,6 +347,8 @@ mod tests {
     pub(crate) fn sample_batch() -> TransitionBatch {
         TransitionBatch {
             actor: "a0".into(),
+            incarnation: 11,
+            session: 12,
             seq: 3,
             sent: 2,
             agents: 1,
@@ -327,6 +386,18 @@ mod tests {
         let mut b = sample_batch();
         b.actions.0[0] = f32::NAN;
         assert!(b.validate(1, 2, 1).is_err());
+    }
+
+    #[test]
+    fn batches_cannot_claim_more_than_they_carry() {
+        let mut b = sample_batch();
+        b.episodes = vec![EpisodeSummary::default(); 3];
+        assert!(b.validate(1, 2, 1).unwrap_err().0.contains("episodes ended"));
+        let mut b = sample_batch();
+        b.sent = 1;
+        assert!(b.validate(1, 2, 1).unwrap_err().0.contains("sent in all"));
+        let empty = TransitionBatch { agents: 1, obs_dim: 2, act_dim: 1, ..Default::default() };
+        assert!(empty.validate(1, 2, 1).unwrap_err().0.contains("empty"));
     }
 
     #[test]
