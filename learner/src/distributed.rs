@@ -50,8 +50,27 @@ fn draw_token() -> u64 {
     }
 }
 
+/// The learner's Zenoh session, opened (and checked for another learner of the run) before
+/// anything is written to the run directory, so a learner that must not run harms nothing.
+pub struct Network {
+    session: zenoh::Session,
+}
+
+/// Joins the network as the learner of `run`: refuses to listen beyond loopback without
+/// authentication (unless allowed), and refuses when another learner of `run` is there.
+pub fn join(connect: &ConnectArgs, run: &str) -> anyhow::Result<Network> {
+    let session = connect.open(Role::Learner)?;
+    refuse_if_another_learner(&session, &Keys::new(run), connect)?;
+    Ok(Network { session })
+}
+
 /// Trains until the configured episodes have finished, or `stop` is raised (Ctrl-C).
-pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+pub fn train(
+    trainer: &mut Trainer,
+    options: &Options,
+    network: Network,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<()> {
     let config = trainer.config.clone();
     let keys = Keys::new(&config.run.name);
     let fingerprint = config.fingerprint();
@@ -61,8 +80,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     // learner of this run is dropped by this one, and the other way round. The id is public
     // (in the liveliness token); the incarnation is told only to the actors welcomed.
     let (learner_id, incarnation) = (draw_token(), draw_token());
-    let session = options.connect.open(Role::Learner)?;
-    refuse_if_another_learner(&session, &keys, &options.connect)?;
+    let session = network.session;
     let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
 
     let roster = Arc::new(Mutex::new(Roster::default()));

@@ -178,6 +178,16 @@ fn run(args: Args) -> anyhow::Result<()> {
                     c.learner.insert("threads".into(), toml::Value::Integer(t as i64));
                 }
             };
+            // The network first: a learner that may not run there stops before it writes to
+            // a run directory (another learner of the run may be writing to it).
+            let network = if in_process {
+                None
+            } else {
+                let name_from = resume
+                    .as_ref()
+                    .map_or_else(|| config.clone().unwrap_or_default(), |d| d.join("config.toml"));
+                Some(distributed::join(&connect, &cli::load_config(&name_from)?.run.name)?)
+            };
             let (mut trainer, config_path) = match &resume {
                 Some(dir) => (Trainer::resume(dir, overrides)?, dir.join("config.toml")),
                 None => {
@@ -205,14 +215,17 @@ fn run(args: Args) -> anyhow::Result<()> {
                 })?;
             }
             let started = std::time::Instant::now();
-            if in_process {
-                in_process::train(&mut trainer, true, &stop)?;
-                trainer.checkpoint()?;
-                trainer.write_policy()?;
-            } else {
-                let options =
-                    distributed::Options { connect, local_actors, config_path, show_progress: true };
-                distributed::train(&mut trainer, &options, Arc::clone(&stop))?;
+            match network {
+                None => {
+                    in_process::train(&mut trainer, true, &stop)?;
+                    trainer.checkpoint()?;
+                    trainer.write_policy()?;
+                }
+                Some(network) => {
+                    let options =
+                        distributed::Options { connect, local_actors, config_path, show_progress: true };
+                    distributed::train(&mut trainer, &options, network, Arc::clone(&stop))?;
+                }
             }
             let dir = trainer.run_dir.0.display();
             let verb = if stop.load(Ordering::SeqCst) { "stopped" } else { "finished" };

@@ -686,3 +686,71 @@ impl Watcher {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Speaking the protocol, as a peer of the test
+
+/// The ids in the liveliness tokens of every learner of `run` that `session` can see.
+pub fn learner_ids(session: &zenoh::Session, run: &str) -> Vec<u64> {
+    let keys = proto::keys::Keys::new(run);
+    let replies = session
+        .liveliness()
+        .get(keys.all_learners_alive())
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .expect("a liveliness query");
+    let mut ids = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            ids.extend(keys.learner_of(sample.key_expr().as_str()));
+        }
+    }
+    ids
+}
+
+/// Says `hello` on `run`'s `hello` queryable: the welcome, or the refusal's text (or "no
+/// answer").
+pub fn say_hello(
+    session: &zenoh::Session,
+    run: &str,
+    fingerprint: u64,
+    hello: &proto::wire::Hello,
+) -> Result<proto::wire::Welcome, String> {
+    let key = proto::keys::Keys::new(run).hello();
+    let payload = proto::envelope::encode(hello, fingerprint);
+    ask(session, &key, payload, fingerprint)
+}
+
+/// Asks `run`'s `weights/latest` with `request`: the weights, or the refusal's text.
+pub fn fetch_weights(
+    session: &zenoh::Session,
+    run: &str,
+    fingerprint: u64,
+    request: &proto::wire::WeightsRequest,
+) -> Result<proto::wire::WeightsUpdate, String> {
+    let key = proto::keys::Keys::new(run).latest_weights();
+    ask(session, &key, proto::envelope::encode(request, fingerprint), fingerprint)
+}
+
+fn ask<M: proto::envelope::Message>(
+    session: &zenoh::Session,
+    key: &str,
+    payload: Vec<u8>,
+    fingerprint: u64,
+) -> Result<M, String> {
+    let replies =
+        session.get(key).payload(payload).timeout(Duration::from_secs(5)).wait().expect("a Zenoh query");
+    let reply = replies.recv().map_err(|_| "no answer".to_string())?;
+    match reply.result() {
+        Ok(sample) => proto::envelope::decode(&sample.payload().to_bytes(), fingerprint)
+            .map_err(|e| format!("an answer that does not decode: {e}")),
+        Err(refusal) => Err(String::from_utf8_lossy(&refusal.payload().to_bytes()).into_owned()),
+    }
+}
+
+/// Lines of `lines` that say a message was dropped (or refused) and name `reason` as the one
+/// whose further occurrences are counted, not logged, and contain `also`.
+pub fn logged_reason(lines: &[String], reason: &str, also: &str) -> usize {
+    let needle = format!("(further {reason} ");
+    lines.iter().filter(|l| l.contains(&needle) && l.contains(also)).count()
+}

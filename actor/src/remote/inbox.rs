@@ -127,8 +127,13 @@ impl Inbox {
         true
     }
 
-    /// A message on `credit/<id>`.
+    /// A message on `credit/<id>`. Between learners (no binding) whatever arrives is ignored
+    /// uncounted: the last words of a learner that is gone, or a new one's grant that overtook
+    /// its welcome (it grants again).
     pub fn on_credit(&self, bytes: &[u8]) {
+        if self.binding().is_none() {
+            return;
+        }
         match self.judge_credit(bytes) {
             Ok(credit) => {
                 let mut binding = self.binding.lock().expect("binding lock");
@@ -179,8 +184,12 @@ impl Inbox {
         Ok(credit)
     }
 
-    /// Weights on `weights`, or the answer of `weights/latest`.
+    /// Weights on `weights`, or the answer of `weights/latest` (ignored between learners, as
+    /// credit is: the welcome is followed by a fetch of the newest).
     pub fn on_weights(&self, bytes: &[u8]) {
+        if self.binding().is_none() {
+            return;
+        }
         match self.judge_weights(bytes) {
             Ok(update) => self.offer(update),
             Err((reason, detail)) => self.reject("weights", reason, &detail),
@@ -367,7 +376,7 @@ mod tests {
         assert_eq!(inbox.binding(), None);
         assert!(inbox.take_weights().is_none(), "weights of a learner that is gone");
         inbox.on_weights(&weights(7, 4));
-        assert_eq!(inbox.rejected().get("foreign_incarnation"), Some(&1));
+        assert!(inbox.rejected().is_empty(), "strays between learners are not counted");
         // A learner whose token is not alive cannot be bound to.
         assert!(!inbox.bind(binding(1, 7, 71, 0), 0));
         // A resumed learner: credit starts from its welcome, and its weights are taken even

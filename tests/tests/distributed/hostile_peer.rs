@@ -1,12 +1,15 @@
 //! A peer that publishes garbage on every topic of a run, and asks garbage questions of its
 //! queryables, while two local actors train: the learner drops it all, counts it by reason,
-//! logs each reason once, stores none of it, and trains on; so do the actors.
+//! logs each reason once, stores none of it, and trains on; so do the actors, which count
+//! what they dropped by reason too.
 
 use crate::{Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use proto::envelope::{encode, HEADER_LEN};
 use proto::keys::Keys;
-use proto::wire::{Credit, Hello, Layer, MlpWeights, PolicyWeights, TransitionBatch, Welcome};
+use proto::wire::{
+    Credit, Hello, Layer, MlpWeights, PolicyWeights, TransitionBatch, WeightsRequest, WeightsUpdate, Welcome,
+};
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 use zenoh::Wait as _;
@@ -18,6 +21,8 @@ const EACH: u64 = 5;
 fn valid_batch(actor: &str, obs_dim: usize, act_dim: usize) -> TransitionBatch {
     TransitionBatch {
         actor: actor.into(),
+        incarnation: 0,
+        session: 0,
         seq: 0,
         sent: 1,
         agents: 1,
@@ -79,6 +84,18 @@ fn garbage(valid: &[u8], wrong_fingerprint: Vec<u8>, wrong_kind: Vec<u8>) -> Vec
     all
 }
 
+/// Credit that would stop an actor and flood it with credit, were it believed.
+fn forged_credit(actor: &str) -> Credit {
+    Credit {
+        incarnation: 0,
+        session: 0,
+        actor: actor.into(),
+        granted: 1 << 40,
+        weights_version: 0,
+        finished: true,
+    }
+}
+
 fn count(expected: &mut BTreeMap<String, u64>, reason: &str) {
     *expected.entry(reason.to_string()).or_insert(0) += 1;
 }
@@ -103,7 +120,7 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
     // On tx/<id>: everything the envelope refuses, plus well-formed batches that do not fit.
     let batch = valid_batch("intruder", obs_dim, act_dim);
     let valid = encode(&batch, fp);
-    let credit = Credit { actor: "intruder".into(), granted: 1 << 40, finished: true };
+    let credit = forged_credit("intruder");
     let mut tx = garbage(&valid, encode(&batch, fp ^ 1), encode(&credit, fp));
     for _ in 0..EACH {
         let wide = TransitionBatch { obs_dim: obs_dim as u32 + 1, ..batch.clone() };
@@ -120,14 +137,17 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
         count(&mut expected, reason);
     }
     for _ in 0..EACH {
-        // A batch that fits, but on another actor's key.
+        // A batch that fits, but on another actor's key; and on its own key, but bound to no
+        // learner the peer could know of.
         peer.put(keys.transitions("impostor"), valid.clone()).wait().unwrap();
         count(&mut expected, "wrong_actor");
+        peer.put(keys.transitions("intruder"), valid.clone()).wait().unwrap();
+        count(&mut expected, "foreign_incarnation");
     }
 
     // On weights and credit/<id> (the actors' inputs): garbage, and messages of another
     // scenario that would stop the actors or flood them with credit if they were believed.
-    let weights = PolicyWeights {
+    let policy = PolicyWeights {
         version: 1 << 40,
         agents: vec![MlpWeights {
             layers: vec![Layer {
@@ -138,21 +158,35 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
             }],
         }],
     };
+    let weights = WeightsUpdate { incarnation: 0, weights: policy };
     let valid_weights = encode(&weights, fp);
-    for (_, bytes) in garbage(&valid_weights, encode(&weights, fp ^ 1), encode(&batch, fp)) {
+    // What each actor should count: the weights garbage reaches both, the credit garbage each.
+    let mut actor_expected: BTreeMap<String, u64> = BTreeMap::new();
+    for (reason, bytes) in garbage(&valid_weights, encode(&weights, fp ^ 1), encode(&batch, fp)) {
         peer.put(keys.weights(), bytes).wait().unwrap();
+        count(&mut actor_expected, reason);
     }
+    // Well-formed weights and credit, but of no learner the peer could know of.
+    peer.put(keys.weights(), valid_weights.clone()).wait().unwrap();
+    count(&mut actor_expected, "foreign_incarnation");
     for id in &ids {
-        let credit = Credit { actor: id.clone(), granted: 1 << 40, finished: true };
+        let credit = forged_credit(id);
         let valid_credit = encode(&credit, fp);
-        for (_, bytes) in garbage(&valid_credit, encode(&credit, fp ^ 1), encode(&batch, fp)) {
+        peer.put(keys.credit(id), valid_credit.clone()).wait().unwrap();
+        if id == &ids[0] {
+            count(&mut actor_expected, "foreign_incarnation");
+        }
+        for (reason, bytes) in garbage(&valid_credit, encode(&credit, fp ^ 1), encode(&batch, fp)) {
             peer.put(keys.credit(id), bytes).wait().unwrap();
+            if id == &ids[0] {
+                count(&mut actor_expected, reason);
+            }
         }
     }
 
     // Queries on hello: every one is refused, with a reason, and counted.
-    let hello = Hello { actor: "intruder".into(), sent: 0, envs: 1, batch: 8 };
-    let welcome = Welcome { granted: 1 << 40, weights_version: 0 };
+    let hello = Hello { learner: 0, instance: 1, actor: "intruder".into(), sent: 0, envs: 1, batch: 8 };
+    let welcome = Welcome { learner: 0, incarnation: 0, session: 0, granted: 1 << 40, weights_version: 0 };
     let valid_hello = encode(&hello, fp);
     let hellos = garbage(&valid_hello, encode(&hello, fp ^ 1), encode(&welcome, fp));
     for (reason, bytes) in &hellos {
@@ -164,15 +198,20 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
         assert!(!text.is_empty(), "a refusal without a reason");
         count(&mut expected, reason);
     }
-    // Queries on weights/latest, with garbage payloads: still answered with the run's weights.
-    for (_, bytes) in garbage(&valid_weights, vec![1, 2, 3], vec![]) {
+    // Queries on weights/latest: garbage, and a well-formed request from a session never
+    // welcomed. Each is refused, with a reason, counted, and hands over no weights.
+    let request = WeightsRequest { actor: ids[0].clone(), session: 0x5eed };
+    let valid_request = encode(&request, fp);
+    let mut requests = garbage(&valid_request, encode(&request, fp ^ 1), encode(&hello, fp));
+    requests.extend((0..EACH).map(|_| ("stale_session", valid_request.clone())));
+    for (reason, bytes) in requests {
         let replies =
             peer.get(keys.latest_weights()).payload(bytes).timeout(Duration::from_secs(5)).wait().unwrap();
         let reply = replies.recv().expect("no answer to a weights/latest query");
-        let sample = reply.result().expect("weights/latest answered an error");
-        let w: PolicyWeights = proto::envelope::decode(&sample.payload().to_bytes(), fp)
-            .expect("weights/latest answered something that is not the run's weights");
-        assert!(w.version < 1 << 40, "weights/latest serves the peer's weights");
+        let refusal = reply.result().expect_err("weights/latest handed weights to a stranger");
+        let text = String::from_utf8_lossy(&refusal.payload().to_bytes()).into_owned();
+        assert!(text.contains("welcomed sessions only"), "{text}");
+        count(&mut expected, reason);
     }
     let sent_at = Instant::now();
 
@@ -218,12 +257,25 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
     let once =
         |reasons: &[&str]| -> BTreeMap<String, u64> { reasons.iter().map(|r| (r.to_string(), 1)).collect() };
     let all = ["bad_magic", "fingerprint", "kind", "truncated", "undecodable", "version"];
-    let tx_reasons: Vec<&str> = all.iter().copied().chain(["dimensions", "wrong_actor"]).collect();
-    assert_eq!(dropped, once(&tx_reasons), "tx rejections are not logged once per reason");
+    let tx_reasons: Vec<&str> = all
+        .iter()
+        .copied()
+        .chain(["dimensions", "wrong_actor", "foreign_incarnation", "stale_session"])
+        .collect();
+    assert_eq!(dropped, once(&tx_reasons), "tx and weights/latest rejections are not logged once per reason");
     assert_eq!(refused, once(&all), "hello refusals are not logged once per reason");
-    // Each actor logged its first dropped weights or credit message, and no more.
-    let actor_lines = log.iter().filter(|l| l.contains("message that does not fit")).count();
-    assert_eq!(actor_lines, ids.len(), "actors' dropped-message lines:\n{}", learner.tail(40));
+    // Each actor logged the first dropped weights or credit message of each reason, and no more.
+    for id in &ids {
+        let mut logged: BTreeMap<String, u64> = BTreeMap::new();
+        for line in log.iter().filter(|l| l.contains("message that does not fit") && l.contains(id.as_str()))
+        {
+            let reason =
+                line.split("(further ").nth(1).and_then(|r| r.split_whitespace().next()).unwrap_or("?");
+            *logged.entry(reason.to_string()).or_insert(0) += 1;
+        }
+        let actor_reasons: Vec<&str> = all.iter().copied().chain(["foreign_incarnation"]).collect();
+        assert_eq!(logged, once(&actor_reasons), "{id}'s dropped-message lines:\n{}", learner.tail(40));
+    }
 
     // None of it was stored, and the actors were neither stopped nor flooded with credit: the
     // learner received exactly what the two actors sent, and they ran to the end.
@@ -235,6 +287,7 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
         assert!(reports[..reports.len() - 1].iter().all(|s| s.report.state != "done"), "{id} stopped early");
         assert!(done.report.policy_version < 1 << 40, "{id} took the peer's weights");
         assert!(done.report.credit_granted < 1 << 40, "{id} took the peer's credit");
+        assert_eq!(done.report.rejected, actor_expected, "{id}'s dropped messages by reason");
         sent += done.report.transitions_sent;
     }
     assert_eq!(last.transitions_received, sent, "received {} ≠ sent {sent}", last.transitions_received);

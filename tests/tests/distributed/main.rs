@@ -15,12 +15,25 @@
 //!    actors rejoin by themselves and nothing checkpointed is lost.
 //! 6. `auth`: with an auth dictionary, an actor with credentials trains and peers without them
 //!    reach nothing.
+//! 7. `replay`: a captured real batch replayed thousands of times, under its own key and
+//!    another's, adds nothing; the replay ratio holds.
+//! 8. `forgery`: forged weights and `finished` credit (another incarnation, an impossible
+//!    version, another session) change nothing; actors follow their learner to the end.
+//! 9. `second_learner`: a second learner of the run is refused; a stray learner token does not
+//!    take the first one's actors.
+//! 10. `duplicate_id`: a second actor under a working actor's id waits and takes nothing.
+//! 11. `exposure`: listening beyond loopback needs authentication or explicit consent.
 
 mod actor_crash;
 mod auth;
+mod duplicate_id;
+mod exposure;
+mod forgery;
 mod hostile_peer;
 mod learner_crash;
 mod refusal;
+mod replay;
+mod second_learner;
 mod training;
 
 use bodyguard_tests::{learner, serial, Proc, TempDir};
