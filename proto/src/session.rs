@@ -44,8 +44,9 @@ pub struct ConnectArgs {
     /// BODYGUARD_ZENOH_PASSWORD.
     #[arg(long, value_name = "FILE")]
     pub auth_dictionary: Option<PathBuf>,
-    /// Listen beyond loopback without authentication all the same: any host that reaches the
-    /// endpoint can then publish into the run, read its weights and pose as its learner.
+    /// (Learner) Listen beyond loopback without authentication all the same: any host that
+    /// reaches the endpoint can then publish into the run, read its weights and pose as its
+    /// learner.
     #[arg(long)]
     pub allow_unauthenticated: bool,
 }
@@ -232,7 +233,7 @@ mod tests {
         assert_eq!(exposed_endpoint(&learner(ConnectArgs::default())), None, "the default is loopback");
         let open = ConnectArgs { listen: vec!["tcp/0.0.0.0:7447".into()], ..Default::default() };
         assert_eq!(exposed_endpoint(&learner(open.clone())).as_deref(), Some("tcp/0.0.0.0:7447"));
-        let err = open.open(Role::Learner).err().expect("an open learner starts").to_string();
+        let err = open.open(Role::Learner).expect_err("an open learner started").to_string();
         assert!(err.contains("refusing to listen on tcp/0.0.0.0:7447 without authentication"), "{err}");
         assert!(err.contains("--auth-dictionary") && err.contains("--allow-unauthenticated"), "{err}");
         let dictionary = std::env::temp_dir().join(format!("bodyguard-session-{}.txt", std::process::id()));

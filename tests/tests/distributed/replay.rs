@@ -16,6 +16,9 @@ use zenoh::Wait as _;
 /// Copies of the captured batch published under each key.
 const REPLAYS: u64 = 3000;
 
+/// A batch as it went by: its bytes, and what they say.
+type Capture = Option<(Vec<u8>, TransitionBatch)>;
+
 #[test]
 fn a_captured_batch_replayed_under_any_key_adds_nothing() {
     let run = "t-replay";
@@ -31,7 +34,7 @@ fn a_captured_batch_replayed_under_any_key_adds_nothing() {
     // Listen to actor 0's batches as any peer of the network can, and keep one that closes an
     // episode (so that a replay accepted would show in the episode count too).
     let peer = open(client_config(ep, None, None)).expect("the peer's session");
-    let captured: Arc<Mutex<Option<(Vec<u8>, TransitionBatch)>>> = Arc::default();
+    let captured: Arc<Mutex<Capture>> = Arc::default();
     let subscriber = {
         let captured = Arc::clone(&captured);
         peer.declare_subscriber(keys.transitions(&ids[0]))
