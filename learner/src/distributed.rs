@@ -3,10 +3,11 @@
 //! answers late joiners, tracks who is alive, publishes metrics and checkpoints.
 //!
 //! Everything Zenoh delivers is handled on Zenoh's threads only as far as decoding and
-//! checking (`ingest`, the `hello` queryable, liveliness); the training loop on this thread
-//! owns the trainer and is the only writer of the replay buffer.
+//! checking (`ingest`, and `network`: the queryables, liveliness); the training loop on this
+//! thread owns the trainer and is the only writer of the replay buffer.
 
 use crate::ingest::{self, Dims};
+use crate::network::{self, Identity, Network};
 use crate::roster::Roster;
 use crate::supervisor::{sibling_actor_binary, Supervisor};
 use crate::trainer::Trainer;
@@ -14,15 +15,13 @@ use actor::progress::Progress;
 use proto::envelope;
 use proto::keys::Keys;
 use proto::metrics::{EpisodeMeans, LearnerMetrics, Spread};
-use proto::session::{ConnectArgs, Role};
-use proto::wire::{Credit, Hello, WeightsRequest, WeightsUpdate, Welcome};
-use std::collections::BTreeSet;
+use proto::session::ConnectArgs;
+use proto::wire::{Credit, WeightsUpdate};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::qos::{CongestionControl, Priority};
-use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 /// How the distributed learner runs, besides its config.
@@ -39,31 +38,6 @@ pub struct Options {
 /// Rounds run between two looks at the network, so ingest and credit keep flowing.
 const ROUNDS_PER_TURN: u64 = 4;
 
-/// A random, non-zero 64-bit value (a run incarnation or a session) from the OS-seeded
-/// generator: a peer that does not see the run's traffic cannot guess one.
-fn draw_token() -> u64 {
-    loop {
-        let token: u64 = rand::random();
-        if token != 0 {
-            return token;
-        }
-    }
-}
-
-/// The learner's Zenoh session, opened (and checked for another learner of the run) before
-/// anything is written to the run directory, so a learner that must not run harms nothing.
-pub struct Network {
-    session: zenoh::Session,
-}
-
-/// Joins the network as the learner of `run`: refuses to listen beyond loopback without
-/// authentication (unless allowed), and refuses when another learner of `run` is there.
-pub fn join(connect: &ConnectArgs, run: &str) -> anyhow::Result<Network> {
-    let session = connect.open(Role::Learner)?;
-    refuse_if_another_learner(&session, &Keys::new(run), connect)?;
-    Ok(Network { session })
-}
-
 /// Trains until the configured episodes have finished, or `stop` is raised (Ctrl-C).
 pub fn train(
     trainer: &mut Trainer,
@@ -79,7 +53,7 @@ pub fn train(
     // New ones for every learner process, resumed or not: whatever was bound to an earlier
     // learner of this run is dropped by this one, and the other way round. The id is public
     // (in the liveliness token); the incarnation is told only to the actors welcomed.
-    let (learner_id, incarnation) = (draw_token(), draw_token());
+    let (learner_id, incarnation) = (network::draw_token(), network::draw_token());
     let session = network.session;
     let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
 
@@ -94,138 +68,15 @@ pub fn train(
         .priority(Priority::DataHigh)
         .wait()
         .map_err(zerr)?;
-    let _latest_queryable = {
-        let (latest, roster, counters, key) =
-            (Arc::clone(&latest), Arc::clone(&roster), Arc::clone(&ingest.counters), keys.latest_weights());
-        session
-            .declare_queryable(keys.latest_weights())
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let asker = envelope::decode::<WeightsRequest>(&bytes, fingerprint)
-                    .map_err(|e| (e.label(), e.to_string()))
-                    .and_then(|request| {
-                        if roster.lock().expect("roster lock").welcomed(&request.actor, request.session) {
-                            Ok(request)
-                        } else {
-                            Err((
-                                "stale_session",
-                                format!("{:?} asked for weights without a session", request.actor),
-                            ))
-                        }
-                    });
-                let answer = match asker {
-                    Ok(_) => query.reply(&key, latest.lock().expect("weights lock").clone()).wait(),
-                    Err((reason, detail)) => {
-                        counters.reject(reason, &key, &detail);
-                        query.reply_err(format!("weights go to welcomed sessions only: {detail}")).wait()
-                    }
-                };
-                if let Err(e) = answer {
-                    tracing::warn!("cannot answer a weights query: {e}");
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
     let weights_version = Arc::new(std::sync::atomic::AtomicU64::new(trainer.rounds()));
-    let _hello_queryable = {
-        let (roster, key, version) = (Arc::clone(&roster), keys.hello(), Arc::clone(&weights_version));
-        // Refusals are counted with the rejected transitions, by reason, and the first of each
-        // reason is logged: a peer that keeps knocking cannot flood the log.
-        let (counters, logged) = (Arc::clone(&ingest.counters), Mutex::new(BTreeSet::new()));
-        session
-            .declare_queryable(keys.hello())
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let answer = match envelope::decode::<Hello>(&bytes, fingerprint) {
-                    // Unanswered (the actor tries again): meant for another learner of this run, or
-                    // under an id another actor process still works under.
-                    Ok(hello) if hello.learner != learner_id => {
-                        let detail =
-                            format!("a hello for learner {:016x} from {:?}", hello.learner, hello.actor);
-                        return counters.reject("other_learner", &key, &detail);
-                    }
-                    Ok(hello) => {
-                        let session = draw_token();
-                        let Some(granted) = roster.lock().expect("roster lock").introduce(&hello, session)
-                        else {
-                            let detail = format!(
-                                "another process works as {:?}; its hello waits until that one is gone",
-                                hello.actor
-                            );
-                            return counters.reject("id_in_use", &key, &detail);
-                        };
-                        let weights_version = version.load(Ordering::SeqCst);
-                        let welcome =
-                            Welcome { learner: learner_id, incarnation, session, granted, weights_version };
-                        tracing::info!(actor = %hello.actor, envs = hello.envs, "actor joined");
-                        query.reply(&key, envelope::encode(&welcome, fingerprint)).wait()
-                    }
-                    Err(e) => {
-                        let reason = refusal(&e);
-                        counters.count_rejected(e.label());
-                        if logged.lock().expect("refusals lock").insert(e.label()) {
-                            tracing::warn!(
-                                "refused an actor: {reason} (further {} refusals are counted, not logged)",
-                                e.label()
-                            );
-                        }
-                        query.reply_err(reason).wait()
-                    }
-                };
-                if let Err(e) = answer {
-                    tracing::warn!("cannot answer a hello: {e}");
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
-    let _alive_sub = {
-        let (roster, keys) = (Arc::clone(&roster), keys.clone());
-        session
-            .liveliness()
-            .declare_subscriber(keys.all_actors_alive())
-            .history(true)
-            .callback(move |sample| {
-                if let Some(id) = keys.actor_of(sample.key_expr().as_str()) {
-                    let mut roster = roster.lock().expect("roster lock");
-                    match sample.kind() {
-                        SampleKind::Put => roster.seen_alive(id),
-                        SampleKind::Delete => {
-                            tracing::info!(actor = %id, "actor left");
-                            roster.gone(id)
-                        }
-                    }
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
-    let other_learners = Arc::new(Mutex::new(BTreeSet::<u64>::new()));
-    let _learners_sub = {
-        let (others, keys, run) = (Arc::clone(&other_learners), keys.clone(), config.run.name.clone());
-        session
-            .liveliness()
-            .declare_subscriber(keys.all_learners_alive())
-            .history(true)
-            .callback(move |sample| {
-                let Some(other) = keys.learner_of(sample.key_expr().as_str()).filter(|&i| i != learner_id) else {
-                    return;
-                };
-                let mut others = others.lock().expect("learners lock");
-                match sample.kind() {
-                    SampleKind::Put if others.insert(other) => tracing::warn!(
-                        "another learner of run {run:?} ({other:016x}) joined this Zenoh network; this learner's actors stay with it and whatever the other sends is dropped, but stop one of them"
-                    ),
-                    SampleKind::Put => {}
-                    SampleKind::Delete => {
-                        others.remove(&other);
-                    }
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
+    let me = Identity { learner_id, incarnation, fingerprint };
+    let counters = &ingest.counters;
+    let _latest_queryable =
+        network::answer_weight_requests(&session, &keys, &roster, counters, &latest, fingerprint)?;
+    let _hello_queryable = network::answer_hellos(&session, &keys, me, &roster, counters, &weights_version)?;
+    let _alive_sub = network::watch_actors(&session, &keys, &roster)?;
+    let (_learners_sub, other_learners) =
+        network::watch_other_learners(&session, &keys, me, &config.run.name)?;
     let metrics_pub = session.declare_publisher(keys.learner_metrics()).wait().map_err(zerr)?;
     // Declared last: actors that see the learner alive find everything above ready.
     let _alive = session.liveliness().declare_token(keys.learner_alive(learner_id)).wait().map_err(zerr)?;
@@ -353,61 +204,6 @@ pub fn train(
     std::thread::sleep(Duration::from_millis(200));
     tracing::info!(rounds = trainer.rounds(), episodes = trainer.episodes(), policy = %policy.display(), "learner {state}");
     Ok(())
-}
-
-/// How long a learner that connects to others waits for its first connection before it looks
-/// for another learner of its run, and how long it waits for their tokens.
-const CONNECT_WAIT: Duration = Duration::from_secs(5);
-const TOKEN_WAIT: Duration = Duration::from_secs(2);
-
-/// Stops before anything is declared when another learner of this run is already on the
-/// network (two learners with one run name would split its actors between them).
-fn refuse_if_another_learner(
-    session: &zenoh::Session,
-    keys: &Keys,
-    connect: &ConnectArgs,
-) -> anyhow::Result<()> {
-    let connects =
-        connect.zenoh_config(Role::Learner)?.get_json("connect/endpoints").is_ok_and(|e| e.contains('/'));
-    if connects {
-        let deadline = Instant::now() + CONNECT_WAIT;
-        let connected = || {
-            session.info().routers_zid().wait().next().is_some()
-                || session.info().peers_zid().wait().next().is_some()
-        };
-        while !connected() && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        // The tokens of what it just reached follow the connection closely.
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    let replies = session
-        .liveliness()
-        .get(keys.all_learners_alive())
-        .timeout(TOKEN_WAIT)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
-    while let Ok(reply) = replies.recv() {
-        if let Ok(sample) = reply.result() {
-            let token = sample.key_expr().as_str();
-            if let Some(other) = keys.learner_of(token) {
-                anyhow::bail!(
-                    "another learner of this run is already on this Zenoh network (learner {other:016x}, token {token}); stop it, resume its run directory instead, or give this run another run.name"
-                );
-            }
-        }
-    }
-    Ok(())
-}
-
-/// The refusal an actor reads when its hello does not fit this learner.
-fn refusal(e: &envelope::WireError) -> String {
-    match e {
-        envelope::WireError::Fingerprint { got, expected } => format!(
-            "its scenario or network shape (fingerprint {got:016x}) differs from the learner's ({expected:016x}); start it with the learner's config"
-        ),
-        other => format!("its hello does not fit: {other}"),
-    }
 }
 
 fn start_local_actors(options: &Options, run: &str) -> anyhow::Result<Option<Supervisor>> {

@@ -10,6 +10,7 @@ pub mod experiment;
 pub mod in_process;
 pub mod ingest;
 pub mod maddpg;
+pub mod network;
 pub mod replay;
 pub mod report;
 pub mod roster;

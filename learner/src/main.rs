@@ -5,7 +5,7 @@ use actor::cli;
 use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
-use learner::{bench, distributed, experiment, in_process, report, transport_bench, watch};
+use learner::{bench, distributed, experiment, in_process, network, report, transport_bench, watch};
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -186,7 +186,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 let name_from = resume
                     .as_ref()
                     .map_or_else(|| config.clone().unwrap_or_default(), |d| d.join("config.toml"));
-                Some(distributed::join(&connect, &cli::load_config(&name_from)?.run.name)?)
+                Some(network::join(&connect, &cli::load_config(&name_from)?.run.name)?)
             };
             let (mut trainer, config_path) = match &resume {
                 Some(dir) => (Trainer::resume(dir, overrides)?, dir.join("config.toml")),
