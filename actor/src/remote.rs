@@ -82,6 +82,20 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
             .wait()
             .map_err(zerr)?
     };
+    let _old_learner_watch = {
+        let (id, key) = (options.id.clone(), keys.v1_learner_alive());
+        session
+            .liveliness()
+            .declare_subscriber(keys.v1_learner_alive())
+            .history(true)
+            .callback(move |sample| {
+                if sample.kind() == SampleKind::Put {
+                    tracing::warn!(actor = %id, "a learner of protocol version 1 holds {key}; this actor speaks version {} and cannot join it (run the same build on every host)", envelope::PROTOCOL_VERSION);
+                }
+            })
+            .wait()
+            .map_err(zerr)?
+    };
     let _credit_sub = {
         let inbox = Arc::clone(&inbox);
         session

@@ -63,6 +63,11 @@ impl Keys {
     pub fn learner_alive(&self, id: u64) -> String {
         format!("{}/alive/learner/{id:016x}", self.prefix)
     }
+    /// The token of a learner of protocol version 1 (before learner ids), so that an actor can
+    /// say why it cannot join one.
+    pub fn v1_learner_alive(&self) -> String {
+        format!("{}/alive/learner", self.prefix)
+    }
     pub fn all_learners_alive(&self) -> String {
         format!("{}/alive/learner/*", self.prefix)
     }
