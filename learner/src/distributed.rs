@@ -3,10 +3,11 @@
 //! answers late joiners, tracks who is alive, publishes metrics and checkpoints.
 //!
 //! Everything Zenoh delivers is handled on Zenoh's threads only as far as decoding and
-//! checking (`ingest`, the `hello` queryable, liveliness); the training loop on this thread
-//! owns the trainer and is the only writer of the replay buffer.
+//! checking (`ingest`, and `network`: the queryables, liveliness); the training loop on this
+//! thread owns the trainer and is the only writer of the replay buffer.
 
 use crate::ingest::{self, Dims};
+use crate::network::{self, Identity, Network};
 use crate::roster::Roster;
 use crate::supervisor::{sibling_actor_binary, Supervisor};
 use crate::trainer::Trainer;
@@ -14,15 +15,13 @@ use actor::progress::Progress;
 use proto::envelope;
 use proto::keys::Keys;
 use proto::metrics::{EpisodeMeans, LearnerMetrics, Spread};
-use proto::session::{ConnectArgs, Role};
-use proto::wire::{Credit, Hello, Welcome};
-use std::collections::BTreeSet;
+use proto::session::ConnectArgs;
+use proto::wire::{Credit, WeightsUpdate};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use zenoh::qos::{CongestionControl, Priority};
-use zenoh::sample::SampleKind;
 use zenoh::Wait;
 
 /// How the distributed learner runs, besides its config.
@@ -40,111 +39,80 @@ pub struct Options {
 const ROUNDS_PER_TURN: u64 = 4;
 
 /// Trains until the configured episodes have finished, or `stop` is raised (Ctrl-C).
-pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+pub fn train(
+    trainer: &mut Trainer,
+    options: &Options,
+    network: Network,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<()> {
     let config = trainer.config.clone();
     let keys = Keys::new(&config.run.name);
     let fingerprint = config.fingerprint();
     let s = &config.scenario;
     let dims = Dims { agents: s.bodyguards, obs_dim: s.obs_dim(), act_dim: s.act_dim() };
-    let session = options.connect.open(Role::Learner)?;
+    // New ones for every learner process, resumed or not: whatever was bound to an earlier
+    // learner of this run is dropped by this one, and the other way round. The id is public
+    // (in the liveliness token); the incarnation is told only to the actors welcomed.
+    let (learner_id, incarnation) = (network::draw_token(), network::draw_token());
+    let session = network.session;
     let zerr = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
 
-    let ingest = ingest::subscribe(&session, &keys, fingerprint, dims)?;
     let roster = Arc::new(Mutex::new(Roster::default()));
-    let latest = Arc::new(Mutex::new(envelope::encode(&trainer.export(), fingerprint)));
+    let expect = ingest::Expect { keys: keys.clone(), fingerprint, dims, incarnation };
+    let ingest = ingest::subscribe(&session, expect, Arc::clone(&roster))?;
+    let update = |trainer: &Trainer| WeightsUpdate { incarnation, weights: trainer.export() };
+    let latest = Arc::new(Mutex::new(envelope::encode(&update(trainer), fingerprint)));
     let weights_pub = session
         .declare_publisher(keys.weights())
         .congestion_control(CongestionControl::Block)
         .priority(Priority::DataHigh)
         .wait()
         .map_err(zerr)?;
-    let _latest_queryable = {
-        let (latest, key) = (Arc::clone(&latest), keys.latest_weights());
-        session
-            .declare_queryable(keys.latest_weights())
-            .callback(move |query| {
-                let bytes = latest.lock().expect("weights lock").clone();
-                if let Err(e) = query.reply(&key, bytes).wait() {
-                    tracing::warn!("cannot answer a weights query: {e}");
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
     let weights_version = Arc::new(std::sync::atomic::AtomicU64::new(trainer.rounds()));
-    let _hello_queryable = {
-        let (roster, key, version) = (Arc::clone(&roster), keys.hello(), Arc::clone(&weights_version));
-        // Refusals are counted with the rejected transitions, by reason, and the first of each
-        // reason is logged: a peer that keeps knocking cannot flood the log.
-        let (counters, logged) = (Arc::clone(&ingest.counters), Mutex::new(BTreeSet::new()));
-        session
-            .declare_queryable(keys.hello())
-            .callback(move |query| {
-                let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                let answer = match envelope::decode::<Hello>(&bytes, fingerprint) {
-                    Ok(hello) => {
-                        let granted = roster.lock().expect("roster lock").introduce(&hello);
-                        let welcome = Welcome { granted, weights_version: version.load(Ordering::SeqCst) };
-                        tracing::info!(actor = %hello.actor, envs = hello.envs, "actor joined");
-                        query.reply(&key, envelope::encode(&welcome, fingerprint)).wait()
-                    }
-                    Err(e) => {
-                        let reason = refusal(&e);
-                        counters.count_rejected(e.label());
-                        if logged.lock().expect("refusals lock").insert(e.label()) {
-                            tracing::warn!(
-                                "refused an actor: {reason} (further {} refusals are counted, not logged)",
-                                e.label()
-                            );
-                        }
-                        query.reply_err(reason).wait()
-                    }
-                };
-                if let Err(e) = answer {
-                    tracing::warn!("cannot answer a hello: {e}");
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
-    let _alive_sub = {
-        let (roster, keys) = (Arc::clone(&roster), keys.clone());
-        session
-            .liveliness()
-            .declare_subscriber(keys.all_actors_alive())
-            .history(true)
-            .callback(move |sample| {
-                if let Some(id) = keys.actor_of(sample.key_expr().as_str()) {
-                    let mut roster = roster.lock().expect("roster lock");
-                    match sample.kind() {
-                        SampleKind::Put => roster.seen_alive(id),
-                        SampleKind::Delete => {
-                            tracing::info!(actor = %id, "actor left");
-                            roster.gone(id)
-                        }
-                    }
-                }
-            })
-            .wait()
-            .map_err(zerr)?
-    };
+    let me = Identity { learner_id, incarnation, fingerprint };
+    let counters = &ingest.counters;
+    let _latest_queryable =
+        network::answer_weight_requests(&session, &keys, &roster, counters, &latest, fingerprint)?;
+    let _hello_queryable = network::answer_hellos(&session, &keys, me, &roster, counters, &weights_version)?;
+    let _alive_sub = network::watch_actors(&session, &keys, &roster)?;
+    let (_learners_sub, other_learners) =
+        network::watch_other_learners(&session, &keys, me, &config.run.name)?;
     let metrics_pub = session.declare_publisher(keys.learner_metrics()).wait().map_err(zerr)?;
     // Declared last: actors that see the learner alive find everything above ready.
-    let _alive = session.liveliness().declare_token(keys.learner_alive()).wait().map_err(zerr)?;
-    tracing::info!(run = %config.run.name, listen = ?options.connect.listen, "learner ready");
+    let _alive = session.liveliness().declare_token(keys.learner_alive(learner_id)).wait().map_err(zerr)?;
+    tracing::info!(run = %config.run.name, learner = %format!("{learner_id:016x}"), listen = ?options.connect.listen, "learner ready");
 
     let mut supervisor = start_local_actors(options, &config.run.name)?;
     let mut progress = options
         .show_progress
         .then(|| Progress::new("train", config.run.episodes, "episodes").resumed_at(trainer.episodes()));
-    let mut report = Report::new(trainer);
+    let mut report = Report::new(trainer, learner_id);
+    let others = || other_learners.lock().expect("learners lock").len() as u64;
     let started = Instant::now();
     let mut last_broadcast = trainer.rounds();
     let mut last_checkpoint = trainer.rounds();
+    let broadcast = |trainer: &Trainer| -> anyhow::Result<()> {
+        let bytes = envelope::encode(&update(trainer), fingerprint);
+        *latest.lock().expect("weights lock") = bytes.clone();
+        weights_version.store(trainer.rounds(), Ordering::SeqCst);
+        weights_pub.put(bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: cannot publish weights: {e}"))
+    };
+    let send_credit = |actor: &str, session_token: u64, granted: u64, finished: bool| {
+        let weights_version = weights_version.load(Ordering::SeqCst);
+        let credit = Credit {
+            incarnation,
+            session: session_token,
+            actor: actor.into(),
+            granted,
+            weights_version,
+            finished,
+        };
+        session.put(keys.credit(actor), envelope::encode(&credit, fingerprint)).wait().map_err(zerr)
+    };
     while !trainer.done() && !stop.load(Ordering::SeqCst) {
         let mut busy = false;
         while let Ok(batch) = ingest.batches.try_recv() {
-            roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+            roster.lock().expect("roster lock").received(&batch.actor, batch.session, batch.len() as u64);
             report
                 .lags
                 .extend(batch.policy_version.iter().map(|&v| trainer.rounds().saturating_sub(v) as f64));
@@ -158,7 +126,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         if trainer.train_due(ROUNDS_PER_TURN)? > 0 {
             busy = true;
             if trainer.rounds() - last_broadcast >= trainer.settings.weights_every_rounds {
-                broadcast(trainer, &weights_pub, &latest, &weights_version, fingerprint)?;
+                broadcast(trainer)?;
                 last_broadcast = trainer.rounds();
             }
             if trainer.rounds() - last_checkpoint >= trainer.settings.checkpoint_every_rounds {
@@ -168,11 +136,13 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         }
         let grants =
             roster.lock().expect("roster lock").grant(trainer.insert_allowance(), trainer.inserted());
-        for (actor, granted) in grants {
-            let credit = Credit { actor: actor.clone(), granted, finished: false };
-            session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait().map_err(zerr)?;
+        for (actor, session_token, granted) in grants {
+            send_credit(&actor, session_token, granted, false)?;
         }
         if report.due(trainer) {
+            for (actor, session_token, granted) in roster.lock().expect("roster lock").standing() {
+                send_credit(&actor, session_token, granted, false)?;
+            }
             let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
             let state = if trainer.rounds() > 0 { "training" } else { "warming-up" };
             let m = report.close(
@@ -180,7 +150,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
                 &ingest,
                 &roster.lock().expect("roster lock"),
                 state,
-                restarts,
+                (restarts, others()),
                 started,
             );
             let _ = metrics_pub.put(serde_json::to_vec(&m)?).wait();
@@ -192,7 +162,7 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
         }
         if !busy {
             if let Ok(batch) = ingest.batches.recv_timeout(Duration::from_millis(2)) {
-                roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+                roster.lock().expect("roster lock").received(&batch.actor, batch.session, batch.len() as u64);
                 report.episodes.extend(batch.episodes.iter().copied());
                 trainer.ingest(&batch)?;
             }
@@ -200,28 +170,29 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     }
 
     // The end: final weights, the checkpoint, the exported policy, and every actor told.
-    broadcast(trainer, &weights_pub, &latest, &weights_version, fingerprint)?;
+    broadcast(trainer)?;
     trainer.checkpoint()?;
     let policy = trainer.write_policy()?;
     let finished = !stop.load(Ordering::SeqCst);
     if finished {
-        for actor in roster.lock().expect("roster lock").ids() {
-            let credit = Credit { actor: actor.clone(), granted: 0, finished: true };
-            let _ = session.put(keys.credit(&actor), envelope::encode(&credit, fingerprint)).wait();
+        for (actor, session_token) in roster.lock().expect("roster lock").sessions() {
+            let _ = send_credit(&actor, session_token, 0, true);
         }
         // Let the actors hear it and their last batches arrive (counted, not trained on), so
         // the final figures account for every transition sent.
         let deadline = Instant::now() + Duration::from_secs(3);
         while roster.lock().expect("roster lock").alive() > 0 && Instant::now() < deadline {
             while let Ok(batch) = ingest.batches.try_recv() {
-                roster.lock().expect("roster lock").received(&batch.actor, batch.len() as u64);
+                roster.lock().expect("roster lock").received(&batch.actor, batch.session, batch.len() as u64);
             }
             std::thread::sleep(Duration::from_millis(20));
         }
     }
     let restarts = supervisor.as_ref().map_or(0, Supervisor::restarts);
     let state = if finished { "done" } else { "stopped" };
-    let m = report.close(trainer, &ingest, &roster.lock().expect("roster lock"), state, restarts, started);
+    let roster_now = roster.lock().expect("roster lock");
+    let m = report.close(trainer, &ingest, &roster_now, state, (restarts, others()), started);
+    drop(roster_now);
     let _ = metrics_pub.put(serde_json::to_vec(&m)?).wait();
     if let Some(p) = progress.as_mut() {
         p.finish(trainer.episodes(), &crate::in_process::status(trainer));
@@ -233,29 +204,6 @@ pub fn train(trainer: &mut Trainer, options: &Options, stop: Arc<AtomicBool>) ->
     std::thread::sleep(Duration::from_millis(200));
     tracing::info!(rounds = trainer.rounds(), episodes = trainer.episodes(), policy = %policy.display(), "learner {state}");
     Ok(())
-}
-
-fn broadcast(
-    trainer: &Trainer,
-    publisher: &zenoh::pubsub::Publisher<'_>,
-    latest: &Mutex<Vec<u8>>,
-    version: &std::sync::atomic::AtomicU64,
-    fingerprint: u64,
-) -> anyhow::Result<()> {
-    let bytes = envelope::encode(&trainer.export(), fingerprint);
-    *latest.lock().expect("weights lock") = bytes.clone();
-    version.store(trainer.rounds(), Ordering::SeqCst);
-    publisher.put(bytes).wait().map_err(|e| anyhow::anyhow!("zenoh: cannot publish weights: {e}"))
-}
-
-/// The refusal an actor reads when its hello does not fit this learner.
-fn refusal(e: &envelope::WireError) -> String {
-    match e {
-        envelope::WireError::Fingerprint { got, expected } => format!(
-            "its scenario or network shape (fingerprint {got:016x}) differs from the learner's ({expected:016x}); start it with the learner's config"
-        ),
-        other => format!("its hello does not fit: {other}"),
-    }
 }
 
 fn start_local_actors(options: &Options, run: &str) -> anyhow::Result<Option<Supervisor>> {
@@ -284,6 +232,7 @@ fn local_endpoint(connect: &ConnectArgs) -> String {
 
 /// The figures gathered between two metrics reports.
 struct Report {
+    learner_id: u64,
     every: Duration,
     at: Instant,
     rounds: u64,
@@ -296,8 +245,9 @@ struct Report {
 }
 
 impl Report {
-    fn new(trainer: &Trainer) -> Report {
+    fn new(trainer: &Trainer, learner_id: u64) -> Report {
         Report {
+            learner_id,
             every: Duration::from_secs_f64(trainer.settings.metrics_every_secs),
             at: Instant::now(),
             rounds: trainer.rounds(),
@@ -318,7 +268,7 @@ impl Report {
         ingest: &ingest::Ingest,
         roster: &Roster,
         state: &str,
-        restarts: u64,
+        (restarts, other_learners): (u64, u64),
         started: Instant,
     ) -> LearnerMetrics {
         let secs = self.at.elapsed().as_secs_f64().max(1e-9);
@@ -329,6 +279,7 @@ impl Report {
         };
         let m = LearnerMetrics {
             run: trainer.config.run.name.clone(),
+            learner: format!("{:016x}", self.learner_id),
             elapsed_s: started.elapsed().as_secs_f64(),
             state: state.into(),
             rounds: trainer.rounds(),
@@ -352,6 +303,7 @@ impl Report {
             actor_joins: roster.joins,
             actor_leaves: roster.leaves,
             actor_restarts: restarts,
+            other_learners,
             recent: EpisodeMeans {
                 count: self.episodes.len() as u64,
                 return_mean: mean(|e| e.return_mean),

@@ -5,7 +5,7 @@ use actor::cli;
 use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
-use learner::{bench, critic_check, distributed, experiment, in_process, report, transport_bench, watch};
+use learner::{bench, critic_check, distributed, experiment, in_process, network, report, transport_bench, watch};
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -159,6 +159,11 @@ enum Command {
         id: String,
         #[arg(long)]
         batches: u64,
+        /// The receiving learner's incarnation and this publisher's session with it.
+        #[arg(long)]
+        incarnation: u64,
+        #[arg(long)]
+        session: u64,
         #[command(flatten)]
         connect: ConnectArgs,
     },
@@ -197,6 +202,16 @@ fn run(args: Args) -> anyhow::Result<()> {
                     c.learner.insert("threads".into(), toml::Value::Integer(t as i64));
                 }
             };
+            // The network first: a learner that may not run there stops before it writes to
+            // a run directory (another learner of the run may be writing to it).
+            let network = if in_process {
+                None
+            } else {
+                let name_from = resume
+                    .as_ref()
+                    .map_or_else(|| config.clone().unwrap_or_default(), |d| d.join("config.toml"));
+                Some(network::join(&connect, &cli::load_config(&name_from)?.run.name)?)
+            };
             let (mut trainer, config_path) = match &resume {
                 Some(dir) => (Trainer::resume(dir, overrides)?, dir.join("config.toml")),
                 None => {
@@ -224,14 +239,17 @@ fn run(args: Args) -> anyhow::Result<()> {
                 })?;
             }
             let started = std::time::Instant::now();
-            if in_process {
-                in_process::train(&mut trainer, true, &stop)?;
-                trainer.checkpoint()?;
-                trainer.write_policy()?;
-            } else {
-                let options =
-                    distributed::Options { connect, local_actors, config_path, show_progress: true };
-                distributed::train(&mut trainer, &options, Arc::clone(&stop))?;
+            match network {
+                None => {
+                    in_process::train(&mut trainer, true, &stop)?;
+                    trainer.checkpoint()?;
+                    trainer.write_policy()?;
+                }
+                Some(network) => {
+                    let options =
+                        distributed::Options { connect, local_actors, config_path, show_progress: true };
+                    distributed::train(&mut trainer, &options, network, Arc::clone(&stop))?;
+                }
             }
             let dir = trainer.run_dir.0.display();
             let verb = if stop.load(Ordering::SeqCst) { "stopped" } else { "finished" };
@@ -305,8 +323,9 @@ fn run(args: Args) -> anyhow::Result<()> {
                 println!("{report}");
             }
         }
-        Command::BenchPublisher { config, id, batches, connect } => {
-            transport_bench::publish(&cli::load_config(&config)?, &connect, &id, batches)?;
+        Command::BenchPublisher { config, id, batches, incarnation, session, connect } => {
+            let binding = transport_bench::Binding { incarnation, session };
+            transport_bench::publish(&cli::load_config(&config)?, &connect, &id, batches, binding)?;
         }
         Command::Bench { config, json, threads, rounds, device, .. } => {
             let config = cli::load_config(&config)?;
