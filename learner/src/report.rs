@@ -31,12 +31,13 @@ pub fn algorithm_name(config: &Config) -> String {
 }
 
 /// The scripted baselines every table compares against, by name.
-pub fn baselines() -> [(&'static str, PolicySpec); 4] {
+pub fn baselines() -> [(&'static str, PolicySpec); 5] {
     [
         ("none", PolicySpec::None),
         ("random", PolicySpec::Random),
         ("circle", PolicySpec::Circle),
         ("threat-vector", PolicySpec::ThreatVector),
+        ("shield", PolicySpec::Shield),
     ]
 }
 
