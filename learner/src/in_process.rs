@@ -25,15 +25,27 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
     let mut rollout = Rollout::new(envs);
     let exploration = Exploration::Gumbel(Rng::seed_from_u64(mix(seed, 1 + trainer.rounds())));
     let mut policy = MlpPolicy::new(&trainer.export(), &scenario, exploration)?;
+    let demonstrations = trainer.settings.demonstration_episodes;
+    let mut teacher = if demonstrations > 0 {
+        let spec = actor::policy::PolicySpec::parse(&trainer.settings.demonstration_policy)
+            .map_err(|e| anyhow::anyhow!("[learner] demonstration_policy: {e}"))?;
+        Some(spec.build(&config, mix(seed, 0xde_70))?)
+    } else {
+        None
+    };
     let mut builder = BatchBuilder::new("in-process", &rollout);
     let target = config.run.episodes;
     let mut progress = show_progress
         .then(|| Progress::new("train (in-process)", target, "episodes").resumed_at(trainer.episodes()));
     let mut seq = 0u64;
     while !trainer.done() && !stop.load(Ordering::SeqCst) {
-        rollout.step(&mut policy);
+        match teacher.as_mut().filter(|_| trainer.episodes() < demonstrations) {
+            Some(teacher) => rollout.step(teacher.as_mut()),
+            None => rollout.step(&mut policy),
+        }
         builder.record(&rollout, policy.version());
-        trainer.ingest(&builder.take(seq, trainer.inserted()))?;
+        let sent = trainer.inserted() + builder.len() as u64;
+        trainer.ingest(&builder.take(seq, sent))?;
         seq += 1;
         if trainer.train_due(u64::MAX)? > 0 {
             policy.set_weights(&trainer.export(), &scenario)?;

@@ -23,6 +23,13 @@ pub struct LearnerSettings {
     pub metrics_every_secs: f64,
     /// Episodes per row of `metrics.jsonl` (the means of those episodes). (default: 100)
     pub log_every_episodes: u64,
+    /// In-process training only: the first this many episodes are played by the scripted
+    /// team `demonstration_policy` instead of the learned one, and go into the replay buffer
+    /// like any other experience (learning from demonstrations, as DDPGfD). A diagnostic of
+    /// whether the critic can value protection it is shown. (default: 0)
+    pub demonstration_episodes: u64,
+    /// The scripted team that demonstrates. (default: "shield")
+    pub demonstration_policy: String,
 }
 
 impl Default for LearnerSettings {
@@ -36,6 +43,8 @@ impl Default for LearnerSettings {
             device: "cpu".into(),
             metrics_every_secs: 1.0,
             log_every_episodes: 100,
+            demonstration_episodes: 0,
+            demonstration_policy: "shield".into(),
         }
     }
 }

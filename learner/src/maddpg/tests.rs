@@ -424,7 +424,8 @@ fn reward_terms_recover_the_worlds_threat_and_ring_terms() {
         violations += (0..8).map(|e| rollout.envs().report(e).ring_violations as u64).sum::<u64>();
         builder.record(&rollout, 0);
     }
-    let wire = builder.take(0, 0);
+    let sent = builder.len() as u64;
+    let wire = builder.take(0, sent);
     let mut replay = ReplayBuffer::new(wire.len(), 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
     replay.insert_batch(&wire).unwrap();
     let everything = Batch {
@@ -462,7 +463,8 @@ fn the_threat_from_an_observation_is_the_worlds() {
         rollout.step(policy.as_mut());
         builder.record(&rollout, 0);
     }
-    let wire = builder.take(0, 0);
+    let sent = builder.len() as u64;
+    let wire = builder.take(0, sent);
     let n = wire.len() as i64;
     let mut replay = ReplayBuffer::new(wire.len(), 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
     replay.insert_batch(&wire).unwrap();
