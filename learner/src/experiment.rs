@@ -6,7 +6,8 @@
 //! The arms: the best learner (`--config`, `configs/mall.toml`) as MADDPG and as DDPG (the
 //! same learner with a local critic: the paper's comparison on equal terms), the reference
 //! MADDPG and DDPG (`--reference`), the authors' reward weighting (`--authors`), and one
-//! ablation per lever: the best MADDPG with that lever set back to the reference's value.
+//! ablation per lever: the best MADDPG with that lever set back to the reference's value, and
+//! with each lever that is not in it added.
 
 use crate::critic_check::{self, CriticCheck};
 use crate::maddpg::MaddpgConfig;
@@ -57,6 +58,7 @@ pub const LEVERS: &[(&str, &[&str])] = &[
     ("reward heads", &["reward_heads"]),
     ("parameter sharing", &["share_parameters"]),
     ("reweighted training reward", &["train_threat_weight", "train_ring_weight"]),
+    ("learning-rate decay", &["lr_decay_rounds", "lr_final"]),
     ("learning rate", &["lr"]),
     ("update rate", &["env_steps_per_round"]),
     ("batch size", &["batch_size"]),
@@ -64,6 +66,15 @@ pub const LEVERS: &[(&str, &[&str])] = &[
     ("exploration temperature", &["gumbel_temperature"]),
     ("target step", &["tau"]),
 ];
+
+/// Levers measured the other way round: the best MADDPG with one of these added (those that
+/// did not earn a place in the default, kept measured so the page says what they are worth).
+fn additions() -> Vec<(&'static str, &'static str, toml::Value)> {
+    vec![
+        ("twin critics", "twin_critics", toml::Value::Boolean(true)),
+        ("blocking credit", "train_blocking_weight", toml::Value::Float(1.0)),
+    ]
+}
 
 /// What an arm is, for the page's sections.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -241,6 +252,22 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
             let name = format!("maddpg without {lever}");
             let what = format!("`{}` back to the reference", keys.join("`, `"));
             arms.push(arm(&name, Role::Ablation, &what, config, RGBColor(127, 127, 127)));
+        }
+        for (lever, key, value) in additions() {
+            if base.maddpg.contains_key(key) {
+                continue;
+            }
+            let mut config = with_critic(base, "global");
+            let what = format!("`{key} = {value}` added");
+            config.maddpg.insert(key.into(), value);
+            MaddpgConfig::from_config(&config)?;
+            arms.push(arm(
+                &format!("maddpg with {lever}"),
+                Role::Ablation,
+                &what,
+                config,
+                RGBColor(127, 127, 127),
+            ));
         }
     }
     Ok(arms)
