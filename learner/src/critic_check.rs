@@ -15,6 +15,7 @@
 use crate::maddpg::Maddpg;
 use crate::replay::Batch;
 use actor::policy::mlp::{Exploration, MlpPolicy};
+use actor::policy::PolicySpec;
 use actor::rng::{mix, Rng};
 use actor::rollout::Rollout;
 use actor::vec_env::VecEnv;
@@ -44,6 +45,18 @@ pub struct CriticCheck {
     pub samples: usize,
     pub reward_heads: bool,
     pub fits: Vec<TermFit>,
+    /// The critic's value of other teams' actions in the same states: does it know better
+    /// actions when it sees them? (The policy's own actions first.)
+    pub actions: Vec<ActionValue>,
+}
+
+/// Mean Q (summed over heads) of one team's actions in the scored states.
+#[derive(Debug, Clone, Serialize)]
+pub struct ActionValue {
+    pub policy: String,
+    pub q_mean: f64,
+    /// Fraction of bodyguard-steps where the critic values these actions above the policy's.
+    pub above_own: f64,
 }
 
 impl CriticCheck {
@@ -69,14 +82,29 @@ impl CriticCheck {
                 100.0 * f.explained
             );
         }
+        out +=
+            "the critic's value of each team's actions in the policy's states (one step, then the policy):\n";
+        for a in &self.actions {
+            out += &format!(
+                "  {:<14} Q mean {:>8.4}   above the policy's own on {:>5.1}%\n",
+                a.policy,
+                a.q_mean,
+                100.0 * a.above_own
+            );
+        }
         out
     }
 }
+
+/// The scripted teams whose actions the critic is also asked to value.
+const TEACHERS: [(&str, PolicySpec); 2] = [("shield", PolicySpec::Shield), ("circle", PolicySpec::Circle)];
 
 /// One step of one env: what the critic is asked about, and what it was paid.
 struct Step {
     obs: Vec<f32>,
     act: Vec<f32>,
+    /// What each scripted team (`TEACHERS`) would have done in this state.
+    alternatives: Vec<Vec<f32>>,
     rew: Vec<f32>,
     next_obs: Vec<f32>,
     terminal: bool,
@@ -101,7 +129,14 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticC
     let mut policy = MlpPolicy::new(&learner.export(0), &scenario, exploration)?;
     let mut open: Vec<Vec<Step>> = (0..rollout.envs().len()).map(|_| Vec::new()).collect();
     let mut played: Vec<Vec<Step>> = Vec::new();
+    let mut teachers: Vec<Box<dyn actor::policy::Policy>> =
+        TEACHERS.iter().map(|(_, spec)| spec.build(&config, seed)).collect::<anyhow::Result<_>>()?;
+    let mut proposals = vec![vec![0.0f32; rollout.actions().len()]; TEACHERS.len()];
     while rollout.envs().any_active() {
+        for (teacher, out) in teachers.iter_mut().zip(&mut proposals) {
+            teacher.act(rollout.envs(), out);
+        }
+        let per_env = rollout.actions().len() / rollout.envs().len();
         rollout.step(&mut policy);
         let envs = rollout.envs();
         for (e, steps) in open.iter_mut().enumerate() {
@@ -112,6 +147,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticC
             steps.push(Step {
                 obs: envs.prev_obs(e).to_vec(),
                 act: rollout.actions_of(e).to_vec(),
+                alternatives: proposals.iter().map(|p| p[e * per_env..(e + 1) * per_env].to_vec()).collect(),
                 rew: envs.rewards(e).to_vec(),
                 next_obs: envs.next_obs(e).to_vec(),
                 terminal: report.terminal,
@@ -189,11 +225,29 @@ fn score(
     if heads == 2 {
         fits.push(fit("own", &q_own, &g_own, &scored));
     }
+    let mean_q = |q: &[f32]| {
+        let kept: Vec<f64> = q.iter().zip(&scored).filter(|(_, &k)| k).map(|(&q, _)| q as f64).collect();
+        kept.iter().sum::<f64>() / kept.len().max(1) as f64
+    };
+    let mut actions =
+        vec![ActionValue { policy: "trained".into(), q_mean: mean_q(&q_total), above_own: 0.0 }];
+    for (t, (name, _)) in TEACHERS.iter().enumerate() {
+        let act = Tensor::from_slice(
+            &played.iter().flatten().flat_map(|s| s.alternatives[t].clone()).collect::<Vec<_>>(),
+        )
+        .view([n, a, u]);
+        let q = column(&learner.q_values(&batch.obs, &act).sum_dim_intlist(&[2i64][..], false, Kind::Float));
+        let pairs = q.iter().zip(&q_total).zip(&scored).filter(|(_, &k)| k);
+        let above =
+            pairs.clone().filter(|((q, own), _)| q > own).count() as f64 / pairs.count().max(1) as f64;
+        actions.push(ActionValue { policy: name.to_string(), q_mean: mean_q(&q), above_own: above });
+    }
     Ok(CriticCheck {
         episodes,
         samples: scored.iter().filter(|&&k| k).count(),
         reward_heads: heads == 2,
         fits,
+        actions,
     })
 }
 
