@@ -166,11 +166,14 @@ pub(crate) fn write(
     let d = ddpg.pooled();
     let separate =
         m.residual_threat.mean + m.residual_threat.ci95 < d.residual_threat.mean - d.residual_threat.ci95;
+    let versus = paired(maddpg, &runs_of(ddpg), residual);
     writeln!(
         out,
-        "| MADDPG's residual threat below DDPG's, 95% intervals apart | {} vs {} | {} |",
+        "| MADDPG's residual threat below DDPG's, 95% intervals apart | {} vs {} (paired difference {:+.3} ± {:.3}) | {} |",
         cell(&m.residual_threat),
         cell(&d.residual_threat),
+        versus.mean,
+        versus.ci95,
         check(separate)
     )?;
     if let Some(b) = &maddpg.behaviour {
@@ -350,6 +353,27 @@ pub(crate) fn write(
         }
     }
 
+    writeln!(
+        out,
+        "\nThe same critics asked about other teams' actions in the trained policy's states (one step of that team, then \
+         the trained policy): mean Q, and how often the critic values them above the trained policy's own action.\n"
+    )?;
+    writeln!(out, "| arm | actions | Q mean | above the trained action |")?;
+    writeln!(out, "| --- | --- | --- | --- |")?;
+    for a in arms {
+        if let Some(c) = &a.critic {
+            for v in &c.actions {
+                writeln!(
+                    out,
+                    "| {} | {} | {:.3} | {:.1}% |",
+                    a.name,
+                    v.policy,
+                    v.q_mean,
+                    100.0 * v.above_own
+                )?;
+            }
+        }
+    }
     writeln!(
         out,
         "\n## Training curves\n\n![training curves]({})\n",
