@@ -195,10 +195,10 @@ fn score(
         for ep in played {
             let mut next = vec![0.0f32; a as usize];
             for t in (0..ep.len()).rev() {
-                for i in 0..a as usize {
+                for (i, later) in next.iter_mut().enumerate() {
                     let k = (start + t) * a as usize + i;
-                    next[i] = r[k] + gamma as f32 * next[i];
-                    g[k] = next[i];
+                    *later = r[k] + gamma as f32 * *later;
+                    g[k] = *later;
                 }
             }
             start += ep.len();

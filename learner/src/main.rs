@@ -5,7 +5,9 @@ use actor::cli;
 use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
-use learner::{bench, critic_check, distributed, experiment, in_process, network, report, transport_bench, watch};
+use learner::{
+    bench, critic_check, distributed, experiment, in_process, network, report, transport_bench, watch,
+};
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -4,6 +4,7 @@
 
 use super::*;
 use crate::replay::Batch;
+use actor::policy::PolicySpec;
 use rand::Rng as _;
 
 fn paper_scenario() -> Scenario {
@@ -406,36 +407,46 @@ fn shared_local_round_with_reward_heads_equals_naive_shared_round() {
     shared_matches_naive(CriticKind::Local, 2);
 }
 
-/// The reward split recovers the world's terms: on real rollouts every bodyguard's threat
-/// term is the team's one residual threat, and the ring term counts the violations.
-#[test]
-fn reward_terms_recover_the_worlds_threat_and_ring_terms() {
+/// `steps` steps of `envs` worlds under `policy`, through the actor's batching and the replay
+/// buffer as training sees them, as one batch of every transition; and the ring violations
+/// the worlds counted.
+fn rollout_batch(policy: PolicySpec, envs: usize, steps: usize, seed: u64) -> (Batch, u64) {
     use actor::experience::BatchBuilder;
     use actor::rollout::Rollout;
     use actor::vec_env::VecEnv;
     let scenario = std::sync::Arc::new(paper_scenario());
     let config = Config { scenario: (*scenario).clone(), ..Config::default() };
-    let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 8, 5, true));
-    let mut policy = actor::policy::PolicySpec::Random.build(&config, 9).unwrap();
+    let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), envs, seed, true));
+    let mut acting = policy.build(&config, 9).unwrap();
     let mut builder = BatchBuilder::new("test", &rollout);
     let mut violations = 0u64;
-    for _ in 0..60 {
-        rollout.step(policy.as_mut());
-        violations += (0..8).map(|e| rollout.envs().report(e).ring_violations as u64).sum::<u64>();
+    for _ in 0..steps {
+        rollout.step(acting.as_mut());
+        violations += (0..envs).map(|e| rollout.envs().report(e).ring_violations as u64).sum::<u64>();
         builder.record(&rollout, 0);
     }
     let sent = builder.len() as u64;
     let wire = builder.take(0, sent);
-    let mut replay = ReplayBuffer::new(wire.len(), 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
+    let (n, a) = (wire.len() as i64, scenario.bodyguards as i64);
+    let mut replay =
+        ReplayBuffer::new(wire.len(), scenario.bodyguards, scenario.obs_dim(), scenario.act_dim()).unwrap();
     replay.insert_batch(&wire).unwrap();
-    let everything = Batch {
-        obs: Tensor::from_slice(&replay.obs).view([wire.len() as i64, 3, -1]),
-        act: Tensor::from_slice(&replay.act).view([wire.len() as i64, 3, -1]),
-        rew: Tensor::from_slice(&replay.rew).view([wire.len() as i64, 3]),
-        next_obs: Tensor::from_slice(&replay.next_obs).view([wire.len() as i64, 3, -1]),
+    let batch = Batch {
+        obs: Tensor::from_slice(&replay.obs).view([n, a, -1]),
+        act: Tensor::from_slice(&replay.act).view([n, a, -1]),
+        rew: Tensor::from_slice(&replay.rew).view([n, a]),
+        next_obs: Tensor::from_slice(&replay.next_obs).view([n, a, -1]),
         done: Tensor::from_slice(&replay.done),
     };
-    let (threat, ring, speak) = reward_terms(&everything, &scenario.reward);
+    (batch, violations)
+}
+
+/// The reward split recovers the world's terms: on real rollouts every bodyguard's threat
+/// term is the team's one residual threat, and the ring term counts the violations.
+#[test]
+fn reward_terms_recover_the_worlds_threat_and_ring_terms() {
+    let (batch, violations) = rollout_batch(PolicySpec::Random, 8, 60, 5);
+    let (threat, ring, speak) = reward_terms(&batch, &paper_scenario().reward);
     let spread = f64::try_from((&threat - threat.select(1, 0).unsqueeze(1)).abs().max()).unwrap();
     assert!(spread < 1e-6, "bodyguards' threat terms differ by {spread}");
     let max_threat = f64::try_from(threat.max()).unwrap();
@@ -451,30 +462,8 @@ fn reward_terms_recover_the_worlds_threat_and_ring_terms() {
 /// the reward, on real rollouts, for every bodyguard's view.
 #[test]
 fn the_threat_from_an_observation_is_the_worlds() {
-    use actor::experience::BatchBuilder;
-    use actor::rollout::Rollout;
-    use actor::vec_env::VecEnv;
-    let scenario = std::sync::Arc::new(paper_scenario());
-    let config = Config { scenario: (*scenario).clone(), ..Config::default() };
-    let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 16, 3, true));
-    let mut policy = actor::policy::PolicySpec::ThreatVector.build(&config, 9).unwrap();
-    let mut builder = BatchBuilder::new("test", &rollout);
-    for _ in 0..100 {
-        rollout.step(policy.as_mut());
-        builder.record(&rollout, 0);
-    }
-    let sent = builder.len() as u64;
-    let wire = builder.take(0, sent);
-    let n = wire.len() as i64;
-    let mut replay = ReplayBuffer::new(wire.len(), 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
-    replay.insert_batch(&wire).unwrap();
-    let batch = Batch {
-        obs: Tensor::from_slice(&replay.obs).view([n, 3, -1]),
-        act: Tensor::from_slice(&replay.act).view([n, 3, -1]),
-        rew: Tensor::from_slice(&replay.rew).view([n, 3]),
-        next_obs: Tensor::from_slice(&replay.next_obs).view([n, 3, -1]),
-        done: Tensor::from_slice(&replay.done),
-    };
+    let scenario = paper_scenario();
+    let (batch, _) = rollout_batch(PolicySpec::ThreatVector, 16, 100, 3);
     let (threat, _, _) = reward_terms(&batch, &scenario.reward);
     let (with, without) = blocking::ThreatGeometry::new(&scenario).threat_with_and_without(&batch.next_obs);
     let error = (&with + &threat).abs();
