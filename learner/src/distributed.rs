@@ -169,10 +169,11 @@ pub fn train(
         }
     }
 
-    // The end: final weights, the checkpoint, the exported policy, and every actor told.
-    broadcast(trainer)?;
+    // The end: the checkpoint and the exported policy first (they need no network, and a
+    // stopped learner has only a few seconds), then the final weights and every actor told.
     trainer.checkpoint()?;
     let policy = trainer.write_policy()?;
+    broadcast(trainer)?;
     let finished = !stop.load(Ordering::SeqCst);
     if finished {
         for (actor, session_token) in roster.lock().expect("roster lock").sessions() {

@@ -13,6 +13,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::time::Duration;
 
 #[derive(Parser)]
 #[command(name = "learner", version, about = "Bodyguard learner: MADDPG on the crowded mall")]
@@ -179,6 +180,42 @@ fn main() -> ExitCode {
     }
 }
 
+/// How long a learner told to stop while training may take to checkpoint and leave (closing
+/// its Zenoh session can wait on a dead link) before it quits anyway: the newest complete
+/// checkpoint then stands, as after a crash (checkpoints are written aside and renamed).
+const STOP_GRACE: Duration = Duration::from_secs(4);
+
+/// Raised once the trainer exists: before that a signal has nothing to save and quits at once.
+static TRAINING: AtomicBool = AtomicBool::new(false);
+
+/// SIGINT and SIGTERM: before training, quit now (the learner may be waiting for a router or
+/// another learner's check); while training, raise `stop` so the loop checkpoints and ends,
+/// and quit after [`STOP_GRACE`] whatever it is waiting for. A second signal quits at once.
+fn handle_stop_signals(stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    ctrlc::set_handler(move || {
+        if !TRAINING.load(Ordering::SeqCst) {
+            eprintln!("learner: stopped before training started; nothing to checkpoint");
+            std::process::exit(130);
+        }
+        if stop.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!(
+            "learner: stopping: checkpointing, then quitting within {} s (Ctrl-C again to quit now)",
+            STOP_GRACE.as_secs()
+        );
+        std::thread::spawn(|| {
+            std::thread::sleep(STOP_GRACE);
+            eprintln!(
+                "learner: not stopped after {} s; quitting (the newest checkpoint stands)",
+                STOP_GRACE.as_secs()
+            );
+            std::process::exit(130);
+        });
+    })?;
+    Ok(())
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     match args.command {
         Command::Train {
@@ -204,6 +241,8 @@ fn run(args: Args) -> anyhow::Result<()> {
                     c.learner.insert("threads".into(), toml::Value::Integer(t as i64));
                 }
             };
+            let stop = Arc::new(AtomicBool::new(false));
+            handle_stop_signals(Arc::clone(&stop))?;
             // The network first: a learner that may not run there stops before it writes to
             // a run directory (another learner of the run may be writing to it).
             let network = if in_process {
@@ -230,16 +269,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             };
             anyhow::ensure!(seed.is_none() || resume.is_none(), "--seed cannot change a resumed run");
             tch::set_num_threads(trainer.settings.thread_count() as i32);
-            let stop = Arc::new(AtomicBool::new(false));
-            {
-                let stop = Arc::clone(&stop);
-                ctrlc::set_handler(move || {
-                    if stop.swap(true, Ordering::SeqCst) {
-                        std::process::exit(130);
-                    }
-                    eprintln!("learner: stopping after this round; checkpointing (Ctrl-C again to quit now)");
-                })?;
-            }
+            TRAINING.store(true, Ordering::SeqCst);
             let started = std::time::Instant::now();
             match network {
                 None => {
