@@ -1,6 +1,11 @@
 //! `learner train --local-actors N`: starts N `actor` processes on this machine and keeps them
 //! running. A crashed actor is restarted after a backoff that doubles with each crash (capped),
 //! and every restart is logged and counted in the learner's metrics.
+//!
+//! A local actor dies with the learner that started it, however the learner ends (`kill -9`
+//! included): the kernel sends it SIGTERM when its parent goes (Linux `PR_SET_PDEATHSIG`), so a
+//! resumed learner never finds an orphan working under one of its ids. Actors started by hand
+//! are not tied to any learner and wait for one to come back.
 
 use anyhow::Context as _;
 use std::path::{Path, PathBuf};
@@ -131,7 +136,10 @@ fn tend(slot: &mut Slot, binary: &Path, args: &dyn Fn(&str, u32) -> Vec<String>,
     if Instant::now() < slot.next_start {
         return;
     }
-    match Command::new(binary).args(args(&slot.id, slot.crashes)).stdin(Stdio::null()).spawn() {
+    let mut command = Command::new(binary);
+    command.args(args(&slot.id, slot.crashes)).stdin(Stdio::null());
+    die_with_this_process(&mut command);
+    match command.spawn() {
         Ok(child) => {
             tracing::info!(actor = %slot.id, pid = child.id(), "started local actor");
             slot.child = Some(child);
@@ -142,3 +150,28 @@ fn tend(slot: &mut Slot, binary: &Path, args: &dyn Fn(&str, u32) -> Vec<String>,
         }
     }
 }
+
+/// Has the kernel end `command`'s process (SIGTERM) when this one dies. The signal follows the
+/// thread that started the child, here the supervisor's, which lives as long as the learner.
+#[cfg(target_os = "linux")]
+fn die_with_this_process(command: &mut Command) {
+    use std::os::unix::process::CommandExt as _;
+    let parent = std::process::id() as libc::pid_t;
+    // SAFETY: between fork and exec only async-signal-safe calls: prctl(2) and getppid(2).
+    unsafe {
+        command.pre_exec(move || {
+            if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The learner died before the prctl took hold: the child must not outlive it.
+            if libc::getppid() != parent {
+                return Err(std::io::Error::other("the learner is gone"));
+            }
+            Ok(())
+        });
+    }
+}
+
+/// Elsewhere the learner kills its actors when it stops, but not when it is killed.
+#[cfg(not(target_os = "linux"))]
+fn die_with_this_process(_command: &mut Command) {}

@@ -23,6 +23,8 @@
 //!    take the first one's actors.
 //! 10. `duplicate_id`: a second actor under a working actor's id waits and takes nothing.
 //! 11. `exposure`: listening beyond loopback needs authentication or explicit consent.
+//! 12. `stopping`: SIGTERM or SIGINT ends every process within 5 s, whatever it waits for.
+//! 13. `orphans`: local actors die with a learner killed by `kill -9`.
 
 mod actor_crash;
 mod auth;
@@ -31,9 +33,11 @@ mod exposure;
 mod forgery;
 mod hostile_peer;
 mod learner_crash;
+mod orphans;
 mod refusal;
 mod replay;
 mod second_learner;
+mod stopping;
 mod training;
 
 use bodyguard_tests::{learner, serial, Proc, TempDir};
