@@ -62,9 +62,13 @@ pub fn train(
     let ingest = ingest::subscribe(&session, expect, Arc::clone(&roster))?;
     let update = |trainer: &Trainer| WeightsUpdate { incarnation, weights: trainer.export() };
     let latest = Arc::new(Mutex::new(envelope::encode(&update(trainer), fingerprint)));
+    // Droppable, like the credit and the metrics (Zenoh's default for a put): a blocking put
+    // towards an actor whose link is cut stalls this loop until Zenoh gives that link up.
+    // Nothing is lost by a drop: the next broadcast supersedes these weights, an actor that
+    // joins fetches the newest, and credit is cumulative and re-sent with every report.
     let weights_pub = session
         .declare_publisher(keys.weights())
-        .congestion_control(CongestionControl::Block)
+        .congestion_control(CongestionControl::Drop)
         .priority(Priority::DataHigh)
         .wait()
         .map_err(zerr)?;

@@ -33,6 +33,8 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 use std::time::{Duration, Instant};
 use zenoh::Wait as _;
 
+pub mod hosts;
+
 // ---------------------------------------------------------------------------------------------
 // Taking turns
 
@@ -51,6 +53,8 @@ pub fn serial() -> MutexGuard<'static, ()> {
 pub struct Bins {
     pub learner: PathBuf,
     pub actor: PathBuf,
+    /// This crate's `metrics_tap` (see `src/bin/metrics_tap.rs`).
+    pub metrics_tap: PathBuf,
 }
 
 /// The binaries, built (once per test process) if cargo is at hand; see the module docs.
@@ -73,11 +77,12 @@ fn locate_and_build() -> anyhow::Result<Bins> {
     let bins = Bins {
         learner: profile_dir.join(format!("learner{}", std::env::consts::EXE_SUFFIX)),
         actor: profile_dir.join(format!("actor{}", std::env::consts::EXE_SUFFIX)),
+        metrics_tap: profile_dir.join(format!("metrics_tap{}", std::env::consts::EXE_SUFFIX)),
     };
     if std::env::var_os("BODYGUARD_TESTS_NO_BUILD").is_none_or(|v| v.is_empty() || v == "0") {
         build(&profile_dir)?;
     }
-    for bin in [&bins.learner, &bins.actor] {
+    for bin in [&bins.learner, &bins.actor, &bins.metrics_tap] {
         if !bin.is_file() {
             bail!("no binary at {}: run cargo build --release --workspace first", bin.display());
         }

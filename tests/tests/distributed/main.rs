@@ -25,9 +25,12 @@
 //! 11. `exposure`: listening beyond loopback needs authentication or explicit consent.
 //! 12. `stopping`: SIGTERM or SIGINT ends every process within 5 s, whatever it waits for.
 //! 13. `orphans`: local actors die with a learner killed by `kill -9`.
+//! 14. `cut_link`: across namespace hosts, a 20 s cut of one actor host's link neither stalls
+//!     the learner nor keeps that actor out once the link is back (root and `ip` only).
 
 mod actor_crash;
 mod auth;
+mod cut_link;
 mod duplicate_id;
 mod exposure;
 mod forgery;

@@ -1,0 +1,156 @@
+//! Across namespace hosts (a learner host and two actor hosts on a bridge, direct layout): one
+//! actor host's link is cut for 20 s while training goes on. The learner's reports keep coming
+//! (never silent for 3 s) and its rounds/s stay above half their rate before the cut; the cut
+//! actor is declared gone within 15 s of the cut and is back within 15 s of the link's return;
+//! the run finishes. Needs root and `ip`; elsewhere it prints `SKIPPED` and checks nothing.
+
+use crate::{arg, Setup, RUN, SHORT};
+use bodyguard_tests::hosts::Hosts;
+use bodyguard_tests::*;
+use proto::metrics::{ActorMetrics, LearnerMetrics};
+use proto::session::{PASSWORD_ENV, USER_ENV};
+use std::time::{Duration, Instant};
+
+const EPISODES: u64 = 40_000;
+const CUT: Duration = Duration::from_secs(20);
+const GONE_WITHIN: f64 = 15.0;
+const BACK_WITHIN: f64 = 15.0;
+const SILENT_AT_MOST: f64 = 3.0;
+
+/// Every report the tap has printed so far.
+fn reports(tap: &Proc) -> (Vec<LearnerMetrics>, Vec<ActorMetrics>) {
+    let (mut learner, mut actors) = (Vec::new(), Vec::new());
+    for line in tap.lines() {
+        if let Some(json) = line.strip_prefix("learner ") {
+            learner.extend(serde_json::from_str::<LearnerMetrics>(json).ok());
+        } else if let Some(json) = line.strip_prefix("actor ") {
+            actors.extend(serde_json::from_str::<ActorMetrics>(json).ok());
+        }
+    }
+    (learner, actors)
+}
+
+/// Waits for the first learner report that satisfies `ok`.
+fn wait_learner(
+    tap: &Proc,
+    what: &str,
+    timeout: Duration,
+    ok: impl Fn(&LearnerMetrics) -> bool,
+) -> LearnerMetrics {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(m) = reports(tap).0.into_iter().find(|m| ok(m)) {
+            return m;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no learner report with {what} within {timeout:?}\n{}",
+            tap.tail(5)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
+    let run = "t-cut-link";
+    let Some(hosts) = Hosts::new("cut_link", &["learner", "a", "b"]) else { return };
+    // Enough to outlast the cut and the rejoin (about 60 s on the two-core development machine,
+    // where this config trains about 650 episodes a second).
+    let setup = Setup::new("cut-link", &small_config(run, EPISODES));
+    let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
+    let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
+    let ep = format!("tcp/{}:7447", hosts.address("learner"));
+    let config = arg(&setup.config);
+    let run_dir = arg(&setup.run_dir);
+    let learner_args = [
+        "train",
+        "--config",
+        config,
+        "--run-dir",
+        run_dir,
+        "--listen",
+        &ep,
+        "--auth-dictionary",
+        arg(&dictionary),
+    ];
+    let mut learner = hosts.spawn("learner", "learner", &bins().learner, &learner_args, &[]);
+    learner.wait_for_line("learner ready", SHORT);
+    let tap = hosts.spawn("learner", "metrics tap", &bins().metrics_tap, &[run, &ep], &credentials);
+    let ids = [format!("{run}-a"), format!("{run}-b")];
+    let mut actors: Vec<Proc> = ["a", "b"]
+        .iter()
+        .zip(&ids)
+        .map(|(host, id)| {
+            let args = ["run", "--config", config, "--id", id, "--connect", &ep];
+            hosts.spawn(host, &format!("actor {id}"), &bins().actor, &args, &credentials)
+        })
+        .collect();
+    let warm = wait_learner(&tap, "both actors training", RUN, |m| m.actors_alive == 2 && m.rounds >= 100);
+    // The rate before the cut, over three seconds of training with both actors.
+    std::thread::sleep(Duration::from_secs(3));
+    let before = reports(&tap).0.last().cloned().expect("a report");
+    let rate_before = (before.rounds - warm.rounds) as f64 / (before.elapsed_s - warm.elapsed_s);
+
+    hosts.set_link("b", false);
+    let cut_at = reports(&tap).0.last().expect("a report").elapsed_s;
+    std::thread::sleep(CUT);
+    let restored_at = reports(&tap).0.last().expect("a report").elapsed_s;
+    hosts.set_link("b", true);
+    let back = wait_learner(&tap, "actor b back", Duration::from_secs(40), |m| {
+        assert!(m.state != "done", "the run finished before b could rejoin: raise EPISODES");
+        m.elapsed_s > restored_at && m.actors_alive == 2
+    });
+
+    let status = learner.wait_exit(RUN);
+    assert!(status.success(), "learner: {status}\n{}", learner.tail(30));
+    for a in &mut actors {
+        let status = a.wait_exit(SHORT);
+        assert!(status.success(), "{}: {status}\n{}", a.name, a.tail(20));
+    }
+    let (learner_reports, _) = reports(&tap);
+    let during: Vec<&LearnerMetrics> = learner_reports
+        .iter()
+        .filter(|m| m.elapsed_s >= cut_at - 1.0 && m.elapsed_s <= back.elapsed_s)
+        .collect();
+    let longest_silence = during.windows(2).map(|w| w[1].elapsed_s - w[0].elapsed_s).fold(0.0, f64::max);
+    let gone = learner_reports
+        .iter()
+        .find(|m| m.elapsed_s > cut_at && m.actors_alive == 1)
+        .expect("b declared gone");
+    let at_restore = learner_reports.iter().rev().find(|m| m.elapsed_s <= restored_at).expect("a report");
+    let rate_during = (at_restore.rounds - before.rounds) as f64 / (at_restore.elapsed_s - before.elapsed_s);
+    eprintln!(
+        "cut_link: longest silence {longest_silence:.2} s; b declared gone {:.1} s after the cut, back {:.1} s after the link returned; rounds/s {rate_before:.1} before, {rate_during:.1} during",
+        gone.elapsed_s - cut_at,
+        back.elapsed_s - restored_at
+    );
+    assert!(longest_silence <= SILENT_AT_MOST, "the learner was silent for {longest_silence:.2} s");
+    assert!(
+        gone.elapsed_s - cut_at <= GONE_WITHIN,
+        "b declared gone {:.1} s after the cut",
+        gone.elapsed_s - cut_at
+    );
+    assert!(gone.actor_leaves >= 1, "{gone:?}");
+    assert!(
+        back.elapsed_s - restored_at <= BACK_WITHIN,
+        "b back {:.1} s after the link",
+        back.elapsed_s - restored_at
+    );
+    assert!(
+        rate_during > rate_before / 2.0,
+        "rounds/s fell from {rate_before:.1} to {rate_during:.1} during the cut"
+    );
+    let last = learner_reports.last().expect("a report");
+    assert_eq!(last.state, "done", "{last:?}");
+    assert!(last.episodes >= EPISODES, "{last:?}");
+    assert!(
+        learner.lines_with(&format!("actor joined actor={} ", ids[1])).len() >= 2,
+        "{}",
+        learner.tail(30)
+    );
+    drop(actors);
+    drop(tap);
+    drop(learner);
+    drop(hosts);
+}
