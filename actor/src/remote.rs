@@ -44,6 +44,8 @@ pub struct RunOptions {
 
 const METRICS_EVERY: Duration = Duration::from_secs(1);
 const QUERY_TIMEOUT: Duration = Duration::from_secs(5);
+/// How often an actor without a learner says it is still waiting.
+const STILL_WAITING_EVERY: Duration = Duration::from_secs(10);
 
 /// Runs until the learner says training is finished (or the process is killed).
 pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
@@ -137,6 +139,8 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
     let instance: u64 = rand::random();
     let mut window = Window::new();
     let mut state = "waiting-for-learner";
+    // Since when no learner's token has been in sight, and when to say so next.
+    let (mut no_learner_since, mut next_note) = (None::<Instant>, STILL_WAITING_EVERY);
     tracing::info!(actor = %options.id, envs = options.envs, "actor started; looking for the learner of run {:?}", config.run.name);
     loop {
         let version = policy.as_ref().map_or(0, MlpPolicy::version);
@@ -158,10 +162,16 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
                 if state != "waiting-for-learner" {
                     tracing::warn!(actor = %options.id, "the learner is gone; pausing until one comes back");
                 }
+                let since = *no_learner_since.get_or_insert_with(Instant::now);
+                if since.elapsed() >= next_note {
+                    tracing::info!(actor = %options.id, "still waiting for a learner of run {:?}, {} s (connected, but none is there: is it started, with this config's run.name?)", config.run.name, next_note.as_secs());
+                    next_note += STILL_WAITING_EVERY;
+                }
                 state = "waiting-for-learner";
                 std::thread::sleep(Duration::from_millis(50));
                 continue;
             }
+            (no_learner_since, next_note) = (None, STILL_WAITING_EVERY);
             // One learner normally; with several, try each in turn until one welcomes.
             let learner = learners[attempts % learners.len()];
             attempts += 1;
@@ -243,8 +253,10 @@ fn introduce(
     hello: &Hello,
     fingerprint: u64,
 ) -> anyhow::Result<Option<Welcome>> {
+    // The id in the selector too, so that a learner that cannot read the hello (another
+    // scenario, another protocol) can still say whom it refused.
     let replies = session
-        .get(keys.hello())
+        .get(format!("{}?actor={}", keys.hello(), hello.actor))
         .payload(envelope::encode(hello, fingerprint))
         .timeout(QUERY_TIMEOUT)
         .wait()

@@ -84,7 +84,15 @@ pub fn train(
     let metrics_pub = session.declare_publisher(keys.learner_metrics()).wait().map_err(zerr)?;
     // Declared last: actors that see the learner alive find everything above ready.
     let _alive = session.liveliness().declare_token(keys.learner_alive(learner_id)).wait().map_err(zerr)?;
-    tracing::info!(run = %config.run.name, learner = %format!("{learner_id:016x}"), listen = ?options.connect.listen, "learner ready");
+    // Where it can be reached: the endpoints it listens on, and the router it connected to (a
+    // learner behind a router listens on nothing).
+    let listening = options.connect.listen_endpoints(proto::session::Role::Learner);
+    let connected = if session.info().routers_zid().wait().next().is_some() {
+        options.connect.connect_endpoints(proto::session::Role::Learner)
+    } else {
+        "[]".into()
+    };
+    tracing::info!(run = %config.run.name, learner = %format!("{learner_id:016x}"), listen = ?listening, connected = %connected, "learner ready");
 
     let mut supervisor = start_local_actors(options, &config.run.name)?;
     let mut progress = options

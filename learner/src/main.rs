@@ -121,7 +121,8 @@ enum Command {
         /// The run's name (its config's run.name).
         #[arg(long, default_value = "mall")]
         run: String,
-        /// Exit once the learner reports that training is done.
+        /// Exit once the learner reports that training is done (what the watch always does now;
+        /// kept for scripts).
         #[arg(long)]
         until_done: bool,
         #[command(flatten)]
@@ -292,7 +293,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 started.elapsed().as_secs_f64()
             );
         }
-        Command::Watch { run, until_done, connect } => watch::watch(&connect, &run, until_done)?,
+        Command::Watch { run, until_done: _, connect } => watch::watch(&connect, &run)?,
         Command::Experiment {
             config,
             reference,

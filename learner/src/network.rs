@@ -182,9 +182,14 @@ pub fn answer_hellos(
                 Err(e) => {
                     let reason = refusal(&e);
                     counters.count_rejected(e.label());
+                    let who = query
+                        .parameters()
+                        .get("actor")
+                        .filter(|id| proto::keys::valid_id(id))
+                        .map_or_else(|| "an actor".to_string(), |id| format!("actor {id:?}"));
                     if logged.lock().expect("refusals lock").insert(e.label()) {
                         tracing::warn!(
-                            "refused an actor: {reason} (further {} refusals are counted, not logged)",
+                            "refused {who}: {reason} (further {} refusals are counted, not logged)",
                             e.label()
                         );
                     }
@@ -226,8 +231,10 @@ pub fn watch_actors(
                 match sample.kind() {
                     SampleKind::Put => roster.seen_alive(id),
                     SampleKind::Delete => {
-                        tracing::info!(actor = %id, "actor left");
-                        roster.gone(id)
+                        // Only one that joined "leaves" (a refused one never did).
+                        if roster.gone(id) {
+                            tracing::info!(actor = %id, "actor left");
+                        }
                     }
                 }
             }

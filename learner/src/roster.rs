@@ -129,16 +129,18 @@ impl Roster {
     }
 
     /// Its liveliness token disappeared: its session ends and its outstanding credit goes
-    /// back to the pool.
-    pub fn gone(&mut self, id: &str) {
-        if let Some(member) = self.members.get_mut(id) {
-            if member.alive {
-                self.leaves += 1;
-            }
-            member.alive = false;
-            member.introduced = false;
-            member.granted = member.received;
+    /// back to the pool. Returns whether it had been welcomed: only an actor that joined
+    /// leaves (and counts in `leaves`), not one refused or never introduced.
+    pub fn gone(&mut self, id: &str) -> bool {
+        let Some(member) = self.members.get_mut(id) else { return false };
+        let joined = member.introduced;
+        if member.alive && joined {
+            self.leaves += 1;
         }
+        member.alive = false;
+        member.introduced = false;
+        member.granted = member.received;
+        joined
     }
 
     /// The trainer took `transitions` of session `session` from `id`.

@@ -22,8 +22,9 @@ struct Board {
     unreadable: u64,
 }
 
-/// Watches run `run` until interrupted (or, with `until_done`, until the learner reports `done`).
-pub fn watch(connect: &ConnectArgs, run: &str, until_done: bool) -> anyhow::Result<()> {
+/// Watches run `run` until the learner reports `done` (a finished run's table would only go
+/// stale, its actors turning silent), or until interrupted.
+pub fn watch(connect: &ConnectArgs, run: &str) -> anyhow::Result<()> {
     let session = connect.open(Role::Actor)?;
     let keys = Keys::new(run);
     let subscriber = session
@@ -33,6 +34,7 @@ pub fn watch(connect: &ConnectArgs, run: &str, until_done: bool) -> anyhow::Resu
     let live = std::io::stdout().is_terminal();
     let mut board = Board::default();
     let mut last_draw = Instant::now() - REFRESH;
+    let mut said_stopped = false;
     eprintln!("watching {} (Ctrl-C to stop)", keys.all_metrics());
     loop {
         if let Ok(Some(sample)) = subscriber.recv_timeout(Duration::from_millis(200)) {
@@ -64,10 +66,16 @@ pub fn watch(connect: &ConnectArgs, run: &str, until_done: bool) -> anyhow::Resu
             }
             out.flush()?;
         }
-        if until_done && board.learner.as_ref().is_some_and(|(m, _)| m.state == "done") {
+        let state = board.learner.as_ref().map(|(m, _)| m.state.clone());
+        if state.as_deref() == Some("done") {
             println!("{}", render(&board));
+            eprintln!("the run {run} finished: the learner reported done; stopping the watch");
             return Ok(());
         }
+        if state.as_deref() == Some("stopped") && !said_stopped {
+            eprintln!("the learner of {run} was stopped before the end; watching for it to be resumed (Ctrl-C to quit)");
+        }
+        said_stopped = state.as_deref() == Some("stopped");
     }
 }
 

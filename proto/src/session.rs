@@ -14,6 +14,9 @@
 
 use anyhow::Context as _;
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 use zenoh::Wait;
 
 /// The learner's default listening endpoint: loopback, so that a learner started without
@@ -120,10 +123,61 @@ impl ConnectArgs {
                 );
             }
         }
-        zenoh::open(config)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("{e}"))
-            .context("cannot open the Zenoh session")
+        let is_client = config.get_json("mode").is_ok_and(|m| m.trim_matches('"') == "client");
+        let opened = Arc::new(AtomicBool::new(false));
+        if is_client {
+            let endpoints = config.get_json("connect/endpoints").unwrap_or_default();
+            announce_the_wait(endpoints, Arc::clone(&opened));
+        }
+        let session = zenoh::open(config).wait();
+        opened.store(true, Ordering::SeqCst);
+        session.map_err(|e| anyhow::anyhow!("{e}")).context("cannot open the Zenoh session")
+    }
+}
+
+/// How long a client waits silently for its first connection, and how often it then says it is
+/// still waiting.
+const SILENT_WAIT: Duration = Duration::from_secs(1);
+const STILL_WAITING_EVERY: Duration = Duration::from_secs(10);
+
+/// A client's `open` waits for as long as nothing accepts it at `endpoints`: say so once it
+/// has taken a moment, then every [`STILL_WAITING_EVERY`], until `opened`.
+fn announce_the_wait(endpoints: String, opened: Arc<AtomicBool>) {
+    let started = Instant::now();
+    let waited = move |until: Duration| {
+        while started.elapsed() < until {
+            if opened.load(Ordering::SeqCst) {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        !opened.load(Ordering::SeqCst)
+    };
+    let _ = std::thread::Builder::new().name("connect-wait".into()).spawn(move || {
+        if !waited(SILENT_WAIT) {
+            return;
+        }
+        tracing::info!("waiting for the learner (or its router) at {endpoints}: nothing has accepted this process there yet; start it, or check --connect");
+        let mut next = SILENT_WAIT + STILL_WAITING_EVERY;
+        while waited(next) {
+            tracing::info!("still waiting for the learner (or its router) at {endpoints}, {} s", next.as_secs());
+            next += STILL_WAITING_EVERY;
+        }
+    });
+}
+
+impl ConnectArgs {
+    /// The endpoints this process listens on, for messages (none for a client).
+    pub fn listen_endpoints(&self, role: Role) -> Vec<String> {
+        self.zenoh_config(role).map(|c| listen_endpoints(&c)).unwrap_or_default()
+    }
+
+    /// The endpoints this process connects to, for messages (`[]` when it only listens).
+    pub fn connect_endpoints(&self, role: Role) -> String {
+        self.zenoh_config(role)
+            .ok()
+            .and_then(|c| c.get_json("connect/endpoints").ok())
+            .unwrap_or_else(|| "[]".into())
     }
 }
 

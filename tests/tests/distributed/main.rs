@@ -27,6 +27,7 @@
 //! 13. `orphans`: local actors die with a learner killed by `kill -9`.
 //! 14. `cut_link`: across namespace hosts, a 20 s cut of one actor host's link neither stalls
 //!     the learner nor keeps that actor out once the link is back (root and `ip` only).
+//! 15. `messages`: connection problems are told once, with their cause and fix.
 
 mod actor_crash;
 mod auth;
@@ -36,6 +37,7 @@ mod exposure;
 mod forgery;
 mod hostile_peer;
 mod learner_crash;
+mod messages;
 mod orphans;
 mod refusal;
 mod replay;

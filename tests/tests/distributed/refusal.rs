@@ -27,7 +27,7 @@ fn an_actor_of_another_scenario_is_refused_clearly_on_both_sides() {
         "the refused actor panicked:\n{}",
         misfit.tail(20)
     );
-    let refused = learner.wait_for_line("refused an actor: ", SHORT);
+    let refused = learner.wait_for_line(&format!("refused actor \"{run}-misfit\": "), SHORT);
     assert!(refused.contains("fingerprint"), "the learner's line does not say why: {refused}");
     watcher.wait_learner("the refusal to be counted", SHORT, |m| m.rejected.get("fingerprint") == Some(&1));
 
@@ -40,4 +40,7 @@ fn an_actor_of_another_scenario_is_refused_clearly_on_both_sides() {
     assert!(last.rounds > 0 && last.episodes >= 300, "{last:?}");
     assert_eq!(learner.lines_with("actor joined").len(), 1, "{}", learner.tail(30));
     assert!(learner.lines_with("actor joined")[0].contains(&format!("{run}-fit")));
+    // The refused actor never joined, so it does not "leave" either.
+    assert!(learner.lines_with(&format!("actor left actor={run}-misfit")).is_empty(), "{}", learner.tail(30));
+    assert_eq!(last.actor_leaves, 1, "{last:?}");
 }
