@@ -46,7 +46,10 @@ impl Hosts {
     /// `SKIPPED` line, where namespaces cannot be made.
     pub fn new(test: &str, names: &[&str]) -> Option<Hosts> {
         if let Some(why) = unavailable() {
-            eprintln!("SKIPPED: {test}: {why}; this test did not run");
+            // Straight to stderr, past the test harness's capture (which hides what a passing
+            // test prints with eprintln!): a skip must be seen.
+            use std::io::Write as _;
+            let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {why}; this test did not run");
             return None;
         }
         // Short (interface names hold 15 bytes) and unique to this test process.
