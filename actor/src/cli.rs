@@ -10,7 +10,11 @@ use std::process::ExitCode;
 pub fn init_logging() {
     use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new("info,zenoh=error,zenoh_transport=error,zenoh_link_tcp=error")
+        // Zenoh's accept debug lines carry the reason a peer failed authentication; they are
+        // turned into one line per reason below, and the rest of them dropped.
+        tracing_subscriber::EnvFilter::new(format!(
+            "info,zenoh=error,zenoh_transport=error,zenoh_link_tcp=error,{ACCEPT_TARGET}=debug"
+        ))
     });
     use tracing_subscriber::prelude::*;
     let fmt = tracing_subscriber::fmt::layer()
@@ -20,7 +24,8 @@ pub fn init_logging() {
     let _ = tracing_subscriber::registry().with(filter).with(ZenohHandshakeRefusals).with(fmt).try_init();
 }
 
-/// Turns Zenoh's `Received a close message (reason 0) in response to an InitSyn on: …`, which
+/// Turns Zenoh's `Received a close message (reason 0) in response to an InitSyn on: …` (or
+/// `… an OpenSyn …`), which
 /// it logs at every retry (every few seconds), into one line that says what it means and what
 /// to do: a peer that requires authentication closes the handshake of a process without its
 /// credentials (or with wrong ones). The raw lines are dropped.
@@ -32,22 +37,70 @@ impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for ZenohHandshakeRefu
         event: &tracing::Event<'_>,
         _: tracing_subscriber::layer::Context<'_, S>,
     ) -> bool {
-        if !event.metadata().target().starts_with("zenoh") {
+        let target = event.metadata().target();
+        if !target.starts_with("zenoh") {
             return true;
         }
         let mut message = Message(String::new());
         event.record(&mut message);
-        let Some(link) = message.0.split("in response to an InitSyn on: ").nth(1) else { return true };
+        if target == ACCEPT_TARGET {
+            if *event.metadata().level() == tracing::Level::DEBUG {
+                refused_a_peer(&message.0);
+                return false;
+            }
+            return true;
+        }
+        // InitSyn: closed before any credentials were asked for (this process has none); OpenSyn:
+        // closed after it sent them (wrong ones).
+        let Some((_, link)) = message
+            .0
+            .split_once("in response to an InitSyn on: ")
+            .or_else(|| message.0.split_once("in response to an OpenSyn on: "))
+        else {
+            return true;
+        };
         static SAID: std::sync::Once = std::sync::Once::new();
         SAID.call_once(|| {
-            let link = link.split(" at ").next().unwrap_or(link).trim();
+            let to = link.split("dst: ").nth(1).unwrap_or(link);
+            let to = to.split([',', ' ']).next().unwrap_or(to);
             eprintln!(
-                "WARN the Zenoh peer closed the connection during the handshake ({link}): it requires authentication and this process has no credentials or wrong ones; set {} and {} to a user:password line of the learner's --auth-dictionary (or the router's dictionary_file). Still retrying.",
+                "WARN {to} closed the connection during the handshake: it requires authentication and this process has no credentials or wrong ones; set {} and {} to a user:password line of the learner's --auth-dictionary (or the router's dictionary_file). Still retrying.",
                 proto::session::USER_ENV,
                 proto::session::PASSWORD_ENV
             );
         });
         false
+    }
+}
+
+/// Where Zenoh logs why it refused an incoming connection (at debug level).
+const ACCEPT_TARGET: &str = "zenoh_transport::unicast::establishment::accept";
+
+/// On a listening process (the learner): a peer failed Zenoh's user/password authentication.
+/// Logged once per reason (a peer that keeps knocking retries every few seconds).
+fn refused_a_peer(zenoh_message: &str) {
+    if !zenoh_message.contains("UsrPwd extension") {
+        return;
+    }
+    let why = if zenoh_message.contains("Invalid password") {
+        "a wrong password"
+    } else if zenoh_message.contains("Invalid user") {
+        "a user not in the dictionary"
+    } else if zenoh_message.contains("Expected extension") {
+        "no credentials"
+    } else {
+        "credentials that do not check out"
+    };
+    static SAID: std::sync::Mutex<Vec<&'static str>> = std::sync::Mutex::new(Vec::new());
+    let mut said = SAID.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    if !said.contains(&why) {
+        said.push(why);
+        let zenoh_says = zenoh_message.split(" at /").next().unwrap_or(zenoh_message).trim();
+        eprintln!(
+            "WARN refused a peer with {why} (Zenoh: {zenoh_says}): it reaches nothing; give its host a user:password line of --auth-dictionary in {} and {} (further such refusals are not logged)",
+            proto::session::USER_ENV,
+            proto::session::PASSWORD_ENV
+        );
     }
 }
 

@@ -295,7 +295,7 @@ pub struct Proc {
 
 /// The log filter every child runs with (the binaries' default, pinned so that a developer's
 /// `RUST_LOG` does not change the lines the tests count).
-const LOG_FILTER: &str = "info,zenoh=error,zenoh_transport=error,zenoh_link_tcp=error";
+const LOG_FILTER: &str = "info,zenoh=error,zenoh_transport=error,zenoh_link_tcp=error,zenoh_transport::unicast::establishment::accept=debug";
 
 impl Proc {
     /// Starts `program args` with `env` set; the Zenoh credentials variables are cleared unless

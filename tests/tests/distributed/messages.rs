@@ -1,6 +1,7 @@
 //! The lines an operator reads when something is off say what happened and what to do, once:
 //! an actor started before its learner says where it waits (then "still waiting, N s"); one
-//! without credentials says so once, instead of Zenoh's raw handshake lines at every retry; a
+//! without credentials, or with a wrong password, says so once, instead of Zenoh's raw
+//! handshake lines at every retry, and the learner says once per reason whom it refused; a
 //! learner behind a router says where it connected; a watch ends when the run is done.
 
 use crate::{arg, Setup, RUN, SHORT};
@@ -11,7 +12,7 @@ use std::time::Duration;
 #[test]
 fn connection_problems_are_told_once_with_their_cause_and_fix() {
     let run = "t-messages";
-    let setup = Setup::new("messages", &small_config(run, 300));
+    let setup = Setup::new("messages", &small_config(run, 1500));
     let (config, ep) = (&setup.config, &setup.ep);
     let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
     let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
@@ -31,6 +32,11 @@ fn connection_problems_are_told_once_with_their_cause_and_fix() {
         said.contains(USER_ENV) && said.contains(PASSWORD_ENV) && said.contains("--auth-dictionary"),
         "{said}"
     );
+    let wrong = [(USER_ENV, "trainer"), (PASSWORD_ENV, "guess")];
+    let guesser = actor(&format!("{run}-guesser"), config, ep, &wrong);
+    guesser.wait_for_line("requires authentication", SHORT);
+    learner.wait_for_line("refused a peer with no credentials", SHORT);
+    learner.wait_for_line("refused a peer with a wrong password", SHORT);
 
     // Another run's learner, a client of this one as of a router.
     let behind_router =
@@ -63,6 +69,13 @@ fn connection_problems_are_told_once_with_their_cause_and_fix() {
     watch.wait_for_line(&format!("the run {run} finished"), Duration::from_secs(1));
 
     // Zenoh retried the outsider's handshake all along: one line said why, none of Zenoh's.
-    assert_eq!(outsider.lines_with("requires authentication").len(), 1, "{}", outsider.tail(20));
-    assert!(outsider.lines_with("InitSyn").is_empty(), "{}", outsider.tail(20));
+    for knocker in [&outsider, &guesser] {
+        assert_eq!(knocker.lines_with("requires authentication").len(), 1, "{}", knocker.tail(20));
+        let raw = knocker.lines_with("InitSyn").len() + knocker.lines_with("OpenSyn").len();
+        assert_eq!(raw, 0, "{}", knocker.tail(20));
+    }
+    for reason in ["no credentials", "a wrong password"] {
+        let said = learner.lines_with(&format!("refused a peer with {reason}")).len();
+        assert_eq!(said, 1, "{}", learner.tail(30));
+    }
 }
