@@ -106,6 +106,18 @@ pub fn publish(
         .priority(Priority::Data)
         .wait()
         .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
+    // Not before the receiver's subscription has reached this process: a client drops what it
+    // publishes while it knows of no subscriber (which, with many publishers starting at once
+    // on a loaded machine, was every batch).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !publisher.matching_status().wait().is_ok_and(|m| m.matching()) {
+        anyhow::ensure!(
+            Instant::now() < deadline,
+            "no receiver subscribed to {} within 30 s",
+            keys.transitions(id)
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
     let fingerprint = config.fingerprint();
     let mut batch = synthetic_batch(config, id, config.actor.envs, config.actor.batch_steps);
     (batch.incarnation, batch.session) = (binding.incarnation, binding.session);
@@ -118,8 +130,8 @@ pub fn publish(
             .wait()
             .map_err(|e| anyhow::anyhow!("zenoh: {e}"))?;
     }
-    // Let the last batches leave before the session closes.
-    std::thread::sleep(Duration::from_millis(300));
+    // Let the last batches leave before the session closes (a put only queues them).
+    std::thread::sleep(Duration::from_secs(2));
     println!("sent {sent}");
     Ok(())
 }
