@@ -7,6 +7,19 @@ use std::process::ExitCode;
 /// Logs go to stderr through `tracing`; `RUST_LOG` filters (default `info`, with Zenoh's own
 /// crates at `error`: their warnings about connection attempts are expected while peers come
 /// and go; `RUST_LOG=info,zenoh=info` shows them).
+/// Puts SIGINT and SIGTERM back to their default action, ending the process. A process started
+/// with them ignored (a non-interactive shell starts background jobs with SIGINT ignored, and
+/// children inherit that) would otherwise never stop on Ctrl-C or `kill -INT`. Handlers
+/// installed later, such as the learner's checkpoint-then-stop one, take over from these.
+pub fn default_stop_signals() {
+    // SAFETY: `signal` with `SIG_DFL` only resets a disposition; it runs first thing in `main`,
+    // before any other thread exists.
+    unsafe {
+        libc::signal(libc::SIGINT, libc::SIG_DFL);
+        libc::signal(libc::SIGTERM, libc::SIG_DFL);
+    }
+}
+
 pub fn init_logging() {
     use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {

@@ -101,6 +101,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    cli::default_stop_signals();
     cli::init_logging();
     match cli::parse_args::<Args>("actor") {
         Ok(args) => cli::finish("actor", run(args)),

@@ -174,6 +174,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    cli::default_stop_signals();
     cli::init_logging();
     match cli::parse_args::<Args>("learner") {
         Ok(args) => cli::finish("learner", run(args)),
