@@ -11,7 +11,7 @@
 
 use crate::critic_check::{self, CriticCheck};
 use crate::maddpg::MaddpgConfig;
-use crate::report::{self, baselines};
+use crate::report::baselines;
 use crate::run_log::{self, LogRow};
 use crate::settings::LearnerSettings;
 use crate::trainer::Trainer;
@@ -205,22 +205,13 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
     ];
     if let Some(path) = &plan.reference_path {
         let reference = Config::load(path)?;
-        let what = format!("`{}`, global critic", path.display());
-        arms.push(arm(
-            "maddpg-reference",
-            Role::Reference,
-            &what,
-            with_critic(&reference, "global"),
-            RGBColor(23, 190, 207),
-        ));
-        let what = format!("`{}`, local critic", path.display());
-        arms.push(arm(
-            "ddpg-reference",
-            Role::Reference,
-            &what,
-            with_critic(&reference, "local"),
-            RGBColor(255, 127, 14),
-        ));
+        for (name, critic, colour) in [
+            ("maddpg-reference", "global", RGBColor(23, 190, 207)),
+            ("ddpg-reference", "local", RGBColor(255, 127, 14)),
+        ] {
+            let what = format!("`{}`, {critic} critic", path.display());
+            arms.push(arm(name, Role::Reference, &what, with_critic(&reference, critic), colour));
+        }
     }
     if let Some(path) = &plan.authors_path {
         let authors = Config::load(path)?;
@@ -325,9 +316,4 @@ pub(crate) fn mean_log(runs: &[Run]) -> Vec<LogRow> {
             }
         })
         .collect()
-}
-
-/// Renders `policy` on episode 0 of `seed` into `png`.
-pub(crate) fn picture(config: &Config, policy: &PolicySpec, seed: u64, png: &Path) -> anyhow::Result<()> {
-    report::render_episode(config, policy, seed, png)
 }

@@ -1,6 +1,6 @@
 //! `docs/RESULTS.md` and its pictures, from a finished experiment.
 
-use super::{closing_in_seed, mean_log, picture, Arm, Plan, Role, Scripted};
+use super::{closing_in_seed, mean_log, Arm, Plan, Role, Scripted};
 use crate::report::{self, Curve, EvalTable};
 use crate::run_log::LogRow;
 use actor::eval::{EvalSummary, MetricSummary};
@@ -44,7 +44,7 @@ pub(crate) fn draw(
     for a in arms.iter().filter(|a| a.role != Role::Ablation) {
         let png = pictures.join(format!("{}-episode.png", a.name));
         let policy = PolicySpec::Weights(a.runs[0].dir.join("policy.bin"));
-        picture(&a.config, &policy, episode_seed, &png)?;
+        report::render_episode(&a.config, &policy, episode_seed, &png)?;
         episodes.push((format!("{} (seed {} run)", a.name, a.runs[0].seed), png));
     }
     for (name, spec) in crate::report::baselines() {
@@ -52,7 +52,7 @@ pub(crate) fn draw(
             continue;
         }
         let png = pictures.join(format!("{name}-episode.png"));
-        picture(base, &spec, episode_seed, &png)?;
+        report::render_episode(base, &spec, episode_seed, &png)?;
         episodes.push((name.to_string(), png));
     }
     Ok(Figures { curves, episode_seed, episodes })
@@ -280,14 +280,11 @@ pub(crate) fn write(
             ("—".to_string(), "—".to_string())
         } else {
             let runs = runs_of(maddpg);
-            (
-                format!("{:+.3} ± {:.3}", paired(a, &runs, residual).mean, paired(a, &runs, residual).ci95),
-                format!(
-                    "{:+.3} ± {:.3}",
-                    paired(a, &runs, episode_return).mean,
-                    paired(a, &runs, episode_return).ci95
-                ),
-            )
+            let delta = |f: fn(&EpisodeStats) -> f64| {
+                let d = paired(a, &runs, f);
+                format!("{:+.3} ± {:.3}", d.mean, d.ci95)
+            };
+            (delta(residual), delta(episode_return))
         };
         writeln!(
             out,
