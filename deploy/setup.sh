@@ -3,15 +3,33 @@
 # torch==2.13.0 wheel from PyPI, into a virtual environment outside the clone) once, and writes
 # an env file that the other scripts source. A second run only checks and takes seconds.
 #
+# `setup.sh --zenohd` (what deploy/test.sh runs) also installs, once, the zenohd router that the
+# router-layout test runs: `cargo install --locked zenohd@1.10.2`, the Zenoh of Cargo.lock, a
+# compile of about 11 minutes on two cores. The quickstart does not need it.
+#
 # Overridable: BODYGUARD_CACHE (default ~/.cache/bodyguard), BODYGUARD_TORCH_VENV (default
 # $BODYGUARD_CACHE/torch-2.13.0), BODYGUARD_TARGET_DIR (the CARGO_TARGET_DIR to write; default
-# $BODYGUARD_CACHE/target/<clone>-<hash of the clone's path>).
+# $BODYGUARD_CACHE/target/<clone>-<hash of the clone's path>), BODYGUARD_ZENOHD_ROOT (default
+# $BODYGUARD_CACHE/zenohd-1.10.2); BODYGUARD_NO_ZENOHD=1 skips zenohd even with --zenohd (the
+# router-layout test then says SKIPPED).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+WITH_ZENOHD=0
+for arg in "$@"; do
+  case $arg in
+    --zenohd) WITH_ZENOHD=1 ;;
+    *) printf 'setup: error: unknown argument %s (usage: setup.sh [--zenohd])\n' "$arg" >&2; exit 2 ;;
+  esac
+done
+
 TORCH_VERSION=2.13.0
+# The Zenoh the workspace links (Cargo.lock): the router of the cross-host tests speaks the same.
+ZENOHD_VERSION=1.10.2
 CACHE=${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}
 VENV=${BODYGUARD_TORCH_VENV:-$CACHE/torch-$TORCH_VERSION}
+ZENOHD_ROOT=${BODYGUARD_ZENOHD_ROOT:-$CACHE/zenohd-$ZENOHD_VERSION}
+ZENOHD=$ZENOHD_ROOT/bin/zenohd
 # One build cache per clone: cargo fingerprints a workspace's own sources by their path relative
 # to the workspace, so two clones sharing a target directory would run each other's stale
 # binaries (with the other clone's CARGO_MANIFEST_DIR compiled in). The env file derives the
@@ -52,15 +70,35 @@ fi
 
 LIBTORCH=$(torch_dir)
 
+# zenohd, for the router-layout test (tests/tests/distributed/router_layout.rs). A compile of
+# 336 crates: 11 minutes on an idle 2-core machine, once; then this only checks its version.
+# Once installed, the env file names it whether or not --zenohd was given.
+zenohd_ok() { [ -x "$ZENOHD" ] && "$ZENOHD" --version 2>/dev/null | grep -q "v$ZENOHD_VERSION"; }
+if zenohd_ok; then
+  say "zenohd $ZENOHD_VERSION already in $ZENOHD_ROOT"
+elif [ "$WITH_ZENOHD" = 0 ]; then
+  :
+elif [ "${BODYGUARD_NO_ZENOHD:-0}" != 0 ]; then
+  say "BODYGUARD_NO_ZENOHD set: not installing zenohd (the router-layout test will say SKIPPED)"
+else
+  say "installing zenohd $ZENOHD_VERSION into $ZENOHD_ROOT (a compile of about 11 minutes on 2 cores, once)"
+  # In cargo's own temporary directory, not in a clone's CARGO_TARGET_DIR (if one is exported).
+  env -u CARGO_TARGET_DIR cargo install --quiet --locked "zenohd@$ZENOHD_VERSION" --root "$ZENOHD_ROOT" \
+    || die "cargo install zenohd@$ZENOHD_VERSION failed (BODYGUARD_NO_ZENOHD=1 skips it)"
+  zenohd_ok || die "zenohd $ZENOHD_VERSION did not install into $ZENOHD_ROOT"
+fi
+
 cat >"$ENV_FILE.tmp" <<ENV
 # Written by deploy/setup.sh; sourced by deploy/*.sh. Safe to source by hand.
 export LIBTORCH="$LIBTORCH"
 export LD_LIBRARY_PATH="$LIBTORCH/lib\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
 export BODYGUARD_CACHE="$CACHE"
 export CARGO_TARGET_DIR="\${BODYGUARD_TARGET_DIR:-$TARGET_OF_CLONE}"
+$(zenohd_ok && printf 'export BODYGUARD_ZENOHD="%s"' "$ZENOHD")
 ENV
 mv "$ENV_FILE.tmp" "$ENV_FILE"
 say "LIBTORCH=$LIBTORCH"
+if zenohd_ok; then say "BODYGUARD_ZENOHD=$ZENOHD"; fi
 # shellcheck source=/dev/null
 source "$ENV_FILE"
 say "CARGO_TARGET_DIR=$CARGO_TARGET_DIR (this clone's build cache)"
