@@ -3,10 +3,20 @@
 //! "switch"), so nothing is added to the machine's own network: no address, route or
 //! firewall rule, and no traffic leaves the machine. Needs root and `ip`; [`Hosts::new`]
 //! returns `None` (and the test says `SKIPPED` loudly) where they are missing.
+//!
+//! The test process itself is on none of these networks, so what a test reads of a run's
+//! metrics it reads through `metrics_tap` (`src/bin/metrics_tap.rs`) on one of the hosts:
+//! [`reports`] parses what the tap printed. [`zenohd`] finds the router of the router layout.
 
 use crate::Proc;
-use std::path::Path;
+use proto::metrics::{ActorMetrics, LearnerMetrics};
+use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+/// The zenohd release the router-layout test runs: the Zenoh of the workspace's Cargo.lock.
+pub const ZENOHD_VERSION: &str = "1.10.2";
 
 /// Namespaces `<prefix>-<name>` on the bridge of `<prefix>-sw`, each at `10.213.0.<n>/24`.
 pub struct Hosts {
@@ -41,19 +51,95 @@ extern "C" {
     fn geteuid() -> u32;
 }
 
+/// Prints `SKIPPED: <test>: <why>; this test did not run` straight to stderr, past the test
+/// harness's capture (which hides what a passing test prints with eprintln!): a skip must be
+/// seen.
+pub fn skipped(test: &str, why: &str) {
+    use std::io::Write as _;
+    let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {why}; this test did not run");
+}
+
+/// The `zenohd` binary of release [`ZENOHD_VERSION`]: `$BODYGUARD_ZENOHD` (which
+/// `deploy/setup.sh` writes into its env file), else where `deploy/setup.sh` installs it
+/// (`$BODYGUARD_CACHE/zenohd-<version>/bin/zenohd`, the cache defaulting to
+/// `~/.cache/bodyguard`), else `zenohd` on the `PATH`. `Err` says why there is none.
+pub fn zenohd() -> Result<PathBuf, String> {
+    let mut candidates: Vec<PathBuf> = Vec::new();
+    if let Some(path) = std::env::var_os("BODYGUARD_ZENOHD").filter(|p| !p.is_empty()) {
+        candidates.push(path.into());
+    }
+    let cache = std::env::var_os("BODYGUARD_CACHE")
+        .filter(|p| !p.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|home| Path::new(&home).join(".cache/bodyguard")));
+    if let Some(cache) = cache {
+        candidates.push(cache.join(format!("zenohd-{ZENOHD_VERSION}/bin/zenohd")));
+    }
+    candidates.push("zenohd".into());
+    let mut tried = Vec::new();
+    for candidate in candidates {
+        match Command::new(&candidate).arg("--version").output() {
+            Ok(out) if String::from_utf8_lossy(&out.stdout).contains(&format!("v{ZENOHD_VERSION}")) => {
+                return Ok(candidate)
+            }
+            Ok(out) => tried.push(format!(
+                "{} is {:?}",
+                candidate.display(),
+                String::from_utf8_lossy(&out.stdout).trim()
+            )),
+            Err(_) => tried.push(format!("no {}", candidate.display())),
+        }
+    }
+    Err(format!("needs zenohd {ZENOHD_VERSION} ({}; deploy/setup.sh installs it)", tried.join(", ")))
+}
+
+/// Every report a `metrics_tap` has printed so far: the learner's, and every actor's.
+pub fn reports(tap: &Proc) -> (Vec<LearnerMetrics>, Vec<ActorMetrics>) {
+    let (mut learner, mut actors) = (Vec::new(), Vec::new());
+    for line in tap.lines() {
+        if let Some(json) = line.strip_prefix("learner ") {
+            learner.extend(serde_json::from_str::<LearnerMetrics>(json).ok());
+        } else if let Some(json) = line.strip_prefix("actor ") {
+            actors.extend(serde_json::from_str::<ActorMetrics>(json).ok());
+        }
+    }
+    (learner, actors)
+}
+
+/// Waits for the first learner report of `tap` that satisfies `ok`.
+pub fn wait_learner(
+    tap: &Proc,
+    what: &str,
+    timeout: Duration,
+    ok: impl Fn(&LearnerMetrics) -> bool,
+) -> LearnerMetrics {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(m) = reports(tap).0.into_iter().find(|m| ok(m)) {
+            return m;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no learner report with {what} within {timeout:?}\n{}",
+            tap.tail(5)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 impl Hosts {
     /// One namespace per name, the n-th (from 1) at 10.213.0.n. `None`, having printed a
     /// `SKIPPED` line, where namespaces cannot be made.
     pub fn new(test: &str, names: &[&str]) -> Option<Hosts> {
         if let Some(why) = unavailable() {
-            // Straight to stderr, past the test harness's capture (which hides what a passing
-            // test prints with eprintln!): a skip must be seen.
-            use std::io::Write as _;
-            let _ = writeln!(std::io::stderr(), "SKIPPED: {test}: {why}; this test did not run");
+            skipped(test, &why);
             return None;
         }
-        // Short (interface names hold 15 bytes) and unique to this test process.
-        let prefix = format!("bg{}", std::process::id() % 100_000);
+        // Unique to this test process and, within it, to this test (the tests of a binary run on
+        // threads of one process, and make their hosts before they take their turn); short
+        // enough for interface names (15 bytes: `bg<pid>-<n>p<index>`).
+        static MADE: AtomicU32 = AtomicU32::new(0);
+        let prefix = format!("bg{}-{}", std::process::id(), MADE.fetch_add(1, Ordering::SeqCst));
         let hosts = Hosts { prefix, names: names.iter().map(|n| n.to_string()).collect() };
         if let Err(e) = hosts.build() {
             panic!("cannot build the namespace hosts of {test} (root and ip are here): {e:#}");

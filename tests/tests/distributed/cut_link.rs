@@ -5,51 +5,17 @@
 //! the run finishes. Needs root and `ip`; elsewhere it prints `SKIPPED` and checks nothing.
 
 use crate::{arg, Setup, RUN, SHORT};
-use bodyguard_tests::hosts::Hosts;
+use bodyguard_tests::hosts::{reports, wait_learner, Hosts};
 use bodyguard_tests::*;
-use proto::metrics::{ActorMetrics, LearnerMetrics};
+use proto::metrics::LearnerMetrics;
 use proto::session::{PASSWORD_ENV, USER_ENV};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const EPISODES: u64 = 40_000;
 const CUT: Duration = Duration::from_secs(20);
 const GONE_WITHIN: f64 = 15.0;
 const BACK_WITHIN: f64 = 15.0;
 const SILENT_AT_MOST: f64 = 3.0;
-
-/// Every report the tap has printed so far.
-fn reports(tap: &Proc) -> (Vec<LearnerMetrics>, Vec<ActorMetrics>) {
-    let (mut learner, mut actors) = (Vec::new(), Vec::new());
-    for line in tap.lines() {
-        if let Some(json) = line.strip_prefix("learner ") {
-            learner.extend(serde_json::from_str::<LearnerMetrics>(json).ok());
-        } else if let Some(json) = line.strip_prefix("actor ") {
-            actors.extend(serde_json::from_str::<ActorMetrics>(json).ok());
-        }
-    }
-    (learner, actors)
-}
-
-/// Waits for the first learner report that satisfies `ok`.
-fn wait_learner(
-    tap: &Proc,
-    what: &str,
-    timeout: Duration,
-    ok: impl Fn(&LearnerMetrics) -> bool,
-) -> LearnerMetrics {
-    let deadline = Instant::now() + timeout;
-    loop {
-        if let Some(m) = reports(tap).0.into_iter().find(|m| ok(m)) {
-            return m;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "no learner report with {what} within {timeout:?}\n{}",
-            tap.tail(5)
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
 
 #[test]
 fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
