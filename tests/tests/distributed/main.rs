@@ -2,7 +2,8 @@
 //! loopback, over Zenoh (SPEC §5–§6). The harness (`bodyguard_tests`, in `tests/src/lib.rs`)
 //! builds the binaries if needed, starts every process in its own process group and kills it
 //! when a test ends or fails, and reads the metrics every peer publishes. The tests take turns
-//! (two cores; each one trains): the whole binary runs in about a minute.
+//! (two cores; each one trains): the whole binary runs in about four minutes, the cross-host
+//! tests two of them.
 //!
 //! 1. `training`: a learner and two actors train; weights rise at the actors, every
 //!    transition sent is received, the replay ratio holds its target.
@@ -28,6 +29,10 @@
 //! 14. `cut_link`: across namespace hosts, a 20 s cut of one actor host's link neither stalls
 //!     the learner nor keeps that actor out once the link is back (root and `ip` only).
 //! 15. `messages`: connection problems are told once, with their cause and fix.
+//! 16. `router_layout`: across namespace hosts, learner, actors and watchers meet at a real
+//!     `zenohd` router and train to the end (root, `ip` and zenohd only).
+//! 17. `scale`: 64 actor processes on four namespace hosts feed one learner: nothing lost, the
+//!     replay ratio held, every actor's credit flowing (root and `ip` only).
 
 mod actor_crash;
 mod auth;
@@ -41,11 +46,14 @@ mod messages;
 mod orphans;
 mod refusal;
 mod replay;
+mod router_layout;
+mod scale;
 mod second_learner;
 mod stopping;
 mod training;
 
 use bodyguard_tests::{learner, serial, Proc, TempDir};
+use proto::metrics::{ActorMetrics, LearnerMetrics};
 use std::path::PathBuf;
 use std::sync::MutexGuard;
 use std::time::Duration;
@@ -89,5 +97,112 @@ impl Setup {
         let learner = learner("learner", &args);
         learner.wait_for_line("learner ready", SHORT);
         learner
+    }
+}
+
+/// What a finished run's reports add up to (see [`assert_accounts`]).
+#[derive(Debug, Clone)]
+pub struct Accounts {
+    /// Seconds from the learner's start to its final report.
+    pub elapsed_s: f64,
+    pub rounds: u64,
+    /// Transitions the actors sent, and those the learner received (the difference is lost).
+    pub sent: u64,
+    pub received: u64,
+    /// Transitions that reached the replay buffer, and per second of the run.
+    pub accepted: u64,
+    pub accepted_per_sec: f64,
+    /// The highest `transitions_per_sec` of a learner report.
+    pub peak_per_sec: f64,
+    pub replay_ratio: f64,
+    pub replay_ratio_target: f64,
+    /// The least and the most transitions one actor sent.
+    pub fewest_sent: u64,
+    pub most_sent: u64,
+}
+
+impl std::fmt::Display for Accounts {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        write!(
+            f,
+            "{:.1} s, {} rounds; {} transitions sent, {} received ({} lost), {} stored ({:.0}/s over the run, {:.0}/s at the peak report); replay ratio {:.3} (target {:.3}); per actor {}..{} sent",
+            self.elapsed_s,
+            self.rounds,
+            self.sent,
+            self.received,
+            self.sent - self.received,
+            self.accepted,
+            self.accepted_per_sec,
+            self.peak_per_sec,
+            self.replay_ratio,
+            self.replay_ratio_target,
+            self.fewest_sent,
+            self.most_sent
+        )
+    }
+}
+
+/// The checks every finished run must pass, from its metrics reports (in arrival order): the
+/// learner ended `done` with nothing rejected; each of `ids` ended `done`, having sent
+/// transitions and acted with weights from the learner; the learner received exactly what the
+/// actors sent (the last batches, after the end, are received but not stored: at most
+/// `in_flight` transitions); the replay ratio held within ±5% of its target from round 200 to
+/// the end.
+pub fn assert_accounts(
+    learner: &[LearnerMetrics],
+    actors: &[ActorMetrics],
+    ids: &[String],
+    in_flight: u64,
+) -> Accounts {
+    let last = learner.last().expect("learner reports");
+    assert_eq!(last.state, "done", "the last learner report: {last:?}");
+    assert!(last.rejected.is_empty(), "honest actors had messages rejected: {:?}", last.rejected);
+    let mut sent = Vec::new();
+    for id in ids {
+        let done = actors
+            .iter()
+            .rev()
+            .find(|m| &m.actor == id && m.state == "done")
+            .unwrap_or_else(|| panic!("no final report of actor {id}"));
+        assert!(done.transitions_sent > 0, "{id} sent nothing: {done:?}");
+        assert!(done.policy_version > 0, "{id} never got the learner's weights: {done:?}");
+        assert_eq!(done.learner.as_deref(), Some(last.learner.as_str()), "{id} worked for another learner");
+        sent.push(done.transitions_sent);
+    }
+    let total: u64 = sent.iter().sum();
+    assert_eq!(
+        last.transitions_received, total,
+        "the actors sent {total} transitions, the learner received {}",
+        last.transitions_received
+    );
+    assert!(last.transitions_accepted <= last.transitions_received, "{last:?}");
+    assert!(
+        last.transitions_received - last.transitions_accepted <= in_flight,
+        "{} transitions received but not stored (at most {in_flight} may arrive after the end)",
+        last.transitions_received - last.transitions_accepted
+    );
+    let within = |ratio: f64, target: f64| (ratio / target - 1.0).abs() <= 0.05;
+    for m in learner.iter().filter(|m| m.rounds >= 200) {
+        assert!(
+            within(m.replay_ratio, m.replay_ratio_target),
+            "replay ratio {:.3} vs target {:.3} at round {}",
+            m.replay_ratio,
+            m.replay_ratio_target,
+            m.rounds
+        );
+    }
+    assert!(within(last.replay_ratio, last.replay_ratio_target), "final replay ratio {last:?}");
+    Accounts {
+        elapsed_s: last.elapsed_s,
+        rounds: last.rounds,
+        sent: total,
+        received: last.transitions_received,
+        accepted: last.transitions_accepted,
+        accepted_per_sec: last.transitions_accepted as f64 / last.elapsed_s.max(1e-9),
+        peak_per_sec: learner.iter().map(|m| m.transitions_per_sec).fold(0.0, f64::max),
+        replay_ratio: last.replay_ratio,
+        replay_ratio_target: last.replay_ratio_target,
+        fewest_sent: sent.iter().copied().min().unwrap_or(0),
+        most_sent: sent.iter().copied().max().unwrap_or(0),
     }
 }
