@@ -1,9 +1,47 @@
 //! Turning rollout steps into `TransitionBatch`es: what an actor publishes, and what the
 //! in-process trainer inserts, through the same code.
 
+use crate::policy::{Policy, PolicySpec};
 use crate::rollout::Rollout;
+use crate::vec_env::VecEnv;
 use crate::world::EpisodeStats;
+use proto::config::Config;
 use proto::wire::{EpisodeSummary, TransitionBatch};
+
+/// `[actor] label_policy`: the team that labels the states a rollout visits with what it
+/// would have done there (DAgger's expert). Call `label` on the state about to be acted on,
+/// then pass `labels` to `BatchBuilder::record` after the step.
+pub struct Labeller {
+    team: Box<dyn Policy>,
+    labels: Vec<f32>,
+}
+
+impl Labeller {
+    /// The configured labeller, or none if `label_policy` is empty.
+    pub fn from_config(config: &Config, envs: &VecEnv, seed: u64) -> anyhow::Result<Option<Labeller>> {
+        let name = config.actor.label_policy.trim();
+        if name.is_empty() {
+            return Ok(None);
+        }
+        let spec = PolicySpec::parse(name).map_err(|e| anyhow::anyhow!("[actor] label_policy: {e}"))?;
+        anyhow::ensure!(
+            spec.guards_present(),
+            "[actor] label_policy must be a team of bodyguards, got {name:?}"
+        );
+        let labels = vec![0.0; envs.len() * envs.guards() * envs.act_dim()];
+        Ok(Some(Labeller { team: spec.build(config, seed)?, labels }))
+    }
+
+    /// Labels every env's current state.
+    pub fn label(&mut self, envs: &VecEnv) {
+        self.team.act(envs, &mut self.labels);
+    }
+
+    /// The last labels, `envs × guards × act_dim`, as a policy writes its actions.
+    pub fn labels(&self) -> &[f32] {
+        &self.labels
+    }
+}
 
 /// Collects the steps of a rollout into one batch. Consecutive steps of an env share the
 /// observation row between them, so a batch of `S` steps of `E` envs holds about `E·(S + 1)`
@@ -48,9 +86,10 @@ impl BatchBuilder {
     }
 
     /// Records the last step of every env that was active in it, acted on by weights
-    /// `policy_version`.
-    pub fn record(&mut self, rollout: &Rollout, policy_version: u64) {
+    /// `policy_version`, with the `Labeller`'s labels of the state it acted in if given.
+    pub fn record(&mut self, rollout: &Rollout, policy_version: u64, labels: Option<&[f32]>) {
         let envs = rollout.envs();
+        let per_env = envs.guards() * envs.act_dim();
         for e in 0..envs.len() {
             if !envs.is_active(e) && !envs.finished().iter().any(|f| f.env == e) {
                 continue;
@@ -66,6 +105,9 @@ impl BatchBuilder {
             b.obs_row.push(obs_row);
             b.next_obs_row.push(next_row);
             b.actions.0.extend_from_slice(rollout.actions_of(e));
+            if let Some(labels) = labels {
+                b.labels.0.extend_from_slice(&labels[e * per_env..(e + 1) * per_env]);
+            }
             b.rewards.0.extend_from_slice(envs.rewards(e));
             b.terminal.push(report.terminal);
             b.env.push(e as u32);
@@ -125,7 +167,7 @@ mod tests {
                 let envs = rollout.envs();
                 expected.push((envs.prev_obs(e).to_vec(), envs.next_obs(e).to_vec(), envs.report(e).ended()));
             }
-            builder.record(&rollout, 4);
+            builder.record(&rollout, 4, None);
         }
         let batch = builder.take(0, 90);
         batch.validate(3, 60, 9).unwrap();
@@ -139,5 +181,37 @@ mod tests {
         assert_eq!(rows, 3 * 31 + episodes_ended, "one row per step per env, plus one per reset");
         assert_eq!(batch.episodes.len(), episodes_ended);
         assert!(builder.is_empty());
+    }
+
+    /// Labels line up with their transitions: a team labelling the states it acts in itself
+    /// labels every transition with its own action, across episode ends and idle envs.
+    #[test]
+    fn labels_are_the_labelling_teams_actions_in_the_same_states() {
+        let config = Config::parse("[actor]\nlabel_policy = \"circle\"\n").unwrap();
+        let mut rollout = Rollout::new(VecEnv::new(Arc::new(config.scenario.clone()), 3, 5, true));
+        let mut labeller = Labeller::from_config(&config, rollout.envs(), 1).unwrap().expect("configured");
+        let mut builder = BatchBuilder::new("a", &rollout);
+        let mut circle = PolicySpec::Circle.build(&config, 1).unwrap();
+        for _ in 0..60 {
+            labeller.label(rollout.envs());
+            rollout.step(circle.as_mut());
+            builder.record(&rollout, 0, Some(labeller.labels()));
+        }
+        let batch = builder.take(0, 180);
+        batch.validate(3, 60, 9).unwrap();
+        assert_eq!(batch.labels, batch.actions);
+        // Another acting team: the labels are still circle's, not the actions taken.
+        let mut random = Random::new(3);
+        labeller.label(rollout.envs());
+        rollout.step(&mut random);
+        builder.record(&rollout, 0, Some(labeller.labels()));
+        let batch = builder.take(1, 183);
+        assert_eq!(batch.labels.len(), batch.actions.len());
+        assert_ne!(batch.labels, batch.actions);
+        let none = Config::parse("").unwrap();
+        assert!(Labeller::from_config(&none, rollout.envs(), 1).unwrap().is_none());
+        let bad = Config::parse("[actor]\nlabel_policy = \"nobody\"\n").unwrap();
+        let err = Labeller::from_config(&bad, rollout.envs(), 1).err().expect("refused").to_string();
+        assert!(err.contains("label_policy"), "{err}");
     }
 }

@@ -10,7 +10,7 @@
 
 mod inbox;
 
-use crate::experience::BatchBuilder;
+use crate::experience::{BatchBuilder, Labeller};
 use crate::policy::mlp::{Exploration, MlpPolicy};
 use crate::rng::{mix_str, Rng};
 use crate::rollout::Rollout;
@@ -126,6 +126,7 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
     let scenario = Arc::new(config.scenario.clone());
     let mut rollout = Rollout::new(VecEnv::new(Arc::clone(&scenario), options.envs, seed, true));
     let mut builder = BatchBuilder::new(&options.id, &rollout);
+    let mut labeller = Labeller::from_config(config, rollout.envs(), seed ^ 0x1abe1)?;
     let mut policy: Option<MlpPolicy> = None;
     // The learner whose weights the policy holds: a new learner's are taken whatever their
     // version (a resumed learner may be behind the one that died).
@@ -230,8 +231,11 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
         state = "running";
         let version = acting.version();
         for _ in 0..config.actor.batch_steps {
+            if let Some(labeller) = labeller.as_mut() {
+                labeller.label(rollout.envs());
+            }
             rollout.step(acting);
-            builder.record(&rollout, version);
+            builder.record(&rollout, version, labeller.as_ref().map(Labeller::labels));
             totals.episodes += rollout.envs().finished().len() as u64;
             window.residual.extend(rollout.envs().finished().iter().map(|f| f.stats.residual_threat));
         }

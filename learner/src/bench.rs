@@ -73,14 +73,16 @@ pub fn update_round(
         replay.insert(&obs, &act, &rew, &next_obs, false)?;
     }
     let mut learner = Maddpg::new(&hp, scenario, config.run.seed, device)?;
+    // A learner that clones demonstrations draws them from a second buffer of the same shape.
+    let demonstrations = (hp.cloning_weight > 0.0).then_some(&replay);
     for _ in 0..WARMUP_ROUNDS {
-        learner.round(&replay)?;
+        learner.round_with(&replay, demonstrations)?;
     }
     let mut totals = Vec::with_capacity(rounds);
     let mut parts: Vec<Timings> = Vec::with_capacity(rounds);
     for _ in 0..rounds {
         let start = Instant::now();
-        learner.round(&replay)?;
+        learner.round_with(&replay, demonstrations)?;
         totals.push(start.elapsed());
         parts.push(learner.timings);
     }

@@ -45,6 +45,8 @@ pub fn train(
     network: Network,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<()> {
+    // Before any actor is granted credit: the demonstrations are the run's first episodes.
+    trainer.play_demonstrations()?;
     let config = trainer.config.clone();
     let keys = Keys::new(&config.run.name);
     let fingerprint = config.fingerprint();
@@ -307,6 +309,7 @@ impl Report {
             rejected: ingest.counters.rejected(),
             buffer_len: trainer.replay.len() as u64,
             buffer_capacity: trainer.replay.capacity() as u64,
+            demonstrations: trainer.demonstrations.as_ref().map_or(0, |d| d.inserted()),
             replay_ratio: trainer.replay_ratio(),
             replay_ratio_target: trainer.schedule.target_ratio(),
             policy_lag: Spread::of(self.lags.iter().copied()),

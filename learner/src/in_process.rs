@@ -5,7 +5,7 @@
 //! mode, and the way to check the algorithm apart from the transport.
 
 use crate::trainer::Trainer;
-use actor::experience::BatchBuilder;
+use actor::experience::{BatchBuilder, Labeller};
 use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::progress::Progress;
 use actor::rng::{mix, Rng};
@@ -17,6 +17,7 @@ use std::sync::Arc;
 
 /// Trains until the configured number of episodes has finished, or `stop` is raised.
 pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> anyhow::Result<()> {
+    trainer.play_demonstrations()?;
     let config = trainer.config.clone();
     let scenario = Arc::new(config.scenario.clone());
     // Streams distinct from the learner's own, and from any remote actor's.
@@ -25,25 +26,18 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
     let mut rollout = Rollout::new(envs);
     let exploration = Exploration::Gumbel(Rng::seed_from_u64(mix(seed, 1 + trainer.rounds())));
     let mut policy = MlpPolicy::new(&trainer.export(), &scenario, exploration)?;
-    let demonstrations = trainer.settings.demonstration_episodes;
-    let mut teacher = if demonstrations > 0 {
-        let spec = actor::policy::PolicySpec::parse(&trainer.settings.demonstration_policy)
-            .map_err(|e| anyhow::anyhow!("[learner] demonstration_policy: {e}"))?;
-        Some(spec.build(&config, mix(seed, 0xde_70))?)
-    } else {
-        None
-    };
     let mut builder = BatchBuilder::new("in-process", &rollout);
+    let mut labeller = Labeller::from_config(&config, rollout.envs(), mix(seed, 0x1a_be1))?;
     let target = config.run.episodes;
     let mut progress = show_progress
         .then(|| Progress::new("train (in-process)", target, "episodes").resumed_at(trainer.episodes()));
     let mut seq = 0u64;
     while !trainer.done() && !stop.load(Ordering::SeqCst) {
-        match teacher.as_mut().filter(|_| trainer.episodes() < demonstrations) {
-            Some(teacher) => rollout.step(teacher.as_mut()),
-            None => rollout.step(&mut policy),
+        if let Some(labeller) = labeller.as_mut() {
+            labeller.label(rollout.envs());
         }
-        builder.record(&rollout, policy.version());
+        rollout.step(&mut policy);
+        builder.record(&rollout, policy.version(), labeller.as_ref().map(Labeller::labels));
         let sent = trainer.inserted() + builder.len() as u64;
         trainer.ingest(&builder.take(seq, sent))?;
         seq += 1;

@@ -6,6 +6,7 @@ pub mod alloc;
 pub mod bench;
 pub mod checkpoint;
 pub mod critic_check;
+pub mod demonstrations;
 pub mod distributed;
 pub mod experiment;
 pub mod in_process;

@@ -128,6 +128,23 @@ pub struct MaddpgConfig {
     pub lr_decay_rounds: u64,
     /// Where the decay ends. (default: 0.001)
     pub lr_final: f64,
+    /// Weight of behaviour cloning in the actor loss: `cloning_weight · mean Σ (π(o) − a)²`
+    /// over a minibatch of demonstrations (`[learner] demonstration_episodes`), `π(o)` the
+    /// noiseless softmax that evaluation plays. The policy gradient alone does not leave the
+    /// ring (docs/results/notes.md): the demonstrations put the actor where protection is, and
+    /// the critic then judges from there (learning from demonstrations, Nair et al. 2018).
+    /// (default: 0)
+    pub cloning_weight: f64,
+    /// Demonstrations per cloning minibatch. Smaller is cheaper and clones worse: on
+    /// `configs/mall.toml`, 256 cost 0.09 of return against 1024 (seeds 1, 2). (default: 1024)
+    pub cloning_batch_size: usize,
+    /// The cloning weight falls linearly to 0 over this many rounds; 0: it stays. (default: 0)
+    pub cloning_decay_rounds: u64,
+    /// Rounds of cloning alone (the actor only, on demonstrations) before the first update
+    /// round. (default: 0)
+    pub cloning_pretrain_rounds: u64,
+    /// Adam learning rate of those rounds. (default: 0.001)
+    pub cloning_pretrain_lr: f64,
 }
 
 impl Default for MaddpgConfig {
@@ -156,6 +173,11 @@ impl Default for MaddpgConfig {
             train_blocking_weight: 0.0,
             lr_decay_rounds: 0,
             lr_final: 0.001,
+            cloning_weight: 0.0,
+            cloning_batch_size: 1024,
+            cloning_decay_rounds: 0,
+            cloning_pretrain_rounds: 0,
+            cloning_pretrain_lr: 0.001,
         }
     }
 }
@@ -175,6 +197,7 @@ impl MaddpgConfig {
         let positive = [
             ("lr", self.lr),
             ("lr_final", self.lr_final),
+            ("cloning_pretrain_lr", self.cloning_pretrain_lr),
             ("adam_eps", self.adam_eps),
             ("grad_clip", self.grad_clip),
         ];
@@ -185,6 +208,7 @@ impl MaddpgConfig {
             ("train_threat_weight", self.train_threat_weight),
             ("train_ring_weight", self.train_ring_weight),
             ("train_blocking_weight", self.train_blocking_weight),
+            ("cloning_weight", self.cloning_weight),
         ] {
             ensure!(v.is_finite() && v >= 0.0, "maddpg.{key} must be zero or positive, got {v}");
         }
@@ -197,7 +221,11 @@ impl MaddpgConfig {
             self.logits_l2.is_finite() && self.logits_l2 >= 0.0,
             "maddpg.logits_l2 must be zero or positive"
         );
-        for (key, v) in [("batch_size", self.batch_size), ("replay_capacity", self.replay_capacity)] {
+        for (key, v) in [
+            ("batch_size", self.batch_size),
+            ("replay_capacity", self.replay_capacity),
+            ("cloning_batch_size", self.cloning_batch_size),
+        ] {
             ensure!(v > 0, "maddpg.{key} must be at least 1");
         }
         ensure!(self.env_steps_per_round > 0, "maddpg.env_steps_per_round must be at least 1");
@@ -346,16 +374,58 @@ impl Maddpg {
 
     /// One full round: sample a minibatch from `replay` and update every agent on it.
     pub fn round(&mut self, replay: &ReplayBuffer) -> anyhow::Result<RoundStats> {
+        self.round_with(replay, None)
+    }
+
+    /// `round`, with a minibatch of `demonstrations` for the cloning term when it has weight.
+    pub fn round_with(
+        &mut self,
+        replay: &ReplayBuffer,
+        demonstrations: Option<&ReplayBuffer>,
+    ) -> anyhow::Result<RoundStats> {
         let start = Instant::now();
         let batch = replay.sample(self.hp.batch_size, &mut self.stream("learner/replay"), self.device)?;
+        let demo = match demonstrations.filter(|d| !d.is_empty() && self.cloning_weight() > 0.0) {
+            Some(d) => Some(d.sample(
+                self.hp.cloning_batch_size,
+                &mut self.stream("learner/demonstrations"),
+                self.device,
+            )?),
+            None => None,
+        };
         let sample = start.elapsed();
-        let stats = self.update(&batch);
+        let stats = self.update(&batch, demo.as_ref());
         self.timings.sample = sample;
         Ok(stats)
     }
 
-    /// Updates every agent on `batch`, with the round's Gumbel noise.
-    pub fn update(&mut self, batch: &Batch) -> RoundStats {
+    /// `cloning_pretrain_rounds` steps of the actors on cloning alone, each on a fresh
+    /// minibatch of `demonstrations`; the target actors are set to the result.
+    pub fn pretrain_actors(&mut self, demonstrations: &ReplayBuffer) -> anyhow::Result<()> {
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(actor::rng::mix_str(self.seed, "learner/pretrain"));
+        let rounds = self.hp.cloning_pretrain_rounds;
+        self.actors.adam.lr = self.hp.cloning_pretrain_lr;
+        for round in 0..rounds {
+            let demo = demonstrations.sample(self.hp.cloning_batch_size, &mut rng, self.device)?;
+            let st = Stacking::new(self.agents as i64, demo.obs.size()[0], self.device);
+            let (grads, loss) = tch::no_grad(|| self.cloning_gradient(&demo, &st, 1.0));
+            self.actors.apply(&grads, self.hp.grad_clip);
+            if round == 0 || (round + 1) % 500 == 0 {
+                let loss = loss.mean(Kind::Float).double_value(&[]);
+                tracing::info!(
+                    round = round + 1,
+                    of = rounds,
+                    loss = format!("{loss:.4}"),
+                    "pretraining the actors"
+                );
+            }
+        }
+        self.actors.polyak(1.0);
+        Ok(())
+    }
+
+    /// Updates every agent on `batch` (and cloning on `demo`), with the round's Gumbel noise.
+    pub fn update(&mut self, batch: &Batch, demo: Option<&Batch>) -> RoundStats {
         let start = Instant::now();
         let n = 2 * self.agents * self.act_dim * batch.obs.size()[0] as usize;
         let mut rng = self.stream("learner/gumbel");
@@ -364,7 +434,7 @@ impl Maddpg {
         let uniforms: Vec<f32> =
             (0..n).map(|_| ((rng.next_u64() >> 41) as f32 + 0.5) * (1.0 / (1u64 << 23) as f32)).collect();
         let noise = start.elapsed();
-        let stats = tch::no_grad(|| self.update_with_noise(batch, &uniforms));
+        let stats = tch::no_grad(|| self.update_with_noise(batch, demo, &uniforms));
         self.timings.noise = noise;
         stats
     }
@@ -372,7 +442,12 @@ impl Maddpg {
     /// The round proper. `uniforms` holds `2 × agents × act_dim × batch` values in (0, 1) for
     /// the Gumbel noise `−ln(−ln u)`, `[agent][action][sample]`: first the target actions', then
     /// the actors' own.
-    pub(crate) fn update_with_noise(&mut self, batch: &Batch, uniforms: &[f32]) -> RoundStats {
+    pub(crate) fn update_with_noise(
+        &mut self,
+        batch: &Batch,
+        demo: Option<&Batch>,
+        uniforms: &[f32],
+    ) -> RoundStats {
         let hp = self.hp.clone();
         let lr = self.learning_rate();
         for nets in
@@ -466,7 +541,17 @@ impl Maddpg {
         let d_own = backward(&critic_params, &q_pass, d_q, &st, false, Some(own_input)).1.expect("asked for");
         let d_logits =
             self.gumbel_softmax_backward(&own, &d_own) + logits * (2.0 * hp.logits_l2 / (b * u) as f64);
-        let (grads, _) = backward(&self.actors.views, &actor_pass, d_logits, &st, true, None);
+        let (mut grads, _) = backward(&self.actors.views, &actor_pass, d_logits, &st, true, None);
+        let mut cloning_loss = Tensor::zeros([a], (Kind::Float, self.device));
+        if let Some(demo) = demo.filter(|_| self.cloning_weight() > 0.0) {
+            let demo_st = Stacking::new(a, demo.obs.size()[0], self.device);
+            let (cloning, loss) = self.cloning_gradient(demo, &demo_st, self.cloning_weight());
+            for (g, c) in grads.iter_mut().zip(cloning) {
+                *g += c;
+            }
+            cloning_loss = loss;
+        }
+        let actor_loss = actor_loss + &cloning_loss;
         timings.actor_forward_backward = lap();
         self.actors.apply(&grads, hp.grad_clip);
         timings.actor_step = lap();
@@ -489,6 +574,33 @@ impl Maddpg {
             actor_loss: stats[n..2 * n].to_vec(),
             q_mean: stats[2 * n..].to_vec(),
         }
+    }
+
+    /// This round's weight of the cloning term (`cloning_decay_rounds`).
+    pub fn cloning_weight(&self) -> f64 {
+        let hp = &self.hp;
+        if hp.cloning_decay_rounds == 0 {
+            return hp.cloning_weight;
+        }
+        hp.cloning_weight * (1.0 - self.rounds as f64 / hp.cloning_decay_rounds as f64).max(0.0)
+    }
+
+    /// The actors' gradient of `weight · mean_samples ‖P·(softmax(actor(o)) − a)‖²` on
+    /// demonstrations `(o, a)`, and that loss per agent (`[A]`). `P` (`cloning_projection`)
+    /// compares movements by the force they make, not by their soft one-hot: a scripted team
+    /// writes a force as `(1 − |x| − |y|, x⁺, x⁻, y⁺, y⁻)`, with zeros a softmax never reaches,
+    /// and matching those would spend the actor on a distinction the world never sees.
+    fn cloning_gradient(&self, demo: &Batch, st: &Stacking, weight: f64) -> (Vec<Tensor>, Tensor) {
+        let b = demo.obs.size()[0];
+        let (obs, target) = (st.per_agent(&demo.obs), st.per_agent(&demo.act));
+        let pass = forward(&self.actors.views, vec![Input::Own(obs)], st);
+        let soft = self.softmax_groups(&pass.out, 1.0);
+        let projection = cloning_projection(self.act_dim, self.device);
+        let error = projection.matmul(&(&soft - target));
+        let loss = st.agent_mean(&error.square().sum_dim_intlist(&[1i64][..], true, Kind::Float)) * weight;
+        let d_soft = projection.transpose(0, 1).matmul(&error) * (2.0 * weight / b as f64);
+        let d_logits = self.softmax_backward(&soft, &d_soft, 1.0);
+        (backward(&self.actors.views, &pass, d_logits, st, true, None).0, loss)
     }
 
     /// This round's learning rate (`lr_decay_rounds`).
@@ -564,7 +676,12 @@ impl Maddpg {
     /// `softmax((logits + g)/T)`, separately over the movement choices and the utterance
     /// symbols (the reference's `SoftMultiCategoricalPd` for MPE's multi-discrete action).
     fn gumbel_softmax(&self, logits: &Tensor, gumbel: &Tensor) -> Tensor {
-        let z = (logits + gumbel) / self.hp.gumbel_temperature;
+        self.softmax_groups(&(logits + gumbel), self.hp.gumbel_temperature)
+    }
+
+    /// `softmax(z/T)` over each action group.
+    fn softmax_groups(&self, z: &Tensor, temperature: f64) -> Tensor {
+        let z = z / temperature;
         let groups: Vec<Tensor> =
             z.split_with_sizes(&self.action_groups, 1).iter().map(|g| g.softmax(1, Kind::Float)).collect();
         Tensor::cat(&groups, 1)
@@ -573,6 +690,11 @@ impl Maddpg {
     /// ∂loss/∂logits from ∂loss/∂soft, `soft` being `gumbel_softmax`'s output: per group,
     /// `(s ⊙ ∂s − s·Σ(s ⊙ ∂s)) / T`.
     fn gumbel_softmax_backward(&self, soft: &Tensor, d_soft: &Tensor) -> Tensor {
+        self.softmax_backward(soft, d_soft, self.hp.gumbel_temperature)
+    }
+
+    /// ∂loss/∂z from ∂loss/∂soft, `soft = softmax_groups(z, T)`.
+    fn softmax_backward(&self, soft: &Tensor, d_soft: &Tensor, temperature: f64) -> Tensor {
         let product = soft * d_soft;
         let groups: Vec<Tensor> = product
             .split_with_sizes(&self.action_groups, 1)
@@ -580,7 +702,7 @@ impl Maddpg {
             .zip(soft.split_with_sizes(&self.action_groups, 1))
             .map(|(p, s)| p - s * p.sum_dim_intlist(&[1i64][..], true, Kind::Float))
             .collect();
-        Tensor::cat(&groups, 1) / self.hp.gumbel_temperature
+        Tensor::cat(&groups, 1) / temperature
     }
 
     /// Every actor's logits for `obs` (`[B, A, obs_dim]`), `[B, A, act_dim]`, without noise.
@@ -628,6 +750,21 @@ pub(crate) fn reward_terms(batch: &Batch, reward: &Reward) -> (Tensor, Tensor, T
     let speak = (batch.act.select(2, MOVE_CHOICES as i64) - 1.0) * reward.speak_penalty as f64;
     let threat = &batch.rew - &ring - &speak;
     (threat, ring, speak)
+}
+
+/// `[2 + dim_c, act_dim]`: an action's movement as the force it makes (`(a1 − a2, a3 − a4)`,
+/// as the world applies it), and its utterance as it is.
+fn cloning_projection(act_dim: usize, device: Device) -> Tensor {
+    let rows = 2 + act_dim - MOVE_CHOICES;
+    let mut p = vec![0f32; rows * act_dim];
+    p[1] = 1.0;
+    p[2] = -1.0;
+    p[act_dim + 3] = 1.0;
+    p[act_dim + 4] = -1.0;
+    for k in 0..act_dim - MOVE_CHOICES {
+        p[(2 + k) * act_dim + MOVE_CHOICES + k] = 1.0;
+    }
+    Tensor::from_slice(&p).view([rows as i64, act_dim as i64]).to_device(device)
 }
 
 /// What a critic reads of the team.

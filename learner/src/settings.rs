@@ -23,10 +23,10 @@ pub struct LearnerSettings {
     pub metrics_every_secs: f64,
     /// Episodes per row of `metrics.jsonl` (the means of those episodes). (default: 100)
     pub log_every_episodes: u64,
-    /// In-process training only: the first this many episodes are played by the scripted
-    /// team `demonstration_policy` instead of the learned one, and go into the replay buffer
-    /// like any other experience (learning from demonstrations, as DDPGfD). A diagnostic of
-    /// whether the critic can value protection it is shown. (default: 0)
+    /// The run's first this many episodes are played by the team `demonstration_policy`, in
+    /// the learner's own worlds before any actor's (`demonstrations.rs`): they go into the
+    /// replay buffer like any other experience (as DDPGfD) and are what `[maddpg]
+    /// cloning_weight` imitates. (default: 0)
     pub demonstration_episodes: u64,
     /// The scripted team that demonstrates. (default: "shield")
     pub demonstration_policy: String,
@@ -67,6 +67,12 @@ impl LearnerSettings {
         anyhow::ensure!(
             settings.metrics_every_secs.is_finite() && settings.metrics_every_secs > 0.0,
             "[learner] metrics_every_secs must be positive"
+        );
+        anyhow::ensure!(
+            settings.demonstration_episodes < config.run.episodes,
+            "[learner] demonstration_episodes ({}) leaves none of the run's {} episodes to train on",
+            settings.demonstration_episodes,
+            config.run.episodes
         );
         settings.device()?;
         Ok(settings)

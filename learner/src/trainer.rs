@@ -35,6 +35,9 @@ pub struct Trainer {
     pub settings: LearnerSettings,
     pub maddpg: Maddpg,
     pub replay: ReplayBuffer,
+    /// What the cloning term imitates (`demonstrations.rs`): played demonstrations and
+    /// labelled states.
+    pub demonstrations: Option<ReplayBuffer>,
     pub schedule: Schedule,
     pub run_dir: RunDir,
     log: RunLog,
@@ -114,21 +117,57 @@ impl Trainer {
             slack_rounds: settings.slack_rounds,
             batch: hp.batch_size as u64,
         };
-        Trainer { config, settings, maddpg, replay, schedule, run_dir, log, origin, last_round: None }
+        let demonstrations = None;
+        Trainer {
+            config,
+            settings,
+            maddpg,
+            replay,
+            demonstrations,
+            schedule,
+            run_dir,
+            log,
+            origin,
+            last_round: None,
+        }
     }
 
-    /// Stores a batch's transitions and logs its finished episodes.
+    /// Stores a batch's transitions (and, if it carries labels, its states as labelled among
+    /// the demonstrations) and logs its finished episodes.
     pub fn ingest(&mut self, batch: &TransitionBatch) -> anyhow::Result<()> {
         self.replay.insert_batch(batch)?;
+        if !batch.labels.is_empty() {
+            let demonstrations = match self.demonstrations.take() {
+                Some(d) => d,
+                None => {
+                    let (agents, obs_dim, act_dim) = self.replay.dims();
+                    ReplayBuffer::new(self.replay.capacity(), agents, obs_dim, act_dim)?
+                }
+            };
+            self.demonstrations
+                .insert(demonstrations)
+                .insert_batch(&crate::demonstrations::labelled(batch))?;
+        }
         let counters = self.counters();
         self.log.record(&batch.episodes, counters)
     }
 
-    /// Runs the rounds that are due, at most `limit`; returns how many ran.
+    /// Plays the configured demonstrations (`demonstrations::play`); call once, before training.
+    pub fn play_demonstrations(&mut self) -> anyhow::Result<()> {
+        crate::demonstrations::play(self)
+    }
+
+    /// Runs the rounds that are due, at most `limit`; returns how many ran. Before the first
+    /// round, the actors pretrain on the demonstrations if configured.
     pub fn train_due(&mut self, limit: u64) -> anyhow::Result<u64> {
         let mut ran = 0;
         while ran < limit && self.rounds() < self.rounds_due() {
-            self.last_round = Some(self.maddpg.round(&self.replay)?);
+            if self.rounds() == 0 && self.maddpg.config().cloning_pretrain_rounds > 0 {
+                if let Some(demos) = &self.demonstrations {
+                    self.maddpg.pretrain_actors(demos)?;
+                }
+            }
+            self.last_round = Some(self.maddpg.round_with(&self.replay, self.demonstrations.as_ref())?);
             ran += 1;
         }
         Ok(ran)

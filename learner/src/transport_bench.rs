@@ -78,6 +78,7 @@ pub fn synthetic_batch(config: &Config, actor: &str, envs: usize, steps: usize) 
         env: (0..n).map(|t| (t % envs) as u32).collect(),
         episode: vec![0; n],
         policy_version: vec![0; n],
+        labels: F32s::default(),
         episodes: vec![],
     }
 }

@@ -332,11 +332,16 @@ pub struct ActorConfig {
     /// Environment steps (per env) gathered into one published batch. (default: 8, so a batch
     /// of 8 envs × 8 steps is about 55 KiB)
     pub batch_steps: usize,
+    /// A scripted team (`shield`, `circle`, …) that labels every state the actor visits with
+    /// what it would have done there; the labels travel with the transitions and are what
+    /// the learner's cloning term imitates (`[maddpg] cloning_weight`; DAgger, Ross et al.
+    /// 2011). Empty: no labels. (default: "")
+    pub label_policy: String,
 }
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { envs: 8, batch_steps: 8 }
+        Self { envs: 8, batch_steps: 8, label_policy: String::new() }
     }
 }
 

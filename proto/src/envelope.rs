@@ -18,7 +18,7 @@
 
 use serde::{de::DeserializeOwned, Serialize};
 
-pub const PROTOCOL_VERSION: u16 = 2;
+pub const PROTOCOL_VERSION: u16 = 3;
 const MAGIC: [u8; 2] = *b"BG";
 pub const HEADER_LEN: usize = 13;
 /// The largest body a receiver will allocate for; a length prefix beyond it is an error.
@@ -47,6 +47,8 @@ impl Kind {
         match self {
             // `PolicyWeights` alone (policy files) is unchanged since version 1.
             Kind::Weights => 1,
+            // Version 3 added the labels of visited states.
+            Kind::Transitions => 3,
             _ => 2,
         }
     }
@@ -200,6 +202,7 @@ mod tests {
             env: vec![2],
             episode: vec![11],
             policy_version: vec![4],
+            labels: vec![0.5].into(),
             episodes: vec![],
         }
     }

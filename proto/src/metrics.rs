@@ -62,6 +62,10 @@ pub struct LearnerMetrics {
     pub rejected: BTreeMap<String, u64>,
     pub buffer_len: u64,
     pub buffer_capacity: u64,
+    /// Transitions this learner has put among the demonstrations the cloning term imitates:
+    /// played demonstrations and states the actors labelled (`[actor] label_policy`).
+    #[serde(default)]
+    pub demonstrations: u64,
     /// Sampled transitions per inserted transition since training began, and its target.
     pub replay_ratio: f64,
     pub replay_ratio_target: f64,

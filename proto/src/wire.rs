@@ -120,6 +120,9 @@ pub struct TransitionBatch {
     pub episode: Vec<u64>,
     /// Per transition: the version of the weights that chose the action.
     pub policy_version: Vec<u64>,
+    /// Per transition, `agents × act_dim`: what the actor's labelling team (`[actor]
+    /// label_policy`) would have done in the same state; empty when the actor labels nothing.
+    pub labels: F32s,
     /// Episodes that ended within this batch.
     pub episodes: Vec<EpisodeSummary>,
 }
@@ -157,6 +160,9 @@ impl TransitionBatch {
         check(self.actions.len() == n * agents * act_dim, || {
             format!("{} action floats for {n} transitions", self.actions.len())
         })?;
+        check(self.labels.is_empty() || self.labels.len() == n * agents * act_dim, || {
+            format!("{} label floats for {n} transitions", self.labels.len())
+        })?;
         check(self.rewards.len() == n * agents, || {
             format!("{} rewards for {n} transitions", self.rewards.len())
         })?;
@@ -174,6 +180,7 @@ impl TransitionBatch {
             self.observations
                 .iter()
                 .chain(self.actions.iter())
+                .chain(self.labels.iter())
                 .chain(self.rewards.iter())
                 .all(|v| v.is_finite()),
             || "non-finite value in the batch".into(),
@@ -363,6 +370,7 @@ mod tests {
             env: vec![0, 0],
             episode: vec![7, 7],
             policy_version: vec![2, 2],
+            labels: vec![0.25, 0.0].into(),
             episodes: vec![EpisodeSummary { steps: 2, goal_reached: true, ..Default::default() }],
         }
     }
@@ -386,6 +394,16 @@ mod tests {
         let mut b = sample_batch();
         b.actions.0[0] = f32::NAN;
         assert!(b.validate(1, 2, 1).is_err());
+        // Labels are all there or absent.
+        let mut b = sample_batch();
+        b.labels.0.pop();
+        assert!(b.validate(1, 2, 1).unwrap_err().0.contains("label floats"));
+        let mut b = sample_batch();
+        b.labels.0[1] = f32::INFINITY;
+        assert!(b.validate(1, 2, 1).unwrap_err().0.contains("non-finite"));
+        let mut b = sample_batch();
+        b.labels.0.clear();
+        b.validate(1, 2, 1).unwrap();
     }
 
     #[test]

@@ -185,7 +185,7 @@ fn stacked_matches_naive(critic: CriticKind, slices: i64) {
     for round in 0..4 {
         let batch = random_batch(b, &scenario, 100 + round);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 200 + round);
-        tch::no_grad(|| learner.update_with_noise(&batch, &noise));
+        tch::no_grad(|| learner.update_with_noise(&batch, None, &noise));
         naive_round(&mut agents, &batch, &noise, &hp);
     }
     let initial = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
@@ -376,7 +376,7 @@ fn shared_matches_naive(critic: CriticKind, slices: i64) {
     for round in 0..4 {
         let batch = random_batch(b, &scenario, 300 + round);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 400 + round);
-        tch::no_grad(|| learner.update_with_noise(&batch, &noise));
+        tch::no_grad(|| learner.update_with_noise(&batch, None, &noise));
         naive_shared_round(&mut naive, &batch, &noise, &hp, &scenario.reward);
     }
     for i in 0..scenario.bodyguards as i64 {
@@ -423,7 +423,7 @@ fn rollout_batch(policy: PolicySpec, envs: usize, steps: usize, seed: u64) -> (B
     for _ in 0..steps {
         rollout.step(acting.as_mut());
         violations += (0..envs).map(|e| rollout.envs().report(e).ring_violations as u64).sum::<u64>();
-        builder.record(&rollout, 0);
+        builder.record(&rollout, 0, None);
     }
     let sent = builder.len() as u64;
     let wire = builder.take(0, sent);
@@ -473,4 +473,48 @@ fn the_threat_from_an_observation_is_the_worlds() {
     assert!(f64::try_from(shares.min()).unwrap() >= -1e-6, "a bodyguard's share of the blocking is negative");
     let helped = f64::try_from(shares.gt(1e-3).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
     assert!(helped > 0.05, "threat-vector's bodyguards blocked on only {helped} of their steps");
+}
+
+#[test]
+fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig::default();
+    let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
+    let (b, weight) = (48, 2.5);
+    let demo = random_batch(b, &scenario, 77);
+    let st = Stacking::unsliced(scenario.bodyguards as i64, b as i64);
+    let (grads, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, weight));
+    for i in 0..scenario.bodyguards as i64 {
+        let actor: Vec<Tensor> =
+            unstack(&learner, i).actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+        let soft = gumbel_softmax(
+            &mlp(&actor, &demo.obs.select(1, i)),
+            &Tensor::zeros([1], (Kind::Float, Device::Cpu)),
+            1.0,
+        );
+        let error = &soft - demo.act.select(1, i);
+        // The force a movement makes, (a1 − a2, a3 − a4), and the utterance as it is.
+        let force = Tensor::stack(
+            &[error.select(1, 1) - error.select(1, 2), error.select(1, 3) - error.select(1, 4)],
+            1,
+        );
+        let naive = (force.square().sum(Kind::Float)
+            + error.narrow(1, 5, error.size()[1] - 5).square().sum(Kind::Float))
+            * (weight / b as f64);
+        let want = Tensor::run_backward(&[&naive], &actor, false, false);
+        let got: Vec<Tensor> =
+            grads.iter().map(|g| g.get(i)).map(|g| if g.size()[0] == 1 { g.view(-1) } else { g }).collect();
+        let got: Vec<Tensor> = got.iter().zip(&want).map(|(g, w)| g.reshape(w.size().as_slice())).collect();
+        assert!(
+            max_difference(&got, &want) < 1e-5,
+            "agent {i}: gradient differs by {}",
+            max_difference(&got, &want)
+        );
+        let loss_i = f64::try_from(loss.get(i)).unwrap();
+        let naive = f64::try_from(naive.detach()).unwrap();
+        assert!(
+            (loss_i - naive).abs() < 1e-4 * naive.abs().max(1.0),
+            "agent {i}: loss {loss_i} against {naive}"
+        );
+    }
 }

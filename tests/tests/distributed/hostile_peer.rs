@@ -37,6 +37,7 @@ fn valid_batch(actor: &str, obs_dim: usize, act_dim: usize) -> TransitionBatch {
         env: vec![0],
         episode: vec![0],
         policy_version: vec![0],
+        labels: Default::default(),
         episodes: vec![],
     }
 }

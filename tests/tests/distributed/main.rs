@@ -41,6 +41,7 @@ mod duplicate_id;
 mod exposure;
 mod forgery;
 mod hostile_peer;
+mod labels;
 mod learner_crash;
 mod messages;
 mod orphans;

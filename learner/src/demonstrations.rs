@@ -1,0 +1,69 @@
+//! What the actors' cloning term imitates (`[maddpg] cloning_weight`), in one buffer of
+//! `(observation, action)` pairs beside the replay buffer:
+//! - demonstrations: episodes a scripted team (`[learner] demonstration_policy`, `shield` by
+//!   default) plays in the learner's own worlds before training starts, through the same
+//!   rollout and batching code as actors; they also go into the replay buffer like any
+//!   experience, as the run's first episodes;
+//! - labels: the states actors visit, labelled by their `[actor] label_policy` with what it
+//!   would have done there (DAgger), which arrive with the transitions (`Trainer::ingest`).
+//!
+//! A resumed run plays its demonstrations again (the same seed gives the same episodes) to
+//! refill this buffer only; labels refill it as actors send them.
+
+use crate::replay::ReplayBuffer;
+use crate::trainer::Trainer;
+use actor::experience::BatchBuilder;
+use actor::policy::PolicySpec;
+use actor::rng::mix;
+use actor::rollout::Rollout;
+use actor::vec_env::VecEnv;
+use proto::wire::TransitionBatch;
+use std::sync::Arc;
+
+/// Plays `demonstration_episodes` with the demonstrating team, into the trainer's
+/// demonstrations (created with the replay buffer's capacity, which labels share). On a fresh
+/// run they are also ingested.
+pub fn play(trainer: &mut Trainer) -> anyhow::Result<()> {
+    let episodes = trainer.settings.demonstration_episodes;
+    if episodes == 0 {
+        return Ok(());
+    }
+    let config = trainer.config.clone();
+    let spec = PolicySpec::parse(&trainer.settings.demonstration_policy)
+        .map_err(|e| anyhow::anyhow!("[learner] demonstration_policy: {e}"))?;
+    anyhow::ensure!(
+        spec.guards_present(),
+        "[learner] demonstration_policy must be a team of bodyguards, got {:?}",
+        trainer.settings.demonstration_policy
+    );
+    let seed = mix(config.run.seed, 0xde_70);
+    let mut team = spec.build(&config, seed)?;
+    let mut rollout =
+        Rollout::new(VecEnv::new(Arc::new(config.scenario.clone()), config.actor.envs, seed, true));
+    let mut builder = BatchBuilder::new("demonstrations", &rollout);
+    let (agents, obs_dim, act_dim) = trainer.replay.dims();
+    let mut demonstrations = ReplayBuffer::new(trainer.replay.capacity(), agents, obs_dim, act_dim)?;
+    let fresh = trainer.episodes() == 0 && trainer.inserted() == 0;
+    let (mut played, mut seq) = (0u64, 0u64);
+    while played < episodes {
+        rollout.step(team.as_mut());
+        builder.record(&rollout, 0, None);
+        let batch = builder.take(seq, demonstrations.inserted() + builder.len() as u64);
+        seq += 1;
+        played += batch.episodes.len() as u64;
+        demonstrations.insert_batch(&batch)?;
+        if fresh {
+            trainer.ingest(&batch)?;
+        }
+    }
+    tracing::info!(episodes = played, transitions = demonstrations.len(), team = %spec.name(), "demonstrations played");
+    trainer.demonstrations = Some(demonstrations);
+    Ok(())
+}
+
+/// `batch`'s transitions with their labels (`[actor] label_policy`) as the actions.
+pub fn labelled(batch: &TransitionBatch) -> TransitionBatch {
+    let mut labelled = batch.clone();
+    labelled.actions = std::mem::take(&mut labelled.labels);
+    labelled
+}
