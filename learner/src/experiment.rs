@@ -49,28 +49,66 @@ pub struct Plan {
     pub results: PathBuf,
     /// The command line that regenerates it, quoted in the file.
     pub command: String,
+    /// Runs trained at once, each on its own thread (libtorch's threads are per process: give
+    /// each run one, `--threads 1`, and as many jobs as cores).
+    pub jobs: usize,
 }
 
-/// The learner's departures from the reference, each named and listed by the `[maddpg]` keys
-/// that make it (keys that only make sense together are one lever). An ablation removes the
-/// lever's keys, which puts them back to the reference defaults.
+/// The learner's departures from the reference, each named and listed by the config keys
+/// that make it, `table.key` (keys that only make sense together are one lever). An ablation
+/// removes the lever's keys, which puts them back to the reference defaults.
 pub const LEVERS: &[(&str, &[&str])] = &[
-    ("reward heads", &["reward_heads"]),
-    ("parameter sharing", &["share_parameters"]),
-    ("reweighted training reward", &["train_threat_weight", "train_ring_weight"]),
-    ("learning-rate decay", &["lr_decay_rounds", "lr_final"]),
-    ("learning rate", &["lr"]),
-    ("update rate", &["env_steps_per_round"]),
-    ("batch size", &["batch_size"]),
-    ("critic width", &["critic_hidden"]),
-    ("exploration temperature", &["gumbel_temperature"]),
-    ("target step", &["tau"]),
+    (
+        "imitation of shield",
+        &[
+            "maddpg.cloning_weight",
+            "maddpg.cloning_decay_rounds",
+            "maddpg.cloning_pretrain_rounds",
+            "maddpg.cloning_pretrain_lr",
+            "learner.demonstration_episodes",
+            "actor.label_policy",
+        ],
+    ),
+    ("labels of visited states", &["actor.label_policy"]),
+    ("actor width", &["policy.hidden"]),
+    ("reward heads", &["maddpg.reward_heads"]),
+    ("parameter sharing", &["maddpg.share_parameters"]),
+    ("reweighted training reward", &["maddpg.train_threat_weight", "maddpg.train_ring_weight"]),
+    ("learning-rate decay", &["maddpg.lr_decay_rounds", "maddpg.lr_final"]),
+    ("learning rate", &["maddpg.lr"]),
+    ("update rate", &["maddpg.env_steps_per_round"]),
+    ("batch size", &["maddpg.batch_size"]),
+    ("critic width", &["maddpg.critic_hidden"]),
+    ("exploration temperature", &["maddpg.gumbel_temperature"]),
+    ("target step", &["maddpg.tau"]),
 ];
+
+/// `config` as a TOML document, `table.key` removed where present; `None` if none of `keys`
+/// is set in `config`, so the ablation would train the best learner again.
+fn without_keys(config: &Config, keys: &[&str]) -> anyhow::Result<Option<Config>> {
+    let mut doc = toml::Value::try_from(config)?;
+    let defaults = toml::Value::try_from(Config::default())?;
+    let mut removed = false;
+    for key in keys {
+        let (table, name) = key.split_once('.').expect("LEVERS keys are table.key");
+        let default = defaults.get(table).and_then(|t| t.get(name));
+        if let Some(t) = doc.get_mut(table).and_then(toml::Value::as_table_mut) {
+            if t.get(name).is_some_and(|v| Some(v) != default) {
+                removed = true;
+            }
+            t.remove(name);
+        }
+    }
+    Ok(removed.then(|| doc.try_into()).transpose()?)
+}
 
 /// Levers measured the other way round: the best MADDPG with one of these added (those that
 /// did not earn a place in the default, kept measured so the page says what they are worth).
 fn additions() -> Vec<(&'static str, &'static str, toml::Value)> {
     vec![
+        ("reward heads", "reward_heads", toml::Value::Boolean(true)),
+        // From 0.01 to `lr_final`'s default, 0.001, over the rounds of 10,000 episodes.
+        ("learning-rate decay", "lr_decay_rounds", toml::Value::Integer(2240)),
         ("twin critics", "twin_critics", toml::Value::Boolean(true)),
         ("blocking credit", "train_blocking_weight", toml::Value::Float(1.0)),
     ]
@@ -127,21 +165,8 @@ pub(crate) struct Scripted {
 pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
     let base = Config::load(&plan.config_path)?;
     let mut arms = arms(plan, &base)?;
-    let total = arms.len() * plan.seeds.len();
-    let mut done = 0;
-    let started = std::time::Instant::now();
+    train_every_arm(plan, &mut arms)?;
     for arm in &mut arms {
-        for &seed in &plan.seeds {
-            let elapsed = started.elapsed().as_secs_f64();
-            let eta = if done > 0 { elapsed / done as f64 * (total - done) as f64 } else { f64::NAN };
-            eprintln!(
-                "experiment: run {}/{total}: {} seed {seed} ({elapsed:.0} s so far, ETA {eta:.0} s)",
-                done + 1,
-                arm.name
-            );
-            arm.runs.push(train_and_evaluate(plan, arm, seed)?);
-            done += 1;
-        }
         let mut sum = Behaviour::default();
         for r in &arm.runs {
             let spec = PolicySpec::Weights(r.dir.join("policy.bin"));
@@ -232,14 +257,9 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
     }
     if plan.ablations {
         for (lever, keys) in LEVERS {
-            if !keys.iter().any(|k| base.maddpg.contains_key(*k)) {
-                continue;
-            }
-            let mut config = with_critic(base, "global");
-            for k in *keys {
-                config.maddpg.remove(*k);
-            }
+            let Some(config) = without_keys(&with_critic(base, "global"), keys)? else { continue };
             MaddpgConfig::from_config(&config)?;
+            LearnerSettings::from_config(&config)?;
             let name = format!("maddpg without {lever}");
             let what = format!("`{}` back to the reference", keys.join("`, `"));
             arms.push(arm(&name, Role::Ablation, &what, config, RGBColor(127, 127, 127)));
@@ -264,8 +284,52 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
     Ok(arms)
 }
 
+/// Every arm's runs, `plan.jobs` at a time, each arm's in seed order.
+fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
+    use std::sync::Mutex;
+    let jobs: Vec<(usize, u64)> =
+        (0..arms.len()).flat_map(|a| plan.seeds.iter().map(move |&s| (a, s))).collect();
+    let total = jobs.len();
+    let queue = Mutex::new(jobs.into_iter());
+    let finished: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());
+    let started = std::time::Instant::now();
+    let shared: &[Arm] = arms;
+    std::thread::scope(|scope| -> anyhow::Result<()> {
+        let workers: Vec<_> = (0..plan.jobs.max(1))
+            .map(|_| {
+                scope.spawn(|| -> anyhow::Result<()> {
+                    loop {
+                        let Some((a, seed)) = queue.lock().expect("queue").next() else { return Ok(()) };
+                        let arm = &shared[a];
+                        let run = train_and_evaluate(plan, arm, seed, plan.jobs <= 1)?;
+                        let summary = EvalSummary::of(&arm.name, plan.eval_seed, &run.episodes);
+                        let mut finished = finished.lock().expect("finished");
+                        finished.push((a, run));
+                        let (done, elapsed) = (finished.len(), started.elapsed().as_secs_f64());
+                        let eta = elapsed / done as f64 * (total - done) as f64;
+                        eprintln!(
+                            "experiment: {done}/{total} runs done ({elapsed:.0} s, ETA {eta:.0} s): {} seed {seed}: residual threat {:.3}, return {:.3}",
+                            arm.name, summary.residual_threat.mean, summary.return_.mean
+                        );
+                    }
+                })
+            })
+            .collect();
+        for worker in workers {
+            worker.join().expect("an experiment worker panicked")?;
+        }
+        Ok(())
+    })?;
+    let mut finished = finished.into_inner().expect("finished");
+    finished.sort_by_key(|(a, run)| (*a, run.seed));
+    for (a, run) in finished {
+        arms[a].runs.push(run);
+    }
+    Ok(())
+}
+
 /// Trains `arm` for `seed` and plays its policy on the evaluation episodes.
-fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64) -> anyhow::Result<Run> {
+fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) -> anyhow::Result<Run> {
     let mut config = arm.config.clone();
     config.run.seed = seed;
     if let Some(n) = plan.episodes {
@@ -279,7 +343,7 @@ fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64) -> anyhow::Result<Run> 
     let started = std::time::Instant::now();
     let settings = LearnerSettings::from_config(&config)?;
     let mut trainer = Trainer::new(config.clone(), settings, &dir)?;
-    crate::in_process::train(&mut trainer, true, &AtomicBool::new(false))?;
+    crate::in_process::train(&mut trainer, show_progress, &AtomicBool::new(false))?;
     trainer.checkpoint()?;
     let policy = trainer.write_policy()?;
     let seconds = started.elapsed().as_secs_f64();

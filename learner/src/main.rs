@@ -102,6 +102,9 @@ enum Command {
         /// libtorch threads (default: one per core).
         #[arg(long)]
         threads: Option<usize>,
+        /// Runs trained at once (with `--threads 1`, one per core is fastest).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+        jobs: u64,
     },
     /// The trained critic against Monte-Carlo returns on held-out episodes, per reward term.
     CriticCheck {
@@ -307,6 +310,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             runs_dir,
             results,
             threads,
+            jobs,
         } => {
             anyhow::ensure!(seeds > 0 && eval_episodes > 0, "--seeds and --eval-episodes must be at least 1");
             let settings = LearnerSettings { threads: threads.unwrap_or(0), ..LearnerSettings::default() };
@@ -328,6 +332,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 runs_dir,
                 results,
                 command,
+                jobs: jobs as usize,
             };
             let written = experiment::run(&plan)?;
             eprintln!("wrote {}", written.display());
