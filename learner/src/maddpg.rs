@@ -292,6 +292,8 @@ pub struct Maddpg {
     pub(crate) reward: Reward,
     /// What `train_blocking_weight` needs to redo the threat from an observation.
     geometry: ThreatGeometry,
+    /// The cloning term's comparison of actions (`cloning_projection`), made once.
+    cloning_projection: Tensor,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
@@ -335,6 +337,7 @@ impl Maddpg {
             action_groups: vec![MOVE_CHOICES as i64, (act_dim - MOVE_CHOICES) as i64],
             reward: scenario.reward.clone(),
             geometry: ThreatGeometry::new(scenario),
+            cloning_projection: cloning_projection(act_dim, device),
             device,
             actors,
             critics,
@@ -595,7 +598,7 @@ impl Maddpg {
         let (obs, target) = (st.per_agent(&demo.obs), st.per_agent(&demo.act));
         let pass = forward(&self.actors.views, vec![Input::Own(obs)], st);
         let soft = self.softmax_groups(&pass.out, 1.0);
-        let projection = cloning_projection(self.act_dim, self.device);
+        let projection = &self.cloning_projection;
         let error = projection.matmul(&(&soft - target));
         let loss = st.agent_mean(&error.square().sum_dim_intlist(&[1i64][..], true, Kind::Float)) * weight;
         let d_soft = projection.transpose(0, 1).matmul(&error) * (2.0 * weight / b as f64);
