@@ -225,7 +225,9 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
         };
         if totals.sent + per_batch > inbox.granted.load(Ordering::SeqCst) {
             state = "waiting-for-credit";
-            std::thread::sleep(Duration::from_micros(500));
+            // Woken by credit, the end of the run or a lost learner; bounded so that the
+            // periodic metrics report still goes out while the learner holds this actor back.
+            inbox.wait_for_credit(totals.sent + per_batch, Duration::from_millis(50));
             continue;
         }
         state = "running";

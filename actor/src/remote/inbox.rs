@@ -12,8 +12,8 @@ use proto::envelope::{self, WireError};
 use proto::wire::{Credit, WeightsUpdate, CREDIT_BATCHES_AHEAD};
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Mutex;
-use std::time::Instant;
+use std::sync::{Condvar, Mutex};
+use std::time::{Duration, Instant};
 
 /// Update rounds a learner could run per second, at the very most (a round samples a batch
 /// and steps two networks per agent: far more than 100 µs), and the rounds it may run while
@@ -71,6 +71,9 @@ pub struct Inbox {
     /// The newest weights offered by the bound learner, for the rollout loop to pick up.
     weights: Mutex<Option<WeightsUpdate>>,
     rejected: Mutex<BTreeMap<&'static str, u64>>,
+    /// Rung whenever credit grows, the run finishes or the learner goes, so that an actor out
+    /// of credit sleeps until then instead of polling (64 polling actors cost a core).
+    news: (Mutex<()>, Condvar),
 }
 
 impl Inbox {
@@ -84,7 +87,30 @@ impl Inbox {
             sent: AtomicU64::new(0),
             weights: Mutex::default(),
             rejected: Mutex::default(),
+            news: (Mutex::new(()), Condvar::new()),
         }
+    }
+
+    /// Blocks until the credit reaches `needed` transitions, the run is finished or the learner
+    /// is gone, or `timeout` passes; true if the credit is there.
+    pub fn wait_for_credit(&self, needed: u64, timeout: Duration) -> bool {
+        let (lock, rung) = &self.news;
+        let guard = lock.lock().expect("news lock");
+        let idle = |_: &mut ()| {
+            self.granted.load(Ordering::SeqCst) < needed
+                && !self.finished.load(Ordering::SeqCst)
+                && self.binding().is_some()
+        };
+        let _ = rung.wait_timeout_while(guard, timeout, idle).expect("news lock");
+        self.granted.load(Ordering::SeqCst) >= needed
+    }
+
+    /// Wakes `wait_for_credit`. Taking the lock orders this after a waiter's last look at the
+    /// credit, so no wake-up falls between its look and its sleep.
+    fn ring(&self) {
+        let (lock, rung) = &self.news;
+        drop(lock.lock().expect("news lock"));
+        rung.notify_all();
     }
 
     /// A learner's token appeared or went. When the bound learner's goes, the actor is free.
@@ -97,6 +123,8 @@ impl Inbox {
             let mut binding = self.binding.lock().expect("binding lock");
             if binding.is_some_and(|b| b.learner == learner) {
                 *binding = None;
+                drop(binding);
+                self.ring();
             }
         }
     }
@@ -145,6 +173,7 @@ impl Inbox {
                 drop(binding);
                 self.granted.fetch_max(credit.granted, Ordering::SeqCst);
                 self.finished.fetch_or(credit.finished, Ordering::SeqCst);
+                self.ring();
             }
             Err((reason, detail)) => self.reject("credit", reason, &detail),
         }
@@ -365,6 +394,22 @@ mod tests {
         assert!(inbox.finished.load(Ordering::SeqCst));
         let reasons: Vec<String> = inbox.rejected().into_keys().collect();
         assert_eq!(reasons, ["foreign_incarnation", "impossible_credit", "stale_session"]);
+    }
+
+    #[test]
+    fn an_actor_waiting_for_credit_wakes_when_it_is_granted_or_the_learner_goes() {
+        let inbox = bound(0);
+        assert!(!inbox.wait_for_credit(10, Duration::ZERO), "no credit yet");
+        // A timeout far longer than any test: the wait returns because it was woken.
+        let long = Duration::from_secs(600);
+        std::thread::scope(|s| {
+            let waiter = s.spawn(|| inbox.wait_for_credit(10, long));
+            inbox.on_credit(&credit(7, 70, 10, false));
+            assert!(waiter.join().unwrap());
+            let waiter = s.spawn(|| inbox.wait_for_credit(20, long));
+            inbox.learner_alive(1, false);
+            assert!(!waiter.join().unwrap(), "the learner went; no credit came");
+        });
     }
 
     #[test]
