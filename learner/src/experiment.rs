@@ -74,6 +74,7 @@ pub const LEVERS: &[(&str, &[&str])] = &[
     ("reward heads", &["maddpg.reward_heads"]),
     ("parameter sharing", &["maddpg.share_parameters"]),
     ("reweighted training reward", &["maddpg.train_threat_weight", "maddpg.train_ring_weight"]),
+    ("target-actor export", &["maddpg.export_target_actor"]),
     ("learning-rate decay", &["maddpg.lr_decay_rounds", "maddpg.lr_final"]),
     ("learning rate", &["maddpg.lr"]),
     ("update rate", &["maddpg.env_steps_per_round"]),

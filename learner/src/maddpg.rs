@@ -145,6 +145,13 @@ pub struct MaddpgConfig {
     pub cloning_pretrain_rounds: u64,
     /// Adam learning rate of those rounds. (default: 0.001)
     pub cloning_pretrain_lr: f64,
+    /// The policy a run delivers (`policy.bin`) is the target actors, the Polyak average of
+    /// the online ones over roughly the last 1/τ rounds, instead of the online actors of the
+    /// last round; actors still explore with the online ones. A round moves the online actor
+    /// by the policy gradient of one minibatch, so where training stops is partly luck: on
+    /// `configs/mall.toml` the average scored 0.05 lower residual threat and 0.07 higher
+    /// return (4 seeds, the same trainings). (default: false)
+    pub export_target_actor: bool,
 }
 
 impl Default for MaddpgConfig {
@@ -178,6 +185,7 @@ impl Default for MaddpgConfig {
             cloning_decay_rounds: 0,
             cloning_pretrain_rounds: 0,
             cloning_pretrain_lr: 0.001,
+            export_target_actor: false,
         }
     }
 }
@@ -719,24 +727,37 @@ impl Maddpg {
     // 4. Export: the current actors in the wire format actors run (`actor::policy::mlp`).
     // --------------------------------------------------------------------------------------
 
-    /// The current actors as `PolicyWeights`, each layer row-major `outputs × inputs`.
+    /// The current actors as `PolicyWeights`, each layer row-major `outputs × inputs`: what
+    /// the actors explore with.
     pub fn export(&self, version: u64) -> PolicyWeights {
-        let views: Vec<Tensor> = self.actors.views.iter().map(|t| t.to_device(Device::Cpu)).collect();
-        let floats = |t: Tensor| Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 parameters");
-        let agents = (0..self.agents as i64)
-            .map(|i| MlpWeights {
-                layers: views
-                    .chunks(2)
-                    .map(|wb| {
-                        let (w, bias) = (wb[0].get(i), wb[1].get(i));
-                        let (outputs, inputs) = (w.size()[0] as u32, w.size()[1] as u32);
-                        Layer { inputs, outputs, weight: floats(w).into(), bias: floats(bias).into() }
-                    })
-                    .collect(),
-            })
-            .collect();
-        PolicyWeights { version, agents }
+        export_views(&self.actors.views, self.agents, version)
     }
+
+    /// The policy the run delivers: the current actors, or their targets with
+    /// `export_target_actor`.
+    pub fn export_trained(&self, version: u64) -> PolicyWeights {
+        let views = if self.hp.export_target_actor { &self.actors.target_views } else { &self.actors.views };
+        export_views(views, self.agents, version)
+    }
+}
+
+/// One `[A, …]` stack of actor layers (weight, bias, weight, …) as every agent's `MlpWeights`.
+fn export_views(views: &[Tensor], agents: usize, version: u64) -> PolicyWeights {
+    let views: Vec<Tensor> = views.iter().map(|t| t.to_device(Device::Cpu)).collect();
+    let floats = |t: Tensor| Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 parameters");
+    let agents = (0..agents as i64)
+        .map(|i| MlpWeights {
+            layers: views
+                .chunks(2)
+                .map(|wb| {
+                    let (w, bias) = (wb[0].get(i), wb[1].get(i));
+                    let (outputs, inputs) = (w.size()[0] as u32, w.size()[1] as u32);
+                    Layer { inputs, outputs, weight: floats(w).into(), bias: floats(bias).into() }
+                })
+                .collect(),
+        })
+        .collect();
+    PolicyWeights { version, agents }
 }
 
 /// A stored reward `r_i = −w·threat_t + D_i + p_i` split into its terms, each `[B, A]`: the

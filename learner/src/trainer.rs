@@ -247,10 +247,12 @@ impl Trainer {
         Ok(())
     }
 
-    /// Writes `policy.bin`, the exported policy that `actor eval --policy` reads.
+    /// Writes `policy.bin`, the policy the run delivers (`Maddpg::export_trained`), which
+    /// `actor eval --policy` reads.
     pub fn write_policy(&self) -> anyhow::Result<PathBuf> {
         let path = self.run_dir.policy();
-        let bytes = proto::envelope::encode(&self.export(), self.config.fingerprint());
+        let policy = self.maddpg.export_trained(self.rounds());
+        let bytes = proto::envelope::encode(&policy, self.config.fingerprint());
         std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
         Ok(path)
     }

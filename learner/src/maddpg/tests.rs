@@ -261,6 +261,35 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
     }
 }
 
+/// `export_target_actor` delivers the target actors, not the online ones the actors explore
+/// with; without it the run delivers the online actors.
+#[test]
+fn the_delivered_policy_is_the_target_actor_when_asked() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { batch_size: 32, export_target_actor: true, ..MaddpgConfig::default() };
+    let mut replay = ReplayBuffer::new(100, 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
+    let batch = random_batch(100, &scenario, 5);
+    for t in 0..100 {
+        let row = |x: &Tensor| Vec::<f32>::try_from(x.get(t).flatten(0, -1)).unwrap();
+        replay
+            .insert(&row(&batch.obs), &row(&batch.act), &row(&batch.rew), &row(&batch.next_obs), false)
+            .unwrap();
+    }
+    let mut learner = Maddpg::new(&hp, &scenario, 3, Device::Cpu).unwrap();
+    learner.round(&replay).unwrap();
+    let first_weights = |w: &PolicyWeights| w.agents[0].layers[0].weight.to_vec();
+    let target: Vec<f32> = Vec::try_from(learner.actors.target_views[0].get(0).flatten(0, -1)).unwrap();
+    let delivered = learner.export_trained(1);
+    assert_eq!(first_weights(&delivered), target);
+    assert_ne!(
+        first_weights(&delivered),
+        first_weights(&learner.export(1)),
+        "a round moved the online actor"
+    );
+    learner.hp.export_target_actor = false;
+    assert_eq!(first_weights(&learner.export_trained(1)), first_weights(&learner.export(1)));
+}
+
 /// The learner's tch actor and the actors' pure-Rust inference agree on exported weights.
 #[test]
 fn exported_weights_run_the_same_in_the_actor_crate() {
