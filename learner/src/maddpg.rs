@@ -148,9 +148,10 @@ pub struct MaddpgConfig {
     /// The policy a run delivers (`policy.bin`) is the target actors, the Polyak average of
     /// the online ones over roughly the last 1/τ rounds, instead of the online actors of the
     /// last round; actors still explore with the online ones. A round moves the online actor
-    /// by the policy gradient of one minibatch, so where training stops is partly luck: on
-    /// `configs/mall.toml` the average scored 0.05 lower residual threat and 0.07 higher
-    /// return (4 seeds, the same trainings). (default: false)
+    /// by the policy gradient of one minibatch, so where training stops is partly luck. On
+    /// `configs/mall.toml` (7 seeds, the same trainings) the average halved the spread between
+    /// seeds (return s.d. 0.067 to 0.032) and moved the means by −0.021 ± 0.041 residual threat
+    /// and +0.044 ± 0.047 return (docs/results/notes.md, hypothesis 5). (default: false)
     pub export_target_actor: bool,
 }
 
