@@ -220,18 +220,25 @@ fn stacked_local_round_equals_naive_per_agent_round() {
     stacked_matches_naive(CriticKind::Local, 2);
 }
 
-#[test]
-fn same_seed_same_learner_and_rounds() {
-    let scenario = paper_scenario();
-    let hp = MaddpgConfig { batch_size: 32, ..MaddpgConfig::default() };
-    let mut replay = ReplayBuffer::new(100, 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
-    let batch = random_batch(100, &scenario, 5);
-    for t in 0..100 {
+/// A replay buffer holding `random_batch(n, …)`'s transitions.
+fn random_replay(n: usize, scenario: &Scenario, seed: u64) -> ReplayBuffer {
+    let mut replay =
+        ReplayBuffer::new(n, scenario.bodyguards, scenario.obs_dim(), scenario.act_dim()).unwrap();
+    let batch = random_batch(n, scenario, seed);
+    for t in 0..n as i64 {
         let row = |x: &Tensor| Vec::<f32>::try_from(x.get(t).flatten(0, -1)).unwrap();
         replay
             .insert(&row(&batch.obs), &row(&batch.act), &row(&batch.rew), &row(&batch.next_obs), false)
             .unwrap();
     }
+    replay
+}
+
+#[test]
+fn same_seed_same_learner_and_rounds() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { batch_size: 32, ..MaddpgConfig::default() };
+    let replay = random_replay(100, &scenario, 5);
     let run = |seed| {
         let mut learner = Maddpg::new(&hp, &scenario, seed, Device::Cpu).unwrap();
         (0..2).for_each(|_| drop(learner.round(&replay).unwrap()));
@@ -267,14 +274,7 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
 fn the_delivered_policy_is_the_target_actor_when_asked() {
     let scenario = paper_scenario();
     let hp = MaddpgConfig { batch_size: 32, export_target_actor: true, ..MaddpgConfig::default() };
-    let mut replay = ReplayBuffer::new(100, 3, scenario.obs_dim(), scenario.act_dim()).unwrap();
-    let batch = random_batch(100, &scenario, 5);
-    for t in 0..100 {
-        let row = |x: &Tensor| Vec::<f32>::try_from(x.get(t).flatten(0, -1)).unwrap();
-        replay
-            .insert(&row(&batch.obs), &row(&batch.act), &row(&batch.rew), &row(&batch.next_obs), false)
-            .unwrap();
-    }
+    let replay = random_replay(100, &scenario, 5);
     let mut learner = Maddpg::new(&hp, &scenario, 3, Device::Cpu).unwrap();
     learner.round(&replay).unwrap();
     let first_weights = |w: &PolicyWeights| w.agents[0].layers[0].weight.to_vec();
