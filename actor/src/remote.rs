@@ -212,7 +212,8 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
                     Some(p) => p.set_weights(&w, &scenario)?,
                     None => {
                         let rng = exploration_seed.take().expect("first weights");
-                        policy = Some(MlpPolicy::new(&w, &scenario, Exploration::Gumbel(rng))?);
+                        let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
+                        policy = Some(MlpPolicy::new(&w, &scenario, exploration)?);
                     }
                 }
                 policy_from = Some(update.incarnation);

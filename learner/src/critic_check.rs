@@ -125,7 +125,8 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticC
     let envs = VecEnv::new(Arc::clone(&scenario), episodes.min(64) as usize, seed, true)
         .with_episode_limit(episodes);
     let mut rollout = Rollout::new(envs);
-    let exploration = Exploration::Gumbel(Rng::seed_from_u64(mix(seed, 0xc1_7c)));
+    let rng = Rng::seed_from_u64(mix(seed, 0xc1_7c));
+    let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
     let mut policy = MlpPolicy::new(&learner.export(0), &scenario, exploration)?;
     let mut open: Vec<Vec<Step>> = (0..rollout.envs().len()).map(|_| Vec::new()).collect();
     let mut played: Vec<Vec<Step>> = Vec::new();

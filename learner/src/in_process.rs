@@ -24,7 +24,8 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
     let seed = mix(config.run.seed, 0x1f_0c_a1);
     let envs = VecEnv::new(Arc::clone(&scenario), config.actor.envs, mix(seed, trainer.episodes()), true);
     let mut rollout = Rollout::new(envs);
-    let exploration = Exploration::Gumbel(Rng::seed_from_u64(mix(seed, 1 + trainer.rounds())));
+    let rng = Rng::seed_from_u64(mix(seed, 1 + trainer.rounds()));
+    let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
     let mut policy = MlpPolicy::new(&trainer.export(), &scenario, exploration)?;
     let mut builder = BatchBuilder::new("in-process", &rollout);
     let mut labeller = Labeller::from_config(&config, rollout.envs(), mix(seed, 0x1a_be1))?;

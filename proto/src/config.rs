@@ -337,11 +337,15 @@ pub struct ActorConfig {
     /// the learner's cloning term imitates (`[maddpg] cloning_weight`; DAgger, Ross et al.
     /// 2011). Empty: no labels. (default: "")
     pub label_policy: String,
+    /// Scale of the Gumbel noise training rollouts explore with: actions are
+    /// `softmax(logits + scale · g)`. 1 is the reference's Gumbel-softmax at temperature 1.
+    /// (default: 1)
+    pub exploration_noise: f32,
 }
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { envs: 8, batch_steps: 8, label_policy: String::new() }
+        Self { envs: 8, batch_steps: 8, label_policy: String::new(), exploration_noise: 1.0 }
     }
 }
 
@@ -498,6 +502,9 @@ impl Config {
         if self.actor.envs == 0 || self.actor.batch_steps == 0 {
             return Err(invalid("actor.envs and actor.batch_steps must be at least 1"));
         }
+        if !(self.actor.exploration_noise.is_finite() && self.actor.exploration_noise >= 0.0) {
+            return Err(invalid("actor.exploration_noise must be a number ≥ 0"));
+        }
         Ok(())
     }
 
@@ -569,6 +576,13 @@ mod tests {
                 .unwrap_err()
                 .0;
         assert!(err.contains("nearest_bystanders"), "{err}");
+    }
+
+    #[test]
+    fn negative_exploration_noise_is_refused() {
+        let err = Config::parse("[actor]\nexploration_noise = -1.0\n").unwrap_err().0;
+        assert!(err.contains("actor.exploration_noise"), "{err}");
+        assert_eq!(Config::parse("").unwrap().actor.exploration_noise, 1.0);
     }
 
     #[test]

@@ -15,8 +15,9 @@ use std::path::Path;
 pub enum Exploration {
     /// `softmax(logits)`: evaluation.
     Greedy,
-    /// `softmax(logits + Gumbel noise)` at temperature 1: training rollouts.
-    Gumbel(Rng),
+    /// `softmax(logits + scale · Gumbel noise)`: training rollouts (`[actor]
+    /// exploration_noise` is the scale; 1 is Gumbel-softmax at temperature 1).
+    Gumbel { rng: Rng, scale: f32 },
 }
 
 struct Dense {
@@ -132,8 +133,8 @@ impl Policy for MlpPolicy {
         self.forward(envs.observations());
         actions.copy_from_slice(&self.logits);
         for a in actions.chunks_exact_mut(self.act_dim) {
-            if let Exploration::Gumbel(rng) = &mut self.exploration {
-                a.iter_mut().for_each(|x| *x += gumbel(rng));
+            if let Exploration::Gumbel { rng, scale } = &mut self.exploration {
+                a.iter_mut().for_each(|x| *x += *scale * gumbel(rng));
             }
             let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
             softmax_in_place(movement);

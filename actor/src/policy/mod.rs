@@ -93,7 +93,10 @@ impl PolicySpec {
             PolicySpec::Weights(path) => {
                 let weights = mlp::load_weights(path, config)?;
                 let exploration = if explore {
-                    mlp::Exploration::Gumbel(<Rng as rand::SeedableRng>::seed_from_u64(seed))
+                    mlp::Exploration::Gumbel {
+                        rng: <Rng as rand::SeedableRng>::seed_from_u64(seed),
+                        scale: config.actor.exploration_noise,
+                    }
                 } else {
                     mlp::Exploration::Greedy
                 };
