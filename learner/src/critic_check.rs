@@ -2,8 +2,9 @@
 //! on held-out episodes against the discounted Monte-Carlo return, for the whole reward and for
 //! each of its terms: the team's threat term and each bodyguard's own term (ring and speaking).
 //!
-//! The episodes are played with the trained policy and its training exploration (Gumbel
-//! sampling), since that is the policy whose value the critic's target estimates. They run
+//! The episodes are played with the policy the run delivers (`Maddpg::export_trained`: the
+//! target actor with `export_target_actor`, which is also the policy the critic's TD target
+//! bootstraps with) and the training exploration (Gumbel sampling). They run
 //! `tail` steps past the episode limit T so that the return of each of the first T steps is
 //! complete up to `γ^tail` (the learner bootstraps through truncation, so its Q of a step near T
 //! includes what follows T). Only those first T steps are scored.
@@ -127,7 +128,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticC
     let mut rollout = Rollout::new(envs);
     let rng = Rng::seed_from_u64(mix(seed, 0xc1_7c));
     let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
-    let mut policy = MlpPolicy::new(&learner.export(0), &scenario, exploration)?;
+    let mut policy = MlpPolicy::new(&learner.export_trained(0), &scenario, exploration)?;
     let mut open: Vec<Vec<Step>> = (0..rollout.envs().len()).map(|_| Vec::new()).collect();
     let mut played: Vec<Vec<Step>> = Vec::new();
     let mut teachers: Vec<Box<dyn actor::policy::Policy>> =
