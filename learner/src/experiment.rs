@@ -112,6 +112,7 @@ fn additions() -> Vec<(&'static str, &'static str, toml::Value)> {
         ("learning-rate decay", "lr_decay_rounds", toml::Value::Integer(2240)),
         ("twin critics", "twin_critics", toml::Value::Boolean(true)),
         ("blocking credit", "train_blocking_weight", toml::Value::Float(1.0)),
+        ("cloning symmetries", "cloning_symmetries", toml::Value::Boolean(true)),
     ]
 }
 

@@ -31,9 +31,11 @@ use tch::{Device, Kind, Tensor};
 use crate::replay::{Batch, ReplayBuffer};
 use blocking::ThreatGeometry;
 use stack::{backward, forward, Input, Layout, Nets, Stacking};
+use symmetry::Symmetries;
 
 mod blocking;
 pub(crate) mod stack;
+mod symmetry;
 #[cfg(test)]
 mod tests;
 
@@ -145,6 +147,10 @@ pub struct MaddpgConfig {
     pub cloning_pretrain_rounds: u64,
     /// Adam learning rate of those rounds. (default: 0.001)
     pub cloning_pretrain_lr: f64,
+    /// Each cloning minibatch is spread over the square's eight symmetries (quarter turns and
+    /// mirrors of the whole scene, `symmetry.rs`): `shield` decides from relative geometry, so
+    /// a turned demonstration is as true as the original. (default: false)
+    pub cloning_symmetries: bool,
     /// The policy a run delivers (`policy.bin`) is the target actors, the Polyak average of
     /// the online ones over roughly the last 1/τ rounds, instead of the online actors of the
     /// last round; actors still explore with the online ones. A round moves the online actor
@@ -186,6 +192,7 @@ impl Default for MaddpgConfig {
             cloning_decay_rounds: 0,
             cloning_pretrain_rounds: 0,
             cloning_pretrain_lr: 0.001,
+            cloning_symmetries: false,
             export_target_actor: false,
         }
     }
@@ -303,6 +310,8 @@ pub struct Maddpg {
     geometry: ThreatGeometry,
     /// The cloning term's comparison of actions (`cloning_projection`), made once.
     cloning_projection: Tensor,
+    /// With `cloning_symmetries`.
+    symmetries: Option<Symmetries>,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
@@ -347,6 +356,7 @@ impl Maddpg {
             reward: scenario.reward.clone(),
             geometry: ThreatGeometry::new(scenario),
             cloning_projection: cloning_projection(act_dim, device),
+            symmetries: hp.cloning_symmetries.then(|| Symmetries::new(scenario, device)),
             device,
             actors,
             critics,
@@ -604,7 +614,9 @@ impl Maddpg {
     /// and matching those would spend the actor on a distinction the world never sees.
     fn cloning_gradient(&self, demo: &Batch, st: &Stacking, weight: f64) -> (Vec<Tensor>, Tensor) {
         let b = demo.obs.size()[0];
-        let (obs, target) = (st.per_agent(&demo.obs), st.per_agent(&demo.act));
+        let spread = self.symmetries.as_ref().map(|s| s.spread(demo));
+        let (obs, act) = spread.as_ref().map_or((&demo.obs, &demo.act), |(o, a)| (o, a));
+        let (obs, target) = (st.per_agent(obs), st.per_agent(act));
         let pass = forward(&self.actors.views, vec![Input::Own(obs)], st);
         let soft = self.softmax_groups(&pass.out, 1.0);
         let projection = &self.cloning_projection;
