@@ -64,6 +64,10 @@ pub struct EvalSummary {
     pub threat_blocked: Option<MetricSummary>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub guard_distance: Option<MetricSummary>,
+    /// With a teacher (`actor eval --teacher`, `teacher_gap`): how far the policy's movements
+    /// are from the teacher's in the states the policy visits.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_gap: Option<MetricSummary>,
 }
 
 impl EvalSummary {
@@ -83,6 +87,7 @@ impl EvalSummary {
             angle_to_threat_deg: None,
             threat_blocked: None,
             guard_distance: None,
+            teacher_gap: None,
         }
     }
 
@@ -115,6 +120,7 @@ impl EvalSummary {
             ("angle_to_threat_deg", self.angle_to_threat_deg),
             ("threat_blocked", self.threat_blocked),
             ("guard_distance", self.guard_distance),
+            ("teacher_gap", self.teacher_gap),
         ];
         rows.extend(behaviour.into_iter().filter_map(|(name, m)| Some((name, m?))));
         rows
@@ -141,6 +147,52 @@ pub fn evaluate(
 ) -> anyhow::Result<EvalSummary> {
     let played = play_episodes_measured(config, policy, episodes, seed, show_progress)?;
     Ok(EvalSummary::measured(&policy.name(), seed, &played))
+}
+
+/// How far `policy` is from `teacher` on its own episodes `0..episodes` of `seed`: per
+/// episode, the mean over bodyguard-steps of `‖f − f_teacher‖²`, `f = (a1 − a2, a3 − a4)` the
+/// force a movement makes (what the cloning term compares, less the utterance), the teacher
+/// asked in the state the policy acts in. Cloning is judged on the states the demonstrations
+/// and labels hold; this judges it where the delivered team goes.
+pub fn teacher_gap(
+    config: &Config,
+    policy: &PolicySpec,
+    teacher: &PolicySpec,
+    episodes: u64,
+    seed: u64,
+) -> anyhow::Result<MetricSummary> {
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    let scenario = Arc::new(config.scenario.clone());
+    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
+        .with_episode_limit(episodes);
+    let act_dim = envs.act_dim();
+    let mut rollout = Rollout::new(envs);
+    // The same streams as `play`, so the episodes are the ones `evaluate` scores.
+    let mut acting = policy.build(config, mix(seed, u64::MAX))?;
+    let mut asked = teacher.build(config, mix(seed, u64::MAX))?;
+    let mut proposed = vec![0f32; rollout.actions().len()];
+    let (mut sums, mut counts) = (vec![0f64; rollout.envs().len()], vec![0u64; rollout.envs().len()]);
+    let mut gaps = vec![f64::NAN; episodes as usize];
+    let force = |a: &[f32]| [a[1] - a[2], a[3] - a[4]];
+    while rollout.envs().any_active() {
+        asked.act(rollout.envs(), &mut proposed);
+        let mut stepped = Vec::new();
+        rollout.step_observed(acting.as_mut(), |e, _| stepped.push(e));
+        let per_env = rollout.actions().len() / rollout.envs().len();
+        for e in stepped {
+            let (mine, theirs) = (rollout.actions_of(e), &proposed[e * per_env..(e + 1) * per_env]);
+            for (m, t) in mine.chunks_exact(act_dim).zip(theirs.chunks_exact(act_dim)) {
+                let (fm, ft) = (force(m), force(t));
+                sums[e] += ((fm[0] - ft[0]).powi(2) + (fm[1] - ft[1]).powi(2)) as f64;
+                counts[e] += 1;
+            }
+        }
+        for f in rollout.envs().finished() {
+            gaps[f.index as usize] = sums[f.env] / counts[f.env].max(1) as f64;
+            (sums[f.env], counts[f.env]) = (0.0, 0);
+        }
+    }
+    Ok(MetricSummary::of(&gaps))
 }
 
 /// The figures of episodes `0..episodes` of `seed`, in episode order.
@@ -214,6 +266,15 @@ mod tests {
         assert_eq!(m.mean, 2.5);
         // s = √(5/3), ci = 1.96·s/2
         assert!((m.ci95 - 1.96 * (5.0f64 / 3.0).sqrt() / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_policy_is_its_own_teacher_and_circle_is_not_shield() {
+        let config = Config::parse("").unwrap();
+        let own = teacher_gap(&config, &PolicySpec::Shield, &PolicySpec::Shield, 8, 2).unwrap();
+        assert_eq!(own.mean, 0.0);
+        let other = teacher_gap(&config, &PolicySpec::Circle, &PolicySpec::Shield, 8, 2).unwrap();
+        assert!(other.mean > 0.01, "{other:?}");
     }
 
     #[test]

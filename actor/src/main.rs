@@ -50,6 +50,10 @@ enum Command {
         /// Print one JSON object on the last line instead of the table.
         #[arg(long)]
         json: bool,
+        /// Also report `teacher_gap`: how far the policy's movements are from this policy's
+        /// (e.g. shield, the team a learner imitates) in the states the policy visits.
+        #[arg(long)]
+        teacher: Option<String>,
     },
     /// Environment steps per second on one thread.
     Bench {
@@ -117,10 +121,14 @@ fn run(args: Args) -> anyhow::Result<()> {
             let envs = envs.unwrap_or(config.actor.envs);
             remote::run(&config, &remote::RunOptions { id, envs, seed, connect })?;
         }
-        Command::Eval { config, policy, episodes, seed, json } => {
+        Command::Eval { config, policy, episodes, seed, json, teacher } => {
             let config = cli::load_config(&config)?;
             let policy = PolicySpec::parse(&policy).map_err(anyhow::Error::msg)?;
-            let summary = eval::evaluate(&config, &policy, episodes, seed, true)?;
+            let mut summary = eval::evaluate(&config, &policy, episodes, seed, true)?;
+            if let Some(teacher) = teacher {
+                let teacher = PolicySpec::parse(&teacher).map_err(anyhow::Error::msg)?;
+                summary.teacher_gap = Some(eval::teacher_gap(&config, &policy, &teacher, episodes, seed)?);
+            }
             if json {
                 println!("{}", serde_json::to_string(&summary)?);
             } else {
