@@ -36,6 +36,31 @@ impl MetricSummary {
         let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0);
         MetricSummary { mean, ci95: 1.96 * (var / n).sqrt() }
     }
+
+    /// Mean and 95% Student-t interval, `t(n−1)·s/√n`: for a few values that are themselves
+    /// means (one per training seed), where the normal approximation of `of` is too narrow.
+    pub fn of_few(values: &[f64]) -> MetricSummary {
+        let normal = MetricSummary::of(values);
+        if values.len() < 2 {
+            return normal;
+        }
+        MetricSummary { mean: normal.mean, ci95: normal.ci95 / 1.96 * student_t95(values.len() - 1) }
+    }
+}
+
+/// The two-sided 95% quantile of Student's t with `df` degrees of freedom (exact to the
+/// table's three decimals up to 30; beyond, within 0.003 of the true value).
+fn student_t95(df: usize) -> f64 {
+    const TABLE: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+        2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+        2.045, 2.042,
+    ];
+    match df {
+        0 => f64::NAN,
+        1..=30 => TABLE[df - 1],
+        _ => 1.96 + 2.46 / df as f64,
+    }
 }
 
 /// Per-episode figures of an evaluation (threats are cumulative sums over the episode), and
@@ -266,6 +291,18 @@ mod tests {
         assert_eq!(m.mean, 2.5);
         // s = √(5/3), ci = 1.96·s/2
         assert!((m.ci95 - 1.96 * (5.0f64 / 3.0).sqrt() / 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn few_values_get_the_student_t_interval() {
+        // Three seeds' means: s = 1, so the half-width is t(2)·1/√3.
+        let m = MetricSummary::of_few(&[1.0, 2.0, 3.0]);
+        assert_eq!(m.mean, 2.0);
+        assert!((m.ci95 - 4.303 / 3f64.sqrt()).abs() < 1e-12, "{}", m.ci95);
+        assert!(m.ci95 > MetricSummary::of(&[1.0, 2.0, 3.0]).ci95);
+        // Far from the table the quantile meets the normal one.
+        assert!((student_t95(30) - (1.96 + 2.46 / 30.0)).abs() < 0.003);
+        assert!((student_t95(120) - 1.980).abs() < 0.003);
     }
 
     #[test]

@@ -70,6 +70,10 @@ fn cell(m: &MetricSummary) -> String {
     format!("{:.3} ± {:.3}", m.mean, m.ci95)
 }
 
+fn signed_cell(m: &MetricSummary) -> String {
+    format!("{:+.3} ± {:.3}", m.mean, m.ci95)
+}
+
 /// Per-episode differences `f(a) − f(b)` over paired episodes: each seed's run of arm `a`
 /// against the same seed's run of `b` (or, for a scripted `b`, its one set of episodes).
 fn paired(a: &Arm, b: &[&[EpisodeStats]], f: fn(&EpisodeStats) -> f64) -> MetricSummary {
@@ -79,6 +83,18 @@ fn paired(a: &Arm, b: &[&[EpisodeStats]], f: fn(&EpisodeStats) -> f64) -> Metric
         d.extend(run.episodes.iter().zip(other).map(|(x, y)| f(x) - f(y)));
     }
     MetricSummary::of(&d)
+}
+
+/// One figure per training seed: `f`'s mean over that seed's evaluation episodes.
+fn seed_means(arm: &Arm, f: fn(&EpisodeStats) -> f64) -> Vec<f64> {
+    arm.runs.iter().map(|r| r.episodes.iter().map(f).sum::<f64>() / r.episodes.len() as f64).collect()
+}
+
+/// `f` over training seeds: the mean of the seeds' means, with the t-interval between them.
+/// Pooled episodes hold each trained team fixed; this is the spread a user training a new
+/// seed meets.
+fn over_seeds(arm: &Arm, f: fn(&EpisodeStats) -> f64) -> MetricSummary {
+    MetricSummary::of_few(&seed_means(arm, f))
 }
 
 fn runs_of(arm: &Arm) -> Vec<&[EpisodeStats]> {
@@ -176,6 +192,20 @@ pub(crate) fn write(
         versus.ci95,
         check(separate)
     )?;
+    let (ms, ds) = (over_seeds(maddpg, residual), over_seeds(ddpg, residual));
+    let by_seed: Vec<f64> =
+        seed_means(maddpg, residual).iter().zip(seed_means(ddpg, residual)).map(|(m, d)| m - d).collect();
+    writeln!(
+        out,
+        "| the same over training seeds, t-intervals apart | {} vs {} over {} seeds (paired by seed {}; lower on {} of {}) | {} |",
+        cell(&ms),
+        cell(&ds),
+        by_seed.len(),
+        signed_cell(&MetricSummary::of_few(&by_seed)),
+        by_seed.iter().filter(|d| **d < 0.0).count(),
+        by_seed.len(),
+        check(ms.mean + ms.ci95 < ds.mean - ds.ci95)
+    )?;
     if let Some(b) = &maddpg.behaviour {
         writeln!(
             out,
@@ -261,6 +291,24 @@ pub(crate) fn write(
         }
     }
 
+    writeln!(
+        out,
+        "\nBetween trainings: the mean of each seed's figure, ± the 95% Student-t interval over seeds (what a new seed \
+         varies by; the tables above hold each trained team fixed):\n"
+    )?;
+    writeln!(out, "| arm | seeds | residual threat | return |")?;
+    writeln!(out, "| --- | --- | --- | --- |")?;
+    for a in arms.iter().filter(|a| a.role != Role::Ablation) {
+        writeln!(
+            out,
+            "| {} | {} | {} | {} |",
+            a.name,
+            a.runs.len(),
+            cell(&over_seeds(a, residual)),
+            cell(&over_seeds(a, episode_return))
+        )?;
+    }
+
     let ablations: Vec<&Arm> = arms.iter().filter(|a| a.role != Role::Best || a.name == "maddpg").collect();
     writeln!(out, "\n## Ablations\n")?;
     writeln!(
@@ -280,10 +328,7 @@ pub(crate) fn write(
             ("—".to_string(), "—".to_string())
         } else {
             let runs = runs_of(maddpg);
-            let delta = |f: fn(&EpisodeStats) -> f64| {
-                let d = paired(a, &runs, f);
-                format!("{:+.3} ± {:.3}", d.mean, d.ci95)
-            };
+            let delta = |f: fn(&EpisodeStats) -> f64| signed_cell(&paired(a, &runs, f));
             (delta(residual), delta(episode_return))
         };
         writeln!(
