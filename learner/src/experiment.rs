@@ -75,6 +75,7 @@ pub const LEVERS: &[(&str, &[&str])] = &[
     ("parameter sharing", &["maddpg.share_parameters"]),
     ("reweighted training reward", &["maddpg.train_threat_weight", "maddpg.train_ring_weight"]),
     ("target-actor export", &["maddpg.export_target_actor"]),
+    ("exploration noise", &["actor.exploration_noise"]),
     ("learning-rate decay", &["maddpg.lr_decay_rounds", "maddpg.lr_final"]),
     ("learning rate", &["maddpg.lr"]),
     ("update rate", &["maddpg.env_steps_per_round"]),
