@@ -10,7 +10,6 @@
 //! A resumed run plays its demonstrations again (the same seed gives the same episodes) to
 //! refill this buffer only; labels refill it as actors send them.
 
-use crate::replay::ReplayBuffer;
 use crate::trainer::Trainer;
 use actor::experience::BatchBuilder;
 use actor::policy::PolicySpec;
@@ -21,8 +20,8 @@ use proto::wire::TransitionBatch;
 use std::sync::Arc;
 
 /// Plays `demonstration_episodes` with the demonstrating team, into the trainer's
-/// demonstrations (created with the replay buffer's capacity, which labels share). On a fresh
-/// run they are also ingested.
+/// demonstrations (`[learner] demonstration_capacity`, which labels share). On a fresh run
+/// they are also ingested.
 pub fn play(trainer: &mut Trainer) -> anyhow::Result<()> {
     let episodes = trainer.settings.demonstration_episodes;
     if episodes == 0 {
@@ -41,8 +40,7 @@ pub fn play(trainer: &mut Trainer) -> anyhow::Result<()> {
     let mut rollout =
         Rollout::new(VecEnv::new(Arc::new(config.scenario.clone()), config.actor.envs, seed, true));
     let mut builder = BatchBuilder::new("demonstrations", &rollout);
-    let (agents, obs_dim, act_dim) = trainer.replay.dims();
-    let mut demonstrations = ReplayBuffer::new(trainer.replay.capacity(), agents, obs_dim, act_dim)?;
+    let mut demonstrations = trainer.new_demonstrations()?;
     let fresh = trainer.episodes() == 0 && trainer.inserted() == 0;
     let (mut played, mut seq) = (0u64, 0u64);
     while played < episodes {
@@ -66,4 +64,33 @@ pub fn labelled(batch: &TransitionBatch) -> TransitionBatch {
     let mut labelled = batch.clone();
     labelled.actions = std::mem::take(&mut labelled.labels);
     labelled
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::settings::LearnerSettings;
+    use proto::config::Config;
+
+    fn played(name: &str, learner: &str) -> usize {
+        let toml = format!(
+            "[run]\nepisodes = 10\n[actor]\nenvs = 4\n[learner]\ndemonstration_episodes = 4\n{learner}"
+        );
+        let config = Config::parse(&toml).unwrap();
+        let settings = LearnerSettings::from_config(&config).unwrap();
+        let dir =
+            std::env::temp_dir().join(format!("bodyguard-demonstrations-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut trainer = Trainer::new(config, settings, &dir).unwrap();
+        play(&mut trainer).unwrap();
+        let _ = std::fs::remove_dir_all(&dir);
+        trainer.demonstrations.as_ref().map_or(0, |d| d.len())
+    }
+
+    #[test]
+    fn the_cloning_buffer_keeps_at_most_its_capacity() {
+        // 4 episodes of 25 steps: 100 transitions, all kept by default, the newest 30 with a cap.
+        assert_eq!(played("all", ""), 100);
+        assert_eq!(played("capped", "demonstration_capacity = 30\n"), 30);
+    }
 }

@@ -30,6 +30,10 @@ pub struct LearnerSettings {
     pub demonstration_episodes: u64,
     /// The scripted team that demonstrates. (default: "shield")
     pub demonstration_policy: String,
+    /// Transitions the cloning buffer keeps (demonstrations, then labels, the oldest
+    /// overwritten first); 0: as many as the replay buffer. Smaller keeps the cloning on the
+    /// states the current team visits. (default: 0)
+    pub demonstration_capacity: usize,
 }
 
 impl Default for LearnerSettings {
@@ -45,6 +49,7 @@ impl Default for LearnerSettings {
             log_every_episodes: 100,
             demonstration_episodes: 0,
             demonstration_policy: "shield".into(),
+            demonstration_capacity: 0,
         }
     }
 }

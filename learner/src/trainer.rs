@@ -139,10 +139,7 @@ impl Trainer {
         if !batch.labels.is_empty() {
             let demonstrations = match self.demonstrations.take() {
                 Some(d) => d,
-                None => {
-                    let (agents, obs_dim, act_dim) = self.replay.dims();
-                    ReplayBuffer::new(self.replay.capacity(), agents, obs_dim, act_dim)?
-                }
+                None => self.new_demonstrations()?,
             };
             self.demonstrations
                 .insert(demonstrations)
@@ -150,6 +147,16 @@ impl Trainer {
         }
         let counters = self.counters();
         self.log.record(&batch.episodes, counters)
+    }
+
+    /// An empty buffer for the cloning term (`[learner] demonstration_capacity`).
+    pub(crate) fn new_demonstrations(&self) -> anyhow::Result<ReplayBuffer> {
+        let (agents, obs_dim, act_dim) = self.replay.dims();
+        let capacity = match self.settings.demonstration_capacity {
+            0 => self.replay.capacity(),
+            n => n,
+        };
+        ReplayBuffer::new(capacity, agents, obs_dim, act_dim)
     }
 
     /// Plays the configured demonstrations (`demonstrations::play`); call once, before training.
