@@ -149,7 +149,9 @@ pub struct MaddpgConfig {
     pub cloning_pretrain_lr: f64,
     /// Each cloning minibatch is spread over the square's eight symmetries (quarter turns and
     /// mirrors of the whole scene, `symmetry.rs`): `shield` decides from relative geometry, so
-    /// a turned demonstration is as true as the original. (default: false)
+    /// a turned demonstration is as true as the original (not so for `circle`, whose fixed
+    /// formation does not turn). On `configs/mall.toml` it gained nothing over twelve seeds
+    /// and one seed collapsed (docs/results/notes.md, hypothesis 7). (default: false)
     pub cloning_symmetries: bool,
     /// The policy a run delivers (`policy.bin`) is the target actors, the Polyak average of
     /// the online ones over roughly the last 1/τ rounds, instead of the online actors of the

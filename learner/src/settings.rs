@@ -32,7 +32,8 @@ pub struct LearnerSettings {
     pub demonstration_policy: String,
     /// Transitions the cloning buffer keeps (demonstrations, then labels, the oldest
     /// overwritten first); 0: as many as the replay buffer. Smaller keeps the cloning on the
-    /// states the current team visits. (default: 0)
+    /// states the current team visits; on `configs/mall.toml` 100,000 and 50,000 measured
+    /// worse or the same (docs/results/notes.md, after hypothesis 6). (default: 0)
     pub demonstration_capacity: usize,
 }
 
