@@ -3,7 +3,7 @@
 //! on the same episodes.
 
 use crate::behaviour::{self, EpisodeBehaviour};
-use crate::policy::PolicySpec;
+use crate::policy::{Policy, PolicySpec};
 use crate::progress::Progress;
 use crate::rng::mix;
 use crate::rollout::Rollout;
@@ -186,14 +186,8 @@ pub fn teacher_gap(
     episodes: u64,
     seed: u64,
 ) -> anyhow::Result<MetricSummary> {
-    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-    let scenario = Arc::new(config.scenario.clone());
-    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
-        .with_episode_limit(episodes);
-    let act_dim = envs.act_dim();
-    let mut rollout = Rollout::new(envs);
-    // The same streams as `play`, so the episodes are the ones `evaluate` scores.
-    let mut acting = policy.build(config, mix(seed, u64::MAX))?;
+    let (mut rollout, mut acting) = episodes_of(config, policy, episodes, seed)?;
+    let act_dim = rollout.envs().act_dim();
     let mut asked = teacher.build(config, mix(seed, u64::MAX))?;
     let mut proposed = vec![0f32; rollout.actions().len()];
     let (mut sums, mut counts) = (vec![0f64; rollout.envs().len()], vec![0u64; rollout.envs().len()]);
@@ -218,6 +212,21 @@ pub fn teacher_gap(
         }
     }
     Ok(MetricSummary::of(&gaps))
+}
+
+/// Episodes `0..episodes` of `seed` ready to play, and `policy` built on its evaluation
+/// stream: every evaluation starts here, so they all score the same episodes.
+fn episodes_of(
+    config: &Config,
+    policy: &PolicySpec,
+    episodes: u64,
+    seed: u64,
+) -> anyhow::Result<(Rollout, Box<dyn Policy>)> {
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    let scenario = Arc::new(config.scenario.clone());
+    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
+        .with_episode_limit(episodes);
+    Ok((Rollout::new(envs), policy.build(config, mix(seed, u64::MAX))?))
 }
 
 /// The figures of episodes `0..episodes` of `seed`, in episode order.
@@ -251,13 +260,8 @@ fn play(
     show_progress: bool,
     measure: bool,
 ) -> anyhow::Result<Vec<(EpisodeStats, EpisodeBehaviour)>> {
-    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-    let scenario = Arc::new(config.scenario.clone());
-    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
-        .with_episode_limit(episodes);
-    let mut current = vec![EpisodeBehaviour::default(); envs.len()];
-    let mut rollout = Rollout::new(envs);
-    let mut acting = policy.build(config, mix(seed, u64::MAX))?;
+    let (mut rollout, mut acting) = episodes_of(config, policy, episodes, seed)?;
+    let mut current = vec![EpisodeBehaviour::default(); rollout.envs().len()];
     let mut finished: Vec<(u64, EpisodeStats, EpisodeBehaviour)> = Vec::with_capacity(episodes as usize);
     let mut progress =
         show_progress.then(|| Progress::new(&format!("eval {}", policy.name()), episodes, "episodes"));
