@@ -7,6 +7,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod critic_check;
 pub mod demonstrations;
+pub mod denormals;
 pub mod distributed;
 pub mod experiment;
 pub mod in_process;
