@@ -213,7 +213,7 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
                     None => {
                         let rng = exploration_seed.take().expect("first weights");
                         let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
-                        policy = Some(MlpPolicy::new(&w, &scenario, exploration)?);
+                        policy = Some(MlpPolicy::new(&w, &scenario, &config.policy, exploration)?);
                     }
                 }
                 policy_from = Some(update.incarnation);

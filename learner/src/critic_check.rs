@@ -128,7 +128,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticC
     let mut rollout = Rollout::new(envs);
     let rng = Rng::seed_from_u64(mix(seed, 0xc1_7c));
     let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
-    let mut policy = MlpPolicy::new(&learner.export_trained(0), &scenario, exploration)?;
+    let mut policy = MlpPolicy::new(&learner.export_trained(0), &scenario, &config.policy, exploration)?;
     let mut open: Vec<Vec<Step>> = (0..rollout.envs().len()).map(|_| Vec::new()).collect();
     let mut played: Vec<Vec<Step>> = Vec::new();
     let mut teachers: Vec<Box<dyn actor::policy::Policy>> =

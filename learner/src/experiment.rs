@@ -58,6 +58,11 @@ pub struct Plan {
 /// that make it, `table.key` (keys that only make sense together are one lever). An ablation
 /// removes the lever's keys, which puts them back to the reference defaults.
 pub const LEVERS: &[(&str, &[&str])] = &[
+    ("residual on shield's advice", &["policy.residual", "maddpg.cloning_movement_weight"]),
+    (
+        "shield's advice",
+        &["scenario.observation.shield_advice", "policy.residual", "maddpg.cloning_movement_weight"],
+    ),
     (
         "imitation of shield",
         &[
@@ -85,16 +90,20 @@ pub const LEVERS: &[(&str, &[&str])] = &[
     ("target step", &["maddpg.tau"]),
 ];
 
-/// `config` as a TOML document, `table.key` removed where present; `None` if none of `keys`
-/// is set in `config`, so the ablation would train the best learner again.
+/// `config` as a TOML document, each `table.key` (or `table.subtable.key`) removed where
+/// present; `None` if none of `keys` is set in `config`, so the ablation would train the best
+/// learner again.
 fn without_keys(config: &Config, keys: &[&str]) -> anyhow::Result<Option<Config>> {
     let mut doc = toml::Value::try_from(config)?;
     let defaults = toml::Value::try_from(Config::default())?;
     let mut removed = false;
     for key in keys {
-        let (table, name) = key.split_once('.').expect("LEVERS keys are table.key");
-        let default = defaults.get(table).and_then(|t| t.get(name));
-        if let Some(t) = doc.get_mut(table).and_then(toml::Value::as_table_mut) {
+        let path: Vec<&str> = key.split('.').collect();
+        let (&name, tables) =
+            path.split_last().filter(|(_, t)| !t.is_empty()).expect("LEVERS keys are table.key");
+        let default = tables.iter().try_fold(&defaults, |v, t| v.get(t)).and_then(|t| t.get(name));
+        let table = tables.iter().try_fold(&mut doc, |v, t| v.get_mut(t));
+        if let Some(t) = table.and_then(toml::Value::as_table_mut) {
             if t.get(name).is_some_and(|v| Some(v) != default) {
                 removed = true;
             }
@@ -261,7 +270,7 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
     if plan.ablations {
         for (lever, keys) in LEVERS {
             let Some(config) = without_keys(&with_critic(base, "global"), keys)? else { continue };
-            MaddpgConfig::from_config(&config)?;
+            MaddpgConfig::from_config(&config)?.validate_for(&config.scenario)?;
             LearnerSettings::from_config(&config)?;
             let name = format!("maddpg without {lever}");
             let what = format!("`{}` back to the reference", keys.join("`, `"));
@@ -274,7 +283,10 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
             let mut config = with_critic(base, "global");
             let what = format!("`{key} = {value}` added");
             config.maddpg.insert(key.into(), value);
-            MaddpgConfig::from_config(&config)?;
+            if MaddpgConfig::from_config(&config)?.validate_for(&config.scenario).is_err() {
+                // A lever this learner cannot take (symmetries do not turn shield's advice).
+                continue;
+            }
             arms.push(arm(
                 &format!("maddpg with {lever}"),
                 Role::Ablation,
@@ -283,6 +295,12 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
                 RGBColor(127, 127, 127),
             ));
         }
+    }
+    // Every arm must be trainable before the first of an hour's runs starts, not at its own.
+    for arm in &arms {
+        MaddpgConfig::from_config(&arm.config)?
+            .validate_for(&arm.config.scenario)
+            .map_err(|e| anyhow::anyhow!("arm {}: {e}", arm.name))?;
     }
     Ok(arms)
 }
@@ -383,4 +401,30 @@ pub(crate) fn mean_log(runs: &[Run]) -> Vec<LogRow> {
             }
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every lever of `configs/mall.toml` that it sets comes off as a config the learner
+    /// accepts, nested keys included: without shield's advice the scenario no longer observes it
+    /// and the policy is no longer residual.
+    #[test]
+    fn every_lever_of_the_papers_config_comes_off_cleanly() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/mall.toml");
+        let base = Config::load(std::path::Path::new(path)).unwrap();
+        let mut removed = 0;
+        for (lever, keys) in LEVERS {
+            let Some(config) = without_keys(&base, keys).unwrap() else { continue };
+            config.validate().unwrap_or_else(|e| panic!("without {lever}: {e}"));
+            MaddpgConfig::from_config(&config).unwrap_or_else(|e| panic!("without {lever}: {e}"));
+            removed += 1;
+        }
+        assert!(removed >= 5, "only {removed} levers are set in configs/mall.toml");
+        let plain = without_keys(&base, &["scenario.observation.shield_advice", "policy.residual"]).unwrap();
+        let plain = plain.expect("configs/mall.toml observes shield's advice");
+        assert!(!plain.scenario.observation.shield_advice && !plain.policy.residual);
+        assert_eq!(plain.scenario.obs_dim(), base.scenario.obs_dim() - 2);
+    }
 }

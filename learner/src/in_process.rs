@@ -26,7 +26,7 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
     let mut rollout = Rollout::new(envs);
     let rng = Rng::seed_from_u64(mix(seed, 1 + trainer.rounds()));
     let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
-    let mut policy = MlpPolicy::new(&trainer.export(), &scenario, exploration)?;
+    let mut policy = MlpPolicy::new(&trainer.export(), &scenario, &config.policy, exploration)?;
     let mut builder = BatchBuilder::new("in-process", &rollout);
     let mut labeller = Labeller::from_config(&config, rollout.envs(), mix(seed, 0x1a_be1))?;
     let target = config.run.episodes;

@@ -63,6 +63,10 @@ pub struct MaddpgConfig {
     /// (default: [64, 64], the reference's `num_units`)
     #[serde(skip)]
     pub actor_hidden: Vec<usize>,
+    /// A residual actor: its movement is the observation's `shield_advice` plus the network's.
+    /// Not a `[maddpg]` key either: it is `[policy] residual`, which actors share. (default: false)
+    #[serde(skip)]
+    pub residual: bool,
     /// Critic hidden widths. (default: [64, 64])
     pub critic_hidden: Vec<usize>,
     /// Adam learning rate of actors and critics. (default: 0.01)
@@ -137,6 +141,12 @@ pub struct MaddpgConfig {
     /// the critic then judges from there (learning from demonstrations, Nair et al. 2018).
     /// (default: 0)
     pub cloning_weight: f64,
+    /// The cloning term's weight on the movement, relative to the utterance's (1 = both at
+    /// `cloning_weight`). A residual actor (`[policy] residual`) that clones its movement adds
+    /// nothing to `shield`; at 0 its movement is the policy gradient's alone while its
+    /// utterance still learns shield's silence, which the speaking penalty (0.01 a step) is too
+    /// faint a signal to teach. (default: 1)
+    pub cloning_movement_weight: f64,
     /// Demonstrations per cloning minibatch. Smaller is cheaper and clones worse: on
     /// `configs/mall.toml`, 256 cost 0.09 of return against 1024 (seeds 1, 2). (default: 1024)
     pub cloning_batch_size: usize,
@@ -168,6 +178,7 @@ impl Default for MaddpgConfig {
         Self {
             critic: CriticKind::Global,
             actor_hidden: vec![64, 64],
+            residual: false,
             critic_hidden: vec![64, 64],
             lr: 0.01,
             adam_betas: [0.9, 0.999],
@@ -194,6 +205,7 @@ impl Default for MaddpgConfig {
             cloning_decay_rounds: 0,
             cloning_pretrain_rounds: 0,
             cloning_pretrain_lr: 0.001,
+            cloning_movement_weight: 1.0,
             cloning_symmetries: false,
             export_target_actor: false,
         }
@@ -207,8 +219,22 @@ impl MaddpgConfig {
             .try_into()
             .map_err(|e: toml::de::Error| anyhow!("[maddpg]: {}", e.message().trim().replace('\n', " ")))?;
         hp.actor_hidden = config.policy.hidden.clone();
+        hp.residual = config.policy.residual;
         hp.validate()?;
         Ok(hp)
+    }
+
+    /// What `validate` cannot check alone: the keys that need something of the scenario.
+    pub fn validate_for(&self, scenario: &Scenario) -> anyhow::Result<()> {
+        ensure!(
+            scenario.observation.shield_advice || !self.residual,
+            "a residual actor needs [scenario.observation] shield_advice"
+        );
+        ensure!(
+            !(self.cloning_symmetries && scenario.observation.shield_advice),
+            "maddpg.cloning_symmetries does not turn the shield_advice columns: use one or the other"
+        );
+        Ok(())
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -227,6 +253,7 @@ impl MaddpgConfig {
             ("train_ring_weight", self.train_ring_weight),
             ("train_blocking_weight", self.train_blocking_weight),
             ("cloning_weight", self.cloning_weight),
+            ("cloning_movement_weight", self.cloning_movement_weight),
         ] {
             ensure!(v.is_finite() && v >= 0.0, "maddpg.{key} must be zero or positive, got {v}");
         }
@@ -314,6 +341,8 @@ pub struct Maddpg {
     cloning_projection: Tensor,
     /// With `cloning_symmetries`.
     symmetries: Option<Symmetries>,
+    /// With `residual`: the observation column of the advice the actors' movement adds to.
+    advice_at: Option<i64>,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
@@ -335,6 +364,8 @@ impl Maddpg {
             scenario.bodyguards > 0 && scenario.act_dim() > MOVE_CHOICES,
             "the scenario has no bodyguards to train"
         );
+        hp.validate_for(scenario)?;
+        let advice_at = scenario.shield_advice_offset().filter(|_| hp.residual).map(|at| at as i64);
         crate::alloc::keep_freed_memory();
         let (agents, obs_dim, act_dim) = (scenario.bodyguards, scenario.obs_dim(), scenario.act_dim());
         let mut init = Xoshiro256PlusPlus::seed_from_u64(actor::rng::mix_str(seed, "learner/init"));
@@ -357,8 +388,9 @@ impl Maddpg {
             action_groups: vec![MOVE_CHOICES as i64, (act_dim - MOVE_CHOICES) as i64],
             reward: scenario.reward.clone(),
             geometry: ThreatGeometry::new(scenario),
-            cloning_projection: cloning_projection(act_dim, device),
+            cloning_projection: cloning_projection(act_dim, hp.cloning_movement_weight, device),
             symmetries: hp.cloning_symmetries.then(|| Symmetries::new(scenario, device)),
+            advice_at,
             device,
             actors,
             critics,
@@ -503,7 +535,8 @@ impl Maddpg {
         let next_obs = st.per_agent(&batch.next_obs);
         let next_logits =
             forward(&self.actors.target_views, vec![Input::Own(next_obs.shallow_clone())], &st).out;
-        let next_act = self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0)));
+        let next_act =
+            self.plus_advice(self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0))), &next_obs);
         let next_inputs =
             || vec![view.input(&st, Some(&batch.next_obs), &next_obs), view.input(&st, None, &next_act)];
         let mut next_q = forward(&self.critics.target_views, next_inputs(), &st).out;
@@ -536,11 +569,13 @@ impl Maddpg {
         }
         timings.critic_step = lap();
 
-        // Actor: a_i = gumbel_softmax(actor_i(o_i)), the other agents' actions from the batch;
+        // Actor: a_i = gumbel_softmax(actor_i(o_i)) (plus the advice, residual; a constant, so
+        // the backward below is the same), the other agents' actions from the batch;
         // minimise −mean(Q_i(o, a_1..a_i..a_N)) + logits_l2·mean(logits_i²), on the updated critic.
         let actor_pass = forward(&self.actors.views, vec![Input::Own(obs.shallow_clone())], &st);
         let logits = &actor_pass.out;
-        let own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
+        let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
+        let own = self.plus_advice(soft_own.shallow_clone(), &obs);
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
         let (inputs, own_input) = match hp.critic {
             // Q_i's first layer on (…, a_i, …) is its first layer on the batch's joint action
@@ -564,7 +599,7 @@ impl Maddpg {
         let d_q = q_pass.out.full_like(-1.0 / b as f64);
         let d_own = backward(&critic_params, &q_pass, d_q, &st, false, Some(own_input)).1.expect("asked for");
         let d_logits =
-            self.gumbel_softmax_backward(&own, &d_own) + logits * (2.0 * hp.logits_l2 / (b * u) as f64);
+            self.gumbel_softmax_backward(&soft_own, &d_own) + logits * (2.0 * hp.logits_l2 / (b * u) as f64);
         let (mut grads, _) = backward(&self.actors.views, &actor_pass, d_logits, &st, true, None);
         let mut cloning_loss = Tensor::zeros([a], (Kind::Float, self.device));
         if let Some(demo) = demo.filter(|_| self.cloning_weight() > 0.0) {
@@ -619,6 +654,11 @@ impl Maddpg {
         let spread = self.symmetries.as_ref().map(|s| s.spread(demo));
         let (obs, act) = spread.as_ref().map_or((&demo.obs, &demo.act), |(o, a)| (o, a));
         let (obs, target) = (st.per_agent(obs), st.per_agent(act));
+        // A residual actor's own part is what the demonstration adds to the advice.
+        let target = match self.advice(&obs) {
+            Some(advice) => target - advice,
+            None => target,
+        };
         let pass = forward(&self.actors.views, vec![Input::Own(obs)], st);
         let soft = self.softmax_groups(&pass.out, 1.0);
         let projection = &self.cloning_projection;
@@ -627,6 +667,25 @@ impl Maddpg {
         let d_soft = projection.transpose(0, 1).matmul(&error) * (2.0 * weight / b as f64);
         let d_logits = self.softmax_backward(&soft, &d_soft, 1.0);
         (backward(&self.actors.views, &pass, d_logits, st, true, None).0, loss)
+    }
+
+    /// With `residual`: the advice in `obs` (per agent, `[S·A, obs_dim, B/S]`) as an action
+    /// of the same layout, `(1 − |x| − |y|, x⁺, x⁻, y⁺, y⁻)` then no utterance, as actors add it.
+    fn advice(&self, obs: &Tensor) -> Option<Tensor> {
+        let at = self.advice_at?;
+        let (x, y) = (obs.narrow(1, at, 1), obs.narrow(1, at + 1, 1));
+        let stay = 1.0 - x.abs() - y.abs();
+        let silence = obs.narrow(1, 0, self.act_dim as i64 - MOVE_CHOICES as i64).zeros_like();
+        Some(Tensor::cat(&[stay, x.relu(), (-&x).relu(), y.relu(), (-&y).relu(), silence], 1))
+    }
+
+    /// `soft` (an actor's soft one-hot, per agent) as the action it makes from `obs`: itself,
+    /// or with `residual` plus the advice.
+    fn plus_advice(&self, soft: Tensor, obs: &Tensor) -> Tensor {
+        match self.advice(obs) {
+            Some(advice) => soft + advice,
+            None => soft,
+        }
     }
 
     /// This round's learning rate (`lr_decay_rounds`).
@@ -793,13 +852,15 @@ pub(crate) fn reward_terms(batch: &Batch, reward: &Reward) -> (Tensor, Tensor, T
 
 /// `[2 + dim_c, act_dim]`: an action's movement as the force it makes (`(a1 − a2, a3 − a4)`,
 /// as the world applies it), and its utterance as it is.
-fn cloning_projection(act_dim: usize, device: Device) -> Tensor {
+fn cloning_projection(act_dim: usize, movement_weight: f64, device: Device) -> Tensor {
     let rows = 2 + act_dim - MOVE_CHOICES;
     let mut p = vec![0f32; rows * act_dim];
-    p[1] = 1.0;
-    p[2] = -1.0;
-    p[act_dim + 3] = 1.0;
-    p[act_dim + 4] = -1.0;
+    // The loss squares each row: its weight enters as its square root.
+    let m = movement_weight.sqrt() as f32;
+    p[1] = m;
+    p[2] = -m;
+    p[act_dim + 3] = m;
+    p[act_dim + 4] = -m;
     for k in 0..act_dim - MOVE_CHOICES {
         p[(2 + k) * act_dim + MOVE_CHOICES + k] = 1.0;
     }

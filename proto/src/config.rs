@@ -264,11 +264,16 @@ pub struct Observation {
     /// infer them from positions. (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub threat_features: bool,
+    /// Ours, not the paper's: also give each bodyguard the movement `shield` (the strongest
+    /// hand-written team) would make in its place, as the force `(x, y)` in units of the
+    /// largest, `|x| + |y| ≤ 1` (2 values, last). What `[policy] residual` adds to. (default: false)
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub shield_advice: bool,
 }
 
 impl Default for Observation {
     fn default() -> Self {
-        Self { nearest_bystanders: 10, threat_features: false }
+        Self { nearest_bystanders: 10, threat_features: false, shield_advice: false }
     }
 }
 
@@ -315,11 +320,17 @@ impl Default for Reward {
 pub struct PolicyShape {
     /// Hidden layer widths of `obs → … → action logits`, ReLU between. (default: [64, 64], MADDPG)
     pub hidden: Vec<usize>,
+    /// Ours: a residual policy (Silver et al. 2018, "Residual policy learning"). A bodyguard's
+    /// movement is the observation's `shield_advice` plus the network's own movement, so the
+    /// network learns corrections to `shield` rather than a team from scratch; its utterance is
+    /// the network's alone. Needs `[scenario.observation] shield_advice`. (default: false)
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub residual: bool,
 }
 
 impl Default for PolicyShape {
     fn default() -> Self {
-        Self { hidden: vec![64, 64] }
+        Self { hidden: vec![64, 64], residual: false }
     }
 }
 
@@ -358,7 +369,17 @@ impl Scenario {
         let others = self.bodyguards.saturating_sub(1);
         let threat =
             if self.observation.threat_features { 2 * self.observation.nearest_bystanders } else { 0 };
-        8 + 2 * others + 4 * self.observation.nearest_bystanders + others * self.bodyguard.dim_c + threat
+        let advice = if self.observation.shield_advice { 2 } else { 0 };
+        8 + 2 * others
+            + 4 * self.observation.nearest_bystanders
+            + others * self.bodyguard.dim_c
+            + threat
+            + advice
+    }
+
+    /// Where `shield_advice` sits in a bodyguard's observation (its last two values), if observed.
+    pub fn shield_advice_offset(&self) -> Option<usize> {
+        self.observation.shield_advice.then(|| self.obs_dim() - 2)
     }
 
     /// Action length of one bodyguard: movement then utterance.
@@ -496,6 +517,11 @@ impl Config {
                 self.policy.hidden
             )));
         }
+        if self.policy.residual && !self.scenario.observation.shield_advice {
+            return Err(invalid(
+                "policy.residual adds to shield's advice: set scenario.observation.shield_advice = true",
+            ));
+        }
         if self.run.episodes == 0 {
             return Err(invalid("run.episodes must be at least 1"));
         }
@@ -593,5 +619,16 @@ mod tests {
             .unwrap();
         assert_eq!(a.fingerprint(), b.fingerprint());
         assert_ne!(a.fingerprint(), c.fingerprint());
+    }
+
+    #[test]
+    fn a_residual_policy_needs_the_advice_it_adds_to() {
+        let err = Config::parse("[policy]\nresidual = true\n").unwrap_err();
+        assert!(err.to_string().contains("shield_advice"), "{err}");
+        let c = Config::parse("[policy]\nresidual = true\n[scenario.observation]\nshield_advice = true\n")
+            .unwrap();
+        assert_eq!(c.scenario.obs_dim(), Config::default().scenario.obs_dim() + 2);
+        assert_eq!(c.scenario.shield_advice_offset(), Some(c.scenario.obs_dim() - 2));
+        assert_ne!(c.fingerprint(), Config::default().fingerprint());
     }
 }

@@ -1,13 +1,16 @@
 //! The learned policy in plain Rust (nalgebra, no libtorch): every bodyguard's MLP applied to
 //! all envs at once as one matrix product per layer, then Gumbel-softmax exploration or the
-//! noiseless softmax of evaluation, separately over movement and utterance (SPEC §3.4).
+//! noiseless softmax of evaluation, separately over movement and utterance (SPEC §3.4). A
+//! residual policy (`[policy] residual`) then adds the observation's `shield_advice` to the
+//! movement.
 
+use super::scripted::write_movement;
 use super::{gumbel, softmax_in_place, Policy};
 use crate::rng::Rng;
 use crate::vec_env::VecEnv;
 use anyhow::Context as _;
 use nalgebra::{DMatrix, DVector};
-use proto::config::{Config, Scenario, MOVE_CHOICES};
+use proto::config::{Config, PolicyShape, Scenario, MOVE_CHOICES};
 use proto::wire::PolicyWeights;
 use std::path::Path;
 
@@ -32,24 +35,34 @@ pub struct MlpPolicy {
     exploration: Exploration,
     obs_dim: usize,
     act_dim: usize,
+    /// With `[policy] residual`: where the observation holds the advice the movement adds to.
+    advice_at: Option<usize>,
     /// Per layer, the activations of one agent over all envs (`width × envs`), reused.
     activations: Vec<DMatrix<f32>>,
     logits: Vec<f32>,
 }
 
 impl MlpPolicy {
-    /// A policy from exported weights, which must fit `scenario`'s observation and action sizes.
+    /// A policy from exported weights, which must fit `scenario`'s observation and action sizes,
+    /// acting as `shape` says (residual or not).
     pub fn new(
         weights: &PolicyWeights,
         scenario: &Scenario,
+        shape: &PolicyShape,
         exploration: Exploration,
     ) -> anyhow::Result<MlpPolicy> {
+        let advice_at = scenario.shield_advice_offset().filter(|_| shape.residual);
+        anyhow::ensure!(
+            advice_at.is_some() || !shape.residual,
+            "a residual policy needs [scenario.observation] shield_advice"
+        );
         let mut policy = MlpPolicy {
             agents: Vec::new(),
             version: 0,
             exploration,
             obs_dim: scenario.obs_dim(),
             act_dim: scenario.act_dim(),
+            advice_at,
             activations: Vec::new(),
             logits: Vec::new(),
         };
@@ -130,15 +143,21 @@ impl MlpPolicy {
 
 impl Policy for MlpPolicy {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
-        self.forward(envs.observations());
+        let obs = envs.observations();
+        self.forward(obs);
         actions.copy_from_slice(&self.logits);
-        for a in actions.chunks_exact_mut(self.act_dim) {
+        let mut advice = [0.0; MOVE_CHOICES];
+        for (a, o) in actions.chunks_exact_mut(self.act_dim).zip(obs.chunks_exact(self.obs_dim)) {
             if let Exploration::Gumbel { rng, scale } = &mut self.exploration {
                 a.iter_mut().for_each(|x| *x += *scale * gumbel(rng));
             }
             let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
             softmax_in_place(movement);
             softmax_in_place(utterance);
+            if let Some(at) = self.advice_at {
+                write_movement(o[at], o[at + 1], &mut advice);
+                movement.iter_mut().zip(&advice).for_each(|(m, a)| *m += a);
+            }
         }
     }
 }
@@ -192,7 +211,8 @@ mod tests {
         let scenario = Scenario::default();
         let widths = [60, 64, 64, 9];
         let weights = random_weights(3, &widths, 5);
-        let mut policy = MlpPolicy::new(&weights, &scenario, Exploration::Greedy).unwrap();
+        let mut policy =
+            MlpPolicy::new(&weights, &scenario, &PolicyShape::default(), Exploration::Greedy).unwrap();
         let mut rng = Rng::seed_from_u64(9);
         let envs = 7;
         let obs: Vec<f32> = (0..envs * 3 * 60).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -221,10 +241,55 @@ mod tests {
         }
     }
 
+    /// A residual policy whose network adds nothing (equal logits: a uniform movement, whose
+    /// force is zero) moves exactly as `shield` does, over the states of real rollouts: the
+    /// observation's advice is shield's movement, and the policy adds it as shield writes it.
+    #[test]
+    fn a_residual_policy_that_adds_nothing_is_shield() {
+        use crate::policy::shield::Shield;
+        use crate::rollout::Rollout;
+        use crate::vec_env::VecEnv;
+        let mut config = Config::default();
+        config.scenario.observation.shield_advice = true;
+        config.policy.residual = true;
+        let s = &config.scenario;
+        let (obs_dim, act_dim) = (s.obs_dim(), s.act_dim());
+        let mut weights = random_weights(3, &[obs_dim, 16, act_dim], 3);
+        for agent in &mut weights.agents {
+            let last = agent.layers.last_mut().unwrap();
+            last.weight.0.fill(0.0);
+            last.bias.0.fill(0.0);
+        }
+        let mut residual = MlpPolicy::new(&weights, s, &config.policy, Exploration::Greedy).unwrap();
+        let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::new(s.clone()), 4, 11, true));
+        let (mut theirs, mut ours) = (vec![0.0; 4 * 3 * act_dim], vec![0.0; 4 * 3 * act_dim]);
+        let mut moved = 0.0f32;
+        for _ in 0..60 {
+            Shield::default().act(rollout.envs(), &mut theirs);
+            residual.act(rollout.envs(), &mut ours);
+            for (t, o) in theirs.chunks_exact(act_dim).zip(ours.chunks_exact(act_dim)) {
+                let force = |a: &[f32]| [a[1] - a[2], a[3] - a[4]];
+                let (t, o) = (force(t), force(o));
+                assert!((t[0] - o[0]).abs() < 1e-6 && (t[1] - o[1]).abs() < 1e-6, "{t:?} vs {o:?}");
+                moved += t[0].abs() + t[1].abs();
+            }
+            rollout.step(&mut Shield::default());
+        }
+        assert!(moved > 10.0, "shield hardly moved ({moved}): the test would prove nothing");
+    }
+
+    #[test]
+    fn a_residual_policy_without_advice_is_refused() {
+        let scenario = Scenario::default();
+        let shape = PolicyShape { residual: true, ..PolicyShape::default() };
+        let weights = random_weights(3, &[60, 8, 9], 1);
+        assert!(MlpPolicy::new(&weights, &scenario, &shape, Exploration::Greedy).is_err());
+    }
+
     #[test]
     fn weights_of_the_wrong_shape_are_refused() {
         let scenario = Scenario::default();
         let weights = random_weights(3, &[59, 64, 9], 1);
-        assert!(MlpPolicy::new(&weights, &scenario, Exploration::Greedy).is_err());
+        assert!(MlpPolicy::new(&weights, &scenario, &PolicyShape::default(), Exploration::Greedy).is_err());
     }
 }

@@ -100,7 +100,7 @@ impl PolicySpec {
                 } else {
                     mlp::Exploration::Greedy
                 };
-                Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, exploration)?)
+                Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, &config.policy, exploration)?)
             }
         })
     }

@@ -112,13 +112,28 @@ impl Policy for Shield {
             plan.make(&Scene::of(world), s, tuning);
             for (force, a) in plan.forces.iter().zip(out.chunks_exact_mut(act_dim)) {
                 let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
-                let (fx, fy) = (force.x / s.physics.sensitivity, force.y / s.physics.sensitivity);
-                let scale = (fx.abs() + fy.abs()).max(1.0);
-                write_movement(fx / scale, fy / scale, movement);
+                let [x, y] = movement_of(*force, s);
+                write_movement(x, y, movement);
                 silent(utterance);
             }
         });
     }
+}
+
+/// The movement that asks for `force`, in units of the largest (`|x| + |y| ≤ 1`, the most a
+/// soft one-hot movement can say): what `shield` writes, and the observation's `shield_advice`.
+pub fn movement_of(force: Vec2, s: &Scenario) -> [f32; 2] {
+    let (fx, fy) = (force.x / s.physics.sensitivity, force.y / s.physics.sensitivity);
+    let scale = (fx.abs() + fy.abs()).max(1.0);
+    [fx / scale, fy / scale]
+}
+
+/// Every bodyguard's `shield` movement in `world` (`movement_of` its plan's forces), into `out`.
+pub fn advise(world: &World, plan: &mut Plan, out: &mut Vec<[f32; 2]>) {
+    let s = world.scenario();
+    plan.make(&Scene::of(world), s, &Tuning::default());
+    out.clear();
+    out.extend(plan.forces.iter().map(|&f| movement_of(f, s)));
 }
 
 /// A threatening bystander as `shield` weighs it: the angle around the VIP at which a

@@ -125,6 +125,10 @@ pub struct World {
     crowd_order: observe::CrowdOrder,
     crowd: Vec<[f32; 4]>,
     crowd_threat: Vec<[f32; 2]>,
+    /// Per bodyguard, `shield`'s movement in its place, when the scenario observes it (with
+    /// the plan that made it, whose buffers are reused).
+    advice: Vec<[f32; 2]>,
+    advice_plan: crate::policy::shield::Plan,
     /// Stage 0's close pairs, for this step's positions.
     near: proximity::Proximity,
     intents: Vec<Intent>,
@@ -172,6 +176,8 @@ impl World {
             crowd_order: observe::CrowdOrder::default(),
             crowd: Vec::with_capacity(nb),
             crowd_threat: Vec::with_capacity(nb),
+            advice: Vec::with_capacity(ng),
+            advice_plan: Default::default(),
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
             encounters: vec![Encounter::default(); n],
@@ -442,6 +448,13 @@ impl World {
     }
 
     fn write_observations(&mut self, out: &mut [f32]) {
+        self.advice.clear();
+        if self.scenario.observation.shield_advice && self.guards_present {
+            let (mut plan, mut advice) =
+                (std::mem::take(&mut self.advice_plan), std::mem::take(&mut self.advice));
+            crate::policy::shield::advise(self, &mut plan, &mut advice);
+            (self.advice_plan, self.advice) = (plan, advice);
+        }
         let s = &self.scenario;
         let nb = s.bystanders;
         self.crowd_order.update(self.pos[0], &self.pos[1..=nb]);
@@ -473,8 +486,11 @@ impl World {
             crowd_threat: &self.crowd_threat,
         };
         let dim = s.obs_dim();
-        for i in 0..s.bodyguards {
-            observe::observe(&inputs, i, &mut out[i * dim..(i + 1) * dim]);
+        let advised = if s.observation.shield_advice { 2 } else { 0 };
+        for (i, row) in out.chunks_exact_mut(dim).take(s.bodyguards).enumerate() {
+            let (seen, advice) = row.split_at_mut(dim - advised);
+            observe::observe(&inputs, i, seen);
+            advice.copy_from_slice(&self.advice.get(i).unwrap_or(&[0.0; 2])[..advised]);
         }
     }
 

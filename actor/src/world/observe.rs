@@ -12,6 +12,7 @@
 //! | … | the K bystanders nearest the VIP, nearest first: position − own, then velocity | 4·K [40] |
 //! | … | each other bodyguard's last utterance, in index order | dim_c·(N−1) [8] |
 //! | … | with `threat_features` only: per observed bystander, its threat level and 1 if a bodyguard blocks it | 2·K [0] |
+//! | … | with `shield_advice` only: `shield`'s movement in this bodyguard's place, `(x, y)` with `\|x\| + \|y\| ≤ 1` (written by `World`, not here; 0 for ghost bodyguards) | 2 [0] |
 
 use super::Vec2;
 

@@ -112,9 +112,29 @@ fn adam_step(
 }
 
 /// The reference round, agent by agent.
-fn naive_round(agents: &mut [Agent], batch: &Batch, noise: &[f32], hp: &MaddpgConfig) {
+/// The advice at observation column `at` of `obs` (`[B, obs_dim]`) as an action, written out
+/// as a residual actor adds it: `(1 − |x| − |y|, x⁺, x⁻, y⁺, y⁻)`, then no utterance.
+fn naive_advice(obs: &Tensor, at: i64, u: i64) -> Tensor {
+    let (x, y) = (obs.select(1, at), obs.select(1, at + 1));
+    let zero = x.zeros_like();
+    let mut columns = vec![1.0 - x.abs() - y.abs(), x.relu(), (-&x).relu(), y.relu(), (-&y).relu()];
+    columns.extend((5..u).map(|_| zero.shallow_clone()));
+    Tensor::stack(&columns, 1)
+}
+
+fn naive_round(
+    agents: &mut [Agent],
+    batch: &Batch,
+    noise: &[f32],
+    hp: &MaddpgConfig,
+    advice_at: Option<i64>,
+) {
     let n = agents.len() as i64;
     let (b, u) = (batch.obs.size()[0], batch.act.size()[2]);
+    let plus_advice = |soft: Tensor, obs: &Tensor| match advice_at {
+        Some(at) => soft + naive_advice(obs, at, u),
+        None => soft,
+    };
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
     let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
         CriticKind::Global => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
@@ -125,11 +145,13 @@ fn naive_round(agents: &mut [Agent], batch: &Batch, noise: &[f32], hp: &MaddpgCo
     let next_act: Vec<Tensor> = (0..n)
         .map(|j| {
             tch::no_grad(|| {
-                gumbel_softmax(
-                    &mlp(&agents[j as usize].target_actor, &batch.next_obs.select(1, j)),
+                let next_obs = batch.next_obs.select(1, j);
+                let soft = gumbel_softmax(
+                    &mlp(&agents[j as usize].target_actor, &next_obs),
                     &g.get(0).get(j).transpose(0, 1),
                     hp.gumbel_temperature,
-                )
+                );
+                plus_advice(soft, &next_obs)
             })
         })
         .collect();
@@ -152,6 +174,7 @@ fn naive_round(agents: &mut [Agent], batch: &Batch, noise: &[f32], hp: &MaddpgCo
         let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
         let logits = mlp(&actor, &batch.obs.select(1, i64_));
         let own = gumbel_softmax(&logits, &g.get(1).get(i64_).transpose(0, 1), hp.gumbel_temperature);
+        let own = plus_advice(own, &batch.obs.select(1, i64_));
         let mut act: Vec<Tensor> = batch_act.iter().map(Tensor::shallow_clone).collect();
         act[i] = own;
         let q = mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act));
@@ -176,8 +199,14 @@ fn max_difference(a: &[Tensor], b: &[Tensor]) -> f64 {
 }
 
 fn stacked_matches_naive(critic: CriticKind, slices: i64) {
-    let scenario = paper_scenario();
-    let hp = MaddpgConfig { critic, ..MaddpgConfig::default() };
+    stacked_matches_naive_with(critic, slices, false);
+}
+
+fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool) {
+    let mut scenario = paper_scenario();
+    scenario.observation.shield_advice = residual;
+    let advice_at = scenario.shield_advice_offset().map(|at| at as i64);
+    let hp = MaddpgConfig { critic, residual, ..MaddpgConfig::default() };
     let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     learner.slices = Some(slices);
     let mut agents: Vec<Agent> = (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i)).collect();
@@ -186,7 +215,7 @@ fn stacked_matches_naive(critic: CriticKind, slices: i64) {
         let batch = random_batch(b, &scenario, 100 + round);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 200 + round);
         tch::no_grad(|| learner.update_with_noise(&batch, None, &noise));
-        naive_round(&mut agents, &batch, &noise, &hp);
+        naive_round(&mut agents, &batch, &noise, &hp, advice_at);
     }
     let initial = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     for (i, agent) in agents.iter().enumerate() {
@@ -215,6 +244,18 @@ fn sliced_global_round_equals_naive_per_agent_round() {
     stacked_matches_naive(CriticKind::Global, 2);
 }
 
+/// A residual actor's action is the advice plus its soft one-hot, in the target and in the
+/// policy gradient alike.
+#[test]
+fn residual_global_round_equals_naive_per_agent_round() {
+    stacked_matches_naive_with(CriticKind::Global, 1, true);
+}
+
+#[test]
+fn residual_local_round_equals_naive_per_agent_round() {
+    stacked_matches_naive_with(CriticKind::Local, 2, true);
+}
+
 #[test]
 fn stacked_local_round_equals_naive_per_agent_round() {
     stacked_matches_naive(CriticKind::Local, 2);
@@ -232,6 +273,41 @@ fn random_replay(n: usize, scenario: &Scenario, seed: u64) -> ReplayBuffer {
             .unwrap();
     }
     replay
+}
+
+#[test]
+fn a_residual_learner_needs_the_advice_and_symmetries_do_not_turn_it() {
+    let mut scenario = paper_scenario();
+    let residual = MaddpgConfig { residual: true, ..MaddpgConfig::default() };
+    let err = Maddpg::new(&residual, &scenario, 1, Device::Cpu).err().expect("no advice to add to");
+    assert!(err.to_string().contains("shield_advice"), "{err}");
+    scenario.observation.shield_advice = true;
+    assert!(Maddpg::new(&residual, &scenario, 1, Device::Cpu).is_ok());
+    let turned = MaddpgConfig { cloning_symmetries: true, ..residual };
+    let err = Maddpg::new(&turned, &scenario, 1, Device::Cpu).err().expect("symmetries with advice");
+    assert!(err.to_string().contains("cloning_symmetries"), "{err}");
+}
+
+/// With `cloning_movement_weight` 0 the cloning term compares utterances only: a
+/// demonstration that differs from the actor in its movement alone costs nothing.
+#[test]
+fn cloning_without_movement_weight_compares_the_utterance_only() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { cloning_movement_weight: 0.0, ..MaddpgConfig::default() };
+    let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
+    let b = 16;
+    let mut demo = random_batch(b, &scenario, 3);
+    let st = Stacking::unsliced(scenario.bodyguards as i64, b as i64);
+    let u = scenario.act_dim() as i64;
+    let logits = learner.actor_logits(&demo.obs);
+    let soft = learner.softmax_groups(&logits.reshape([-1, u]), 1.0).view([b as i64, 3, u]);
+    // The actor's own utterance, and a movement it would never choose.
+    let movement =
+        Tensor::from_slice(&[0.0f32, 1.0, 0.0, 0.0, 0.0]).view([1, 1, 5]).expand([b as i64, 3, 5], false);
+    demo.act = Tensor::cat(&[movement, soft.narrow(2, 5, u - 5)], 2).contiguous();
+    let (_, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, 1.0));
+    let loss = f64::try_from(loss.sum(Kind::Float)).unwrap();
+    assert!(loss.abs() < 1e-8, "movement counted: loss {loss}");
 }
 
 #[test]
@@ -300,7 +376,7 @@ fn exported_weights_run_the_same_in_the_actor_crate() {
     let _ = learner.actors.online.normal_(0.0, 0.3);
     let weights = learner.export(7);
     assert_eq!(weights.version, 7);
-    let mut policy = MlpPolicy::new(&weights, &scenario, Exploration::Greedy).unwrap();
+    let mut policy = MlpPolicy::new(&weights, &scenario, &Default::default(), Exploration::Greedy).unwrap();
     let envs = 33;
     let obs: Vec<f32> = uniforms(envs * 3 * 60, 8).iter().map(|u| 4.0 * u - 2.0).collect();
     let rust = policy.forward(&obs).to_vec();
