@@ -270,7 +270,7 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
     if plan.ablations {
         for (lever, keys) in LEVERS {
             let Some(config) = without_keys(&with_critic(base, "global"), keys)? else { continue };
-            MaddpgConfig::from_config(&config)?.validate_for(&config.scenario)?;
+            MaddpgConfig::from_config(&config)?;
             LearnerSettings::from_config(&config)?;
             let name = format!("maddpg without {lever}");
             let what = format!("`{}` back to the reference", keys.join("`, `"));

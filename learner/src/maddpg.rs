@@ -226,10 +226,7 @@ impl MaddpgConfig {
 
     /// What `validate` cannot check alone: the keys that need something of the scenario.
     pub fn validate_for(&self, scenario: &Scenario) -> anyhow::Result<()> {
-        ensure!(
-            scenario.observation.shield_advice || !self.residual,
-            "a residual actor needs [scenario.observation] shield_advice"
-        );
+        scenario.residual_advice_at(self.residual)?;
         ensure!(
             !(self.cloning_symmetries && scenario.observation.shield_advice),
             "maddpg.cloning_symmetries does not turn the shield_advice columns: use one or the other"
@@ -365,7 +362,7 @@ impl Maddpg {
             "the scenario has no bodyguards to train"
         );
         hp.validate_for(scenario)?;
-        let advice_at = scenario.shield_advice_offset().filter(|_| hp.residual).map(|at| at as i64);
+        let advice_at = scenario.residual_advice_at(hp.residual)?.map(|at| at as i64);
         crate::alloc::keep_freed_memory();
         let (agents, obs_dim, act_dim) = (scenario.bodyguards, scenario.obs_dim(), scenario.act_dim());
         let mut init = Xoshiro256PlusPlus::seed_from_u64(actor::rng::mix_str(seed, "learner/init"));

@@ -382,6 +382,19 @@ impl Scenario {
         self.observation.shield_advice.then(|| self.obs_dim() - 2)
     }
 
+    /// Where a policy (`[policy] residual` or not) reads the advice it adds to: none for a plain
+    /// policy, and an error for a residual one on a scenario that does not observe the advice.
+    /// The one check, for config files and for the actor's and learner's own constructors.
+    pub fn residual_advice_at(&self, residual: bool) -> Result<Option<usize>, ConfigError> {
+        match (residual, self.shield_advice_offset()) {
+            (false, _) => Ok(None),
+            (true, Some(at)) => Ok(Some(at)),
+            (true, None) => Err(invalid(
+                "policy.residual adds to shield's advice: set scenario.observation.shield_advice = true",
+            )),
+        }
+    }
+
     /// Action length of one bodyguard: movement then utterance.
     pub fn act_dim(&self) -> usize {
         MOVE_CHOICES + self.bodyguard.dim_c
@@ -517,11 +530,7 @@ impl Config {
                 self.policy.hidden
             )));
         }
-        if self.policy.residual && !self.scenario.observation.shield_advice {
-            return Err(invalid(
-                "policy.residual adds to shield's advice: set scenario.observation.shield_advice = true",
-            ));
-        }
+        self.scenario.residual_advice_at(self.policy.residual)?;
         if self.run.episodes == 0 {
             return Err(invalid("run.episodes must be at least 1"));
         }

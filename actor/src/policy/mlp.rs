@@ -51,11 +51,7 @@ impl MlpPolicy {
         shape: &PolicyShape,
         exploration: Exploration,
     ) -> anyhow::Result<MlpPolicy> {
-        let advice_at = scenario.shield_advice_offset().filter(|_| shape.residual);
-        anyhow::ensure!(
-            advice_at.is_some() || !shape.residual,
-            "a residual policy needs [scenario.observation] shield_advice"
-        );
+        let advice_at = scenario.residual_advice_at(shape.residual)?;
         let mut policy = MlpPolicy {
             agents: Vec::new(),
             version: 0,

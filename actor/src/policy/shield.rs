@@ -128,12 +128,9 @@ pub fn movement_of(force: Vec2, s: &Scenario) -> [f32; 2] {
     [fx / scale, fy / scale]
 }
 
-/// Every bodyguard's `shield` movement in `world` (`movement_of` its plan's forces), into `out`.
-pub fn advise(world: &World, plan: &mut Plan, out: &mut Vec<[f32; 2]>) {
-    let s = world.scenario();
-    plan.make(&Scene::of(world), s, &Tuning::default());
-    out.clear();
-    out.extend(plan.forces.iter().map(|&f| movement_of(f, s)));
+/// `shield`'s plan for `world`, into `plan`: bodyguard `i`'s advice is `movement_of` its force.
+pub fn advise(world: &World, plan: &mut Plan) {
+    plan.make(&Scene::of(world), world.scenario(), &Tuning::default());
 }
 
 /// A threatening bystander as `shield` weighs it: the angle around the VIP at which a

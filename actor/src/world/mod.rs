@@ -125,9 +125,8 @@ pub struct World {
     crowd_order: observe::CrowdOrder,
     crowd: Vec<[f32; 4]>,
     crowd_threat: Vec<[f32; 2]>,
-    /// Per bodyguard, `shield`'s movement in its place, when the scenario observes it (with
-    /// the plan that made it, whose buffers are reused).
-    advice: Vec<[f32; 2]>,
+    /// `shield`'s plan for this step, when the scenario observes its advice (its buffers are
+    /// reused; no forces for ghost bodyguards).
     advice_plan: crate::policy::shield::Plan,
     /// Stage 0's close pairs, for this step's positions.
     near: proximity::Proximity,
@@ -176,7 +175,6 @@ impl World {
             crowd_order: observe::CrowdOrder::default(),
             crowd: Vec::with_capacity(nb),
             crowd_threat: Vec::with_capacity(nb),
-            advice: Vec::with_capacity(ng),
             advice_plan: Default::default(),
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
@@ -448,12 +446,12 @@ impl World {
     }
 
     fn write_observations(&mut self, out: &mut [f32]) {
-        self.advice.clear();
         if self.scenario.observation.shield_advice && self.guards_present {
-            let (mut plan, mut advice) =
-                (std::mem::take(&mut self.advice_plan), std::mem::take(&mut self.advice));
-            crate::policy::shield::advise(self, &mut plan, &mut advice);
-            (self.advice_plan, self.advice) = (plan, advice);
+            let mut plan = std::mem::take(&mut self.advice_plan);
+            crate::policy::shield::advise(self, &mut plan);
+            self.advice_plan = plan;
+        } else {
+            self.advice_plan.forces.clear();
         }
         let s = &self.scenario;
         let nb = s.bystanders;
@@ -490,7 +488,9 @@ impl World {
         for (i, row) in out.chunks_exact_mut(dim).take(s.bodyguards).enumerate() {
             let (seen, advice) = row.split_at_mut(dim - advised);
             observe::observe(&inputs, i, seen);
-            advice.copy_from_slice(&self.advice.get(i).unwrap_or(&[0.0; 2])[..advised]);
+            let force = self.advice_plan.forces.get(i);
+            let movement = force.map_or([0.0; 2], |&f| crate::policy::shield::movement_of(f, s));
+            advice.copy_from_slice(&movement[..advised]);
         }
     }
 
