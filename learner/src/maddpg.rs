@@ -147,6 +147,12 @@ pub struct MaddpgConfig {
     /// utterance still learns shield's silence, which the speaking penalty (0.01 a step) is too
     /// faint a signal to teach. (default: 1)
     pub cloning_movement_weight: f64,
+    /// The Q-filter (Nair et al. 2018): the cloning term counts only on the demonstrations
+    /// where the critic values the demonstrated action above the actor's own (agent i's action
+    /// swapped, the others' as demonstrated), so the actor may leave the teacher only where
+    /// its critic prefers where it went. Off in pretraining, where the critic knows nothing.
+    /// (default: false)
+    pub cloning_q_filter: bool,
     /// Demonstrations per cloning minibatch. Smaller is cheaper and clones worse: on
     /// `configs/mall.toml`, 256 cost 0.09 of return against 1024 (seeds 1, 2). (default: 1024)
     pub cloning_batch_size: usize,
@@ -206,6 +212,7 @@ impl Default for MaddpgConfig {
             cloning_pretrain_rounds: 0,
             cloning_pretrain_lr: 0.001,
             cloning_movement_weight: 1.0,
+            cloning_q_filter: false,
             cloning_symmetries: false,
             export_target_actor: false,
         }
@@ -461,7 +468,7 @@ impl Maddpg {
         for round in 0..rounds {
             let demo = demonstrations.sample(self.hp.cloning_batch_size, &mut rng, self.device)?;
             let st = Stacking::new(self.agents as i64, demo.obs.size()[0], self.device);
-            let (grads, loss) = tch::no_grad(|| self.cloning_gradient(&demo, &st, 1.0));
+            let (grads, loss) = tch::no_grad(|| self.cloning_gradient(&demo, &st, 1.0, false));
             self.actors.apply(&grads, self.hp.grad_clip);
             if round == 0 || (round + 1) % 500 == 0 {
                 let loss = loss.mean(Kind::Float).double_value(&[]);
@@ -573,24 +580,8 @@ impl Maddpg {
         let logits = &actor_pass.out;
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
         let own = self.plus_advice(soft_own.shallow_clone(), &obs);
-        let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
-        let (inputs, own_input) = match hp.critic {
-            // Q_i's first layer on (…, a_i, …) is its first layer on the batch's joint action
-            // plus W_i·(a_i − a_i^batch), W_i being the columns that read agent i's action
-            // (a rotated critic reads its own agent's action first).
-            CriticKind::Global => {
-                let mut inputs = critic_inputs();
-                let own_columns = if view == TeamView::Rotated {
-                    critic_params[1].narrow(2, 0, u).contiguous()
-                } else {
-                    own_action_columns(&critic_params[1], a, u)
-                };
-                critic_params.insert(2, own_columns);
-                inputs.push(Input::Own(&own - &act));
-                (inputs, 2)
-            }
-            CriticKind::Local => (vec![Input::Own(obs.shallow_clone()), Input::Own(own.shallow_clone())], 1),
-        };
+        let team = (&batch.obs, &batch.act);
+        let (critic_params, inputs, own_input) = self.critic_with_own_action(&st, team, &obs, &act, &own);
         let q_pass = forward(&critic_params, inputs, &st);
         let actor_loss = -st.agent_mean(&q_pass.out) * heads + hp.logits_l2 * st.agent_mean(&logits.square());
         let d_q = q_pass.out.full_like(-1.0 / b as f64);
@@ -601,7 +592,8 @@ impl Maddpg {
         let mut cloning_loss = Tensor::zeros([a], (Kind::Float, self.device));
         if let Some(demo) = demo.filter(|_| self.cloning_weight() > 0.0) {
             let demo_st = Stacking::new(a, demo.obs.size()[0], self.device);
-            let (cloning, loss) = self.cloning_gradient(demo, &demo_st, self.cloning_weight());
+            let (cloning, loss) =
+                self.cloning_gradient(demo, &demo_st, self.cloning_weight(), hp.cloning_q_filter);
             for (g, c) in grads.iter_mut().zip(cloning) {
                 *g += c;
             }
@@ -646,24 +638,102 @@ impl Maddpg {
     /// compares movements by the force they make, not by their soft one-hot: a scripted team
     /// writes a force as `(1 − |x| − |y|, x⁺, x⁻, y⁺, y⁻)`, with zeros a softmax never reaches,
     /// and matching those would spend the actor on a distinction the world never sees.
-    fn cloning_gradient(&self, demo: &Batch, st: &Stacking, weight: f64) -> (Vec<Tensor>, Tensor) {
+    /// With `q_filter`, only the demonstrations `cloning_q_filter` keeps count.
+    fn cloning_gradient(
+        &self,
+        demo: &Batch,
+        st: &Stacking,
+        weight: f64,
+        q_filter: bool,
+    ) -> (Vec<Tensor>, Tensor) {
         let b = demo.obs.size()[0];
         let spread = self.symmetries.as_ref().map(|s| s.spread(demo));
-        let (obs, act) = spread.as_ref().map_or((&demo.obs, &demo.act), |(o, a)| (o, a));
-        let (obs, target) = (st.per_agent(obs), st.per_agent(act));
+        let (obs_sm, act_sm) = spread.as_ref().map_or((&demo.obs, &demo.act), |(o, a)| (o, a));
+        let (obs, demonstrated) = (st.per_agent(obs_sm), st.per_agent(act_sm));
         // A residual actor's own part is what the demonstration adds to the advice.
         let target = match self.advice(&obs) {
-            Some(advice) => target - advice,
-            None => target,
+            Some(advice) => &demonstrated - advice,
+            None => demonstrated.shallow_clone(),
         };
-        let pass = forward(&self.actors.views, vec![Input::Own(obs)], st);
+        let pass = forward(&self.actors.views, vec![Input::Own(obs.shallow_clone())], st);
         let soft = self.softmax_groups(&pass.out, 1.0);
         let projection = &self.cloning_projection;
-        let error = projection.matmul(&(&soft - target));
+        let mut error = projection.matmul(&(&soft - target));
+        if q_filter {
+            let own = self.plus_advice(soft.shallow_clone(), &obs);
+            let kept = self.demonstration_preferred(st, (obs_sm, act_sm), &obs, &demonstrated, &own);
+            if self.rounds.is_multiple_of(1000) {
+                let kept = format!("{:.3}", kept.mean(Kind::Float).double_value(&[]));
+                tracing::info!(
+                    round = self.rounds,
+                    kept,
+                    "the Q-filter keeps this share of the demonstrations"
+                );
+            }
+            error *= kept;
+        }
         let loss = st.agent_mean(&error.square().sum_dim_intlist(&[1i64][..], true, Kind::Float)) * weight;
         let d_soft = projection.transpose(0, 1).matmul(&error) * (2.0 * weight / b as f64);
         let d_logits = self.softmax_backward(&soft, &d_soft, 1.0);
         (backward(&self.actors.views, &pass, d_logits, st, true, None).0, loss)
+    }
+
+    /// The critics' inputs for `Q_i(o, a_1..own_i..a_N)`: the team's observations and actions
+    /// (sample-major `team`, and per agent `obs`, `act`) with agent i's action swapped for
+    /// `own_i`. Returns the critics' parameters as that pass reads them, its inputs, and the
+    /// index of the input that carries `own` (for `backward`'s input gradient).
+    fn critic_with_own_action(
+        &self,
+        st: &Stacking,
+        team: (&Tensor, &Tensor),
+        obs: &Tensor,
+        act: &Tensor,
+        own: &Tensor,
+    ) -> (Vec<Tensor>, Vec<Input>, usize) {
+        let (a, u) = (self.agents as i64, self.act_dim as i64);
+        let view = self.team_view();
+        let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
+        match self.hp.critic {
+            // Q_i's first layer on (…, a_i, …) is its first layer on the batch's joint action
+            // plus W_i·(a_i − a_i^batch), W_i being the columns that read agent i's action
+            // (a rotated critic reads its own agent's action first).
+            CriticKind::Global => {
+                let inputs = vec![
+                    view.input(st, Some(team.0), obs),
+                    view.input(st, Some(team.1), act),
+                    Input::Own(own - act),
+                ];
+                let own_columns = if view == TeamView::Rotated {
+                    critic_params[1].narrow(2, 0, u).contiguous()
+                } else {
+                    own_action_columns(&critic_params[1], a, u)
+                };
+                critic_params.insert(2, own_columns);
+                (critic_params, inputs, 2)
+            }
+            CriticKind::Local => {
+                (critic_params, vec![Input::Own(obs.shallow_clone()), Input::Own(own.shallow_clone())], 1)
+            }
+        }
+    }
+
+    /// The Q-filter's mask, `[S·A, 1, B/S]`: 1 where critic i values the demonstrated team
+    /// action above the same with agent i's action swapped for `own_i`, 0 elsewhere.
+    fn demonstration_preferred(
+        &self,
+        st: &Stacking,
+        team: (&Tensor, &Tensor),
+        obs: &Tensor,
+        demonstrated: &Tensor,
+        own: &Tensor,
+    ) -> Tensor {
+        let total = |q: Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
+        let view = self.team_view();
+        let inputs = vec![view.input(st, Some(team.0), obs), view.input(st, Some(team.1), demonstrated)];
+        let q_demonstrated = total(forward(&self.critics.views, inputs, st).out);
+        let (params, inputs, _) = self.critic_with_own_action(st, team, obs, demonstrated, own);
+        let q_own = total(forward(&params, inputs, st).out);
+        q_demonstrated.gt_tensor(&q_own).to_kind(Kind::Float)
     }
 
     /// With `residual`: the advice in `obs` (per agent, `[S·A, obs_dim, B/S]`) as an action

@@ -305,7 +305,7 @@ fn cloning_without_movement_weight_compares_the_utterance_only() {
     let movement =
         Tensor::from_slice(&[0.0f32, 1.0, 0.0, 0.0, 0.0]).view([1, 1, 5]).expand([b as i64, 3, 5], false);
     demo.act = Tensor::cat(&[movement, soft.narrow(2, 5, u - 5)], 2).contiguous();
-    let (_, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, 1.0));
+    let (_, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, 1.0, false));
     let loss = f64::try_from(loss.sum(Kind::Float)).unwrap();
     assert!(loss.abs() < 1e-8, "movement counted: loss {loss}");
 }
@@ -582,22 +582,53 @@ fn the_threat_from_an_observation_is_the_worlds() {
 
 #[test]
 fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
+    assert_cloning_gradient_is_autograds(CriticKind::Global, false);
+}
+
+/// With the Q-filter, the same loss counted only where the critic, written out naively,
+/// values the demonstrated action above the actor's own: for a global and a local critic.
+#[test]
+fn q_filtered_cloning_gradient_equals_autograd_under_the_critics_mask() {
+    assert_cloning_gradient_is_autograds(CriticKind::Global, true);
+    assert_cloning_gradient_is_autograds(CriticKind::Local, true);
+}
+
+fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool) {
     let scenario = paper_scenario();
-    let hp = MaddpgConfig::default();
+    let hp = MaddpgConfig { critic, cloning_q_filter: q_filter, ..MaddpgConfig::default() };
     let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
     let (b, weight) = (48, 2.5);
     let demo = random_batch(b, &scenario, 77);
     let st = Stacking::unsliced(scenario.bodyguards as i64, b as i64);
-    let (grads, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, weight));
+    let (grads, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, weight, q_filter));
+    let demonstrated: Vec<Tensor> = (0..3).map(|j| demo.act.select(1, j)).collect();
+    let critic_input = |i: i64, act: &[Tensor]| match critic {
+        CriticKind::Global => Tensor::cat(&[demo.obs.reshape([b as i64, -1]), Tensor::cat(act, 1)], 1),
+        CriticKind::Local => Tensor::cat(&[demo.obs.select(1, i), act[i as usize].shallow_clone()], 1),
+    };
+    let mut kept_somewhere = (false, false);
     for i in 0..scenario.bodyguards as i64 {
-        let actor: Vec<Tensor> =
-            unstack(&learner, i).actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+        let agent = unstack(&learner, i);
+        let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
         let soft = gumbel_softmax(
             &mlp(&actor, &demo.obs.select(1, i)),
             &Tensor::zeros([1], (Kind::Float, Device::Cpu)),
             1.0,
         );
-        let error = &soft - demo.act.select(1, i);
+        let mask = if q_filter {
+            tch::no_grad(|| {
+                let mut own = demonstrated.iter().map(Tensor::shallow_clone).collect::<Vec<_>>();
+                own[i as usize] = soft.detach();
+                let q_demo = mlp(&agent.critic, &critic_input(i, &demonstrated)).squeeze_dim(1);
+                let q_own = mlp(&agent.critic, &critic_input(i, &own)).squeeze_dim(1);
+                q_demo.gt_tensor(&q_own).to_kind(Kind::Float)
+            })
+        } else {
+            Tensor::ones([b as i64], (Kind::Float, Device::Cpu))
+        };
+        let kept = f64::try_from(mask.sum(Kind::Float)).unwrap();
+        kept_somewhere = (kept_somewhere.0 || kept > 0.0, kept_somewhere.1 || kept < b as f64);
+        let error = (&soft - demo.act.select(1, i)) * mask.unsqueeze(1);
         // The force a movement makes, (a1 − a2, a3 − a4), and the utterance as it is.
         let force = Tensor::stack(
             &[error.select(1, 1) - error.select(1, 2), error.select(1, 3) - error.select(1, 4)],
@@ -621,5 +652,9 @@ fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
             (loss_i - naive).abs() < 1e-4 * naive.abs().max(1.0),
             "agent {i}: loss {loss_i} against {naive}"
         );
+    }
+    if q_filter {
+        // A random critic must split the demonstrations, or the mask was not tested.
+        assert_eq!(kept_somewhere, (true, true), "the Q-filter kept all or none of them");
     }
 }
