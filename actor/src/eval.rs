@@ -222,11 +222,39 @@ fn episodes_of(
     episodes: u64,
     seed: u64,
 ) -> anyhow::Result<(Rollout, Box<dyn Policy>)> {
+    let worlds = episode_worlds(config, episodes, seed, policy.guards_present())?;
+    Ok((worlds, policy.build(config, mix(seed, u64::MAX))?))
+}
+
+fn episode_worlds(
+    config: &Config,
+    episodes: u64,
+    seed: u64,
+    guards_present: bool,
+) -> anyhow::Result<Rollout> {
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let scenario = Arc::new(config.scenario.clone());
-    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, policy.guards_present())
+    let envs = VecEnv::new(scenario, EVAL_ENVS.min(episodes) as usize, seed, guards_present)
         .with_episode_limit(episodes);
-    Ok((Rollout::new(envs), policy.build(config, mix(seed, u64::MAX))?))
+    Ok(Rollout::new(envs))
+}
+
+/// `play_episodes` for a policy already built (a learner's current weights, say): the same
+/// episodes `0..episodes` of `seed` as every other evaluation, without progress or behaviour.
+pub fn play_built(
+    config: &Config,
+    policy: &mut dyn Policy,
+    episodes: u64,
+    seed: u64,
+) -> anyhow::Result<Vec<EpisodeStats>> {
+    let mut rollout = episode_worlds(config, episodes, seed, true)?;
+    let mut finished = Vec::with_capacity(episodes as usize);
+    while rollout.envs().any_active() {
+        rollout.step(policy);
+        finished.extend(rollout.envs().finished().iter().map(|f| (f.index, f.stats)));
+    }
+    finished.sort_by_key(|(index, _)| *index);
+    Ok(finished.into_iter().map(|(_, stats)| stats).collect())
 }
 
 /// The figures of episodes `0..episodes` of `seed`, in episode order.
@@ -316,6 +344,14 @@ mod tests {
         assert_eq!(own.mean, 0.0);
         let other = teacher_gap(&config, &PolicySpec::Circle, &PolicySpec::Shield, 8, 2).unwrap();
         assert!(other.mean > 0.01, "{other:?}");
+    }
+
+    #[test]
+    fn a_built_policy_plays_the_same_episodes_as_its_spec() {
+        let config = Config::parse("").unwrap();
+        let mut built = PolicySpec::Shield.build(&config, 0).unwrap();
+        let from_built = play_built(&config, built.as_mut(), 20, 4).unwrap();
+        assert_eq!(from_built, play_episodes(&config, &PolicySpec::Shield, 20, 4, false).unwrap());
     }
 
     #[test]

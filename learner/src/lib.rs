@@ -23,4 +23,5 @@ pub mod settings;
 pub mod supervisor;
 pub mod trainer;
 pub mod transport_bench;
+pub mod validation;
 pub mod watch;

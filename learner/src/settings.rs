@@ -35,6 +35,12 @@ pub struct LearnerSettings {
     /// states the current team visits; on `configs/mall.toml` 100,000 and 50,000 measured
     /// worse or the same (docs/results/notes.md, after hypothesis 6). (default: 0)
     pub demonstration_capacity: usize,
+    /// Episodes each validation plays (`validation.rs`): the run delivers the policy with the
+    /// best return on them among those scored, not the last one. 0: no validation, the last
+    /// policy is delivered. (default: 0)
+    pub validation_episodes: u64,
+    /// Rounds between validations; the last policy is always scored too. (default: 250)
+    pub validate_every_rounds: u64,
 }
 
 impl Default for LearnerSettings {
@@ -51,6 +57,8 @@ impl Default for LearnerSettings {
             demonstration_episodes: 0,
             demonstration_policy: "shield".into(),
             demonstration_capacity: 0,
+            validation_episodes: 0,
+            validate_every_rounds: 250,
         }
     }
 }
@@ -68,6 +76,10 @@ impl LearnerSettings {
         anyhow::ensure!(
             settings.checkpoint_every_rounds > 0,
             "[learner] checkpoint_every_rounds must be at least 1"
+        );
+        anyhow::ensure!(
+            settings.validate_every_rounds > 0,
+            "[learner] validate_every_rounds must be at least 1"
         );
         anyhow::ensure!(settings.log_every_episodes > 0, "[learner] log_every_episodes must be at least 1");
         anyhow::ensure!(

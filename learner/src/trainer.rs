@@ -7,6 +7,7 @@ use crate::replay::ReplayBuffer;
 use crate::run_log::{Counters, RunLog};
 use crate::schedule::Schedule;
 use crate::settings::LearnerSettings;
+use crate::validation::{Score, Validation};
 use anyhow::Context as _;
 use proto::config::Config;
 use proto::wire::{PolicyWeights, TransitionBatch};
@@ -28,6 +29,13 @@ impl RunDir {
     pub fn config(&self) -> PathBuf {
         self.0.join("config.toml")
     }
+    /// The best policy validation has scored (`validation.rs`), and its score.
+    pub fn validated_policy(&self) -> PathBuf {
+        self.0.join("validated-policy.bin")
+    }
+    pub fn validated_score(&self) -> PathBuf {
+        self.0.join("validated.json")
+    }
 }
 
 pub struct Trainer {
@@ -45,6 +53,8 @@ pub struct Trainer {
     /// started empty after a resume without saved replay (it re-collects its warm-up).
     origin: (u64, u64),
     last_round: Option<RoundStats>,
+    /// With `[learner] validation_episodes`: what chooses the delivered policy.
+    validation: Option<Validation>,
 }
 
 impl Trainer {
@@ -66,7 +76,7 @@ impl Trainer {
         let replay =
             ReplayBuffer::new(maddpg.config().replay_capacity, s.bodyguards, s.obs_dim(), s.act_dim())?;
         let log = RunLog::open(&run_dir.metrics(), settings.log_every_episodes, 0, false)?;
-        Ok(Trainer::assemble(config, settings, maddpg, replay, run_dir, log, (0, 0)))
+        Trainer::assemble(config, settings, maddpg, replay, run_dir, log, (0, 0))
     }
 
     /// Continues the run in `run_dir` from its checkpoint. `adjust` may change the run's
@@ -98,7 +108,7 @@ impl Trainer {
             "resumed {}",
             run_dir.display()
         );
-        Ok(Trainer::assemble(config, settings, restored.learner, restored.replay, dir, log, origin))
+        Trainer::assemble(config, settings, restored.learner, restored.replay, dir, log, origin)
     }
 
     fn assemble(
@@ -109,7 +119,13 @@ impl Trainer {
         run_dir: RunDir,
         log: RunLog,
         origin: (u64, u64),
-    ) -> Trainer {
+    ) -> anyhow::Result<Trainer> {
+        let validation = Validation::open(
+            &config,
+            settings.validation_episodes,
+            settings.validate_every_rounds,
+            &run_dir,
+        )?;
         let hp: &MaddpgConfig = maddpg.config();
         let schedule = Schedule {
             warmup: hp.warmup_transitions as u64,
@@ -118,7 +134,7 @@ impl Trainer {
             batch: hp.batch_size as u64,
         };
         let demonstrations = None;
-        Trainer {
+        Ok(Trainer {
             config,
             settings,
             maddpg,
@@ -129,7 +145,8 @@ impl Trainer {
             log,
             origin,
             last_round: None,
-        }
+            validation,
+        })
     }
 
     /// Stores a batch's transitions (and, if it carries labels, its states as labelled among
@@ -174,10 +191,27 @@ impl Trainer {
                     self.maddpg.pretrain_actors(demos)?;
                 }
             }
+            // The policy training starts from is a candidate too: with pretraining on a
+            // teacher's demonstrations, the teacher's team, which training must then beat.
+            if self.rounds() == 0 && self.validation.as_ref().is_some_and(|v| !v.scored(0)) {
+                self.validate()?;
+            }
             self.last_round = Some(self.maddpg.round_with(&self.replay, self.demonstrations.as_ref())?);
             ran += 1;
+            if self.validation.as_ref().is_some_and(|v| v.due(self.rounds())) {
+                self.validate()?;
+            }
         }
         Ok(ran)
+    }
+
+    /// Scores the policy the run would deliver now on the validation episodes.
+    fn validate(&mut self) -> anyhow::Result<Option<Score>> {
+        let weights = self.maddpg.export_trained(self.rounds());
+        match self.validation.as_mut() {
+            Some(v) => Ok(Some(v.score(&self.config, &weights, &self.run_dir)?)),
+            None => Ok(None),
+        }
     }
 
     pub fn rounds(&self) -> u64 {
@@ -254,11 +288,21 @@ impl Trainer {
         Ok(())
     }
 
-    /// Writes `policy.bin`, the policy the run delivers (`Maddpg::export_trained`), which
-    /// `actor eval --policy` reads.
-    pub fn write_policy(&self) -> anyhow::Result<PathBuf> {
+    /// Writes `policy.bin`, the policy the run delivers, which `actor eval --policy` reads:
+    /// `Maddpg::export_trained` as it is now, or with validation the best it has scored, the
+    /// current one scored too.
+    pub fn write_policy(&mut self) -> anyhow::Result<PathBuf> {
         let path = self.run_dir.policy();
-        let policy = self.maddpg.export_trained(self.rounds());
+        if self.validation.as_ref().is_some_and(|v| !v.scored(self.rounds())) {
+            self.validate()?;
+        }
+        let policy = match self.validation.as_ref().and_then(Validation::best) {
+            Some((score, weights)) => {
+                tracing::info!(rounds = score.rounds, "delivering the policy validation chose");
+                weights.clone()
+            }
+            None => self.maddpg.export_trained(self.rounds()),
+        };
         let bytes = proto::envelope::encode(&policy, self.config.fingerprint());
         std::fs::write(&path, bytes).with_context(|| format!("cannot write {}", path.display()))?;
         Ok(path)
