@@ -239,8 +239,9 @@ fn episode_worlds(
     Ok(Rollout::new(envs))
 }
 
-/// `play_episodes` for a policy already built (a learner's current weights, say): the same
-/// episodes `0..episodes` of `seed` as every other evaluation, without progress or behaviour.
+/// `play_episodes` for a policy already built (a learner's current weights, say) of a team
+/// that is present (not `none`): the same episodes `0..episodes` of `seed` as every other
+/// evaluation, without progress or behaviour.
 pub fn play_built(
     config: &Config,
     policy: &mut dyn Policy,

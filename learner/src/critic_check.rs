@@ -2,9 +2,9 @@
 //! on held-out episodes against the discounted Monte-Carlo return, for the whole reward and for
 //! each of its terms: the team's threat term and each bodyguard's own term (ring and speaking).
 //!
-//! The episodes are played with the policy the run delivers (`Maddpg::export_trained`: the
+//! The episodes are played with the checkpoint's policy (`Maddpg::export_trained`: the
 //! target actor with `export_target_actor`, which is also the policy the critic's TD target
-//! bootstraps with) and the training exploration (Gumbel sampling). They run
+//! bootstraps with; with `[learner] validation_episodes`, `policy.bin` may be an earlier one) and the training exploration (Gumbel sampling). They run
 //! `tail` steps past the episode limit T so that the return of each of the first T steps is
 //! complete up to `γ^tail` (the learner bootstraps through truncation, so its Q of a step near T
 //! includes what follows T). Only those first T steps are scored.

@@ -186,7 +186,7 @@ pub fn train(
     // The end: the checkpoint and the exported policy first (they need no network, and a
     // stopped learner has only a few seconds), then the final weights and every actor told.
     trainer.checkpoint()?;
-    let policy = trainer.write_policy()?;
+    let policy = trainer.write_policy(stop.load(Ordering::SeqCst))?;
     broadcast(trainer)?;
     let finished = !stop.load(Ordering::SeqCst);
     if finished {

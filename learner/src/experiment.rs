@@ -366,7 +366,7 @@ fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) ->
     let mut trainer = Trainer::new(config.clone(), settings, &dir)?;
     crate::in_process::train(&mut trainer, show_progress, &AtomicBool::new(false))?;
     trainer.checkpoint()?;
-    let policy = trainer.write_policy()?;
+    let policy = trainer.write_policy(false)?;
     let seconds = started.elapsed().as_secs_f64();
     let episodes =
         play_episodes(&config, &PolicySpec::Weights(policy), plan.eval_episodes, plan.eval_seed, false)?;

@@ -150,7 +150,9 @@ pub struct MaddpgConfig {
     /// The Q-filter (Nair et al. 2018): the cloning term counts only on the demonstrations
     /// where the critic values the demonstrated action above the actor's own (agent i's action
     /// swapped, the others' as demonstrated), so the actor may leave the teacher only where
-    /// its critic prefers where it went. Off in pretraining, where the critic knows nothing.
+    /// its critic prefers where it went. Off in pretraining, where the critic knows nothing;
+    /// with `twin_critics`, the first critic judges, the one the policy gradient follows. On
+    /// `configs/mall.toml` it changed nothing (docs/results/notes.md, hypothesis 10).
     /// (default: false)
     pub cloning_q_filter: bool,
     /// Demonstrations per cloning minibatch. Smaller is cheaper and clones worse: on
@@ -265,6 +267,10 @@ impl MaddpgConfig {
             ensure!((0.0..1.0).contains(&v), "maddpg.{key} must be in [0, 1), got {v}");
         }
         ensure!((0.0..=1.0).contains(&self.gamma), "maddpg.gamma must be in [0, 1], got {}", self.gamma);
+        ensure!(
+            !self.cloning_q_filter || self.cloning_weight > 0.0,
+            "maddpg.cloning_q_filter filters the cloning term: it needs cloning_weight > 0"
+        );
         ensure!(self.tau > 0.0 && self.tau <= 1.0, "maddpg.tau must be in (0, 1], got {}", self.tau);
         ensure!(
             self.logits_l2.is_finite() && self.logits_l2 >= 0.0,

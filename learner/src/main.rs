@@ -281,7 +281,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 None => {
                     in_process::train(&mut trainer, true, &stop)?;
                     trainer.checkpoint()?;
-                    trainer.write_policy()?;
+                    trainer.write_policy(stop.load(Ordering::SeqCst))?;
                 }
                 Some(network) => {
                     let options =

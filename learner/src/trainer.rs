@@ -60,7 +60,8 @@ pub struct Trainer {
 impl Trainer {
     /// A fresh run in `run_dir`, which must not hold another run.
     pub fn new(config: Config, settings: LearnerSettings, run_dir: &Path) -> anyhow::Result<Trainer> {
-        if run_dir.join("checkpoint").exists() || run_dir.join("metrics.jsonl").exists() {
+        let held = ["checkpoint", "metrics.jsonl", "validated-policy.bin", "validated.json"];
+        if held.iter().any(|f| run_dir.join(f).exists()) {
             anyhow::bail!(
                 "{} already holds a run; continue it with --resume {0} or choose another --run-dir",
                 run_dir.display()
@@ -205,6 +206,11 @@ impl Trainer {
         Ok(ran)
     }
 
+    /// The validation scores of this process, in order; empty without validation.
+    pub fn validation_history(&self) -> &[Score] {
+        self.validation.as_ref().map_or(&[], Validation::history)
+    }
+
     /// Scores the policy the run would deliver now on the validation episodes.
     fn validate(&mut self) -> anyhow::Result<Option<Score>> {
         let weights = self.maddpg.export_trained(self.rounds());
@@ -290,10 +296,11 @@ impl Trainer {
 
     /// Writes `policy.bin`, the policy the run delivers, which `actor eval --policy` reads:
     /// `Maddpg::export_trained` as it is now, or with validation the best it has scored, the
-    /// current one scored too.
-    pub fn write_policy(&mut self) -> anyhow::Result<PathBuf> {
+    /// current one scored too unless the run is `stopping` (a stopped learner has seconds, and
+    /// validation plays whole episodes).
+    pub fn write_policy(&mut self, stopping: bool) -> anyhow::Result<PathBuf> {
         let path = self.run_dir.policy();
-        if self.validation.as_ref().is_some_and(|v| !v.scored(self.rounds())) {
+        if !stopping && self.validation.as_ref().is_some_and(|v| !v.scored(self.rounds())) {
             self.validate()?;
         }
         let policy = match self.validation.as_ref().and_then(Validation::best) {

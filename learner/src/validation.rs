@@ -38,7 +38,8 @@ pub struct Validation {
     every_rounds: u64,
     seed: u64,
     best: Option<(Score, PolicyWeights)>,
-    last_scored: Option<u64>,
+    /// Every score of this process, in order.
+    history: Vec<Score>,
 }
 
 impl Validation {
@@ -54,15 +55,23 @@ impl Validation {
             return Ok(None);
         }
         let seed = actor::rng::mix_str(config.run.seed, "learner/validation");
-        let mut validation = Validation { episodes, every_rounds, seed, best: None, last_scored: None };
+        let mut validation = Validation { episodes, every_rounds, seed, best: None, history: Vec::new() };
         let (score_path, policy_path) = (run_dir.validated_score(), run_dir.validated_policy());
         if score_path.is_file() && policy_path.is_file() {
             let text = std::fs::read_to_string(&score_path)
                 .with_context(|| format!("cannot read {}", score_path.display()))?;
             let score: Score = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a validation score", score_path.display()))?;
+            let weights = actor::policy::mlp::load_weights(&policy_path, config)?;
+            anyhow::ensure!(
+                weights.version == score.rounds,
+                "{} scores round {} but {} holds round {}: remove both to choose afresh",
+                score_path.display(),
+                score.rounds,
+                policy_path.display(),
+                weights.version
+            );
             if score.episodes == episodes {
-                let weights = actor::policy::mlp::load_weights(&policy_path, config)?;
                 validation.best = Some((score, weights));
             } else {
                 tracing::warn!(
@@ -82,7 +91,12 @@ impl Validation {
 
     /// Whether the policy after `rounds` rounds has been scored.
     pub fn scored(&self, rounds: u64) -> bool {
-        self.last_scored == Some(rounds)
+        self.history.last().is_some_and(|s| s.rounds == rounds)
+    }
+
+    /// Every score of this process, in order (a resumed run's earlier ones are not here).
+    pub fn history(&self) -> &[Score] {
+        &self.history
     }
 
     /// Plays `weights` (greedy, as evaluation does) on the validation episodes; keeps it, in
@@ -104,14 +118,13 @@ impl Validation {
             residual_threat: mean(|e| e.residual_threat),
             episodes: self.episodes,
         };
-        self.last_scored = Some(weights.version);
+        self.history.push(score);
         let best = self.best.as_ref().is_none_or(|(b, _)| score.return_mean > b.return_mean);
         if best {
+            // Each file whole or not at all; `open` refuses a policy and a score that disagree.
             let bytes = proto::envelope::encode(weights, config.fingerprint());
-            std::fs::write(run_dir.validated_policy(), bytes)
-                .with_context(|| format!("cannot write {}", run_dir.validated_policy().display()))?;
-            std::fs::write(run_dir.validated_score(), serde_json::to_string(&score)?)
-                .with_context(|| format!("cannot write {}", run_dir.validated_score().display()))?;
+            write_whole(&run_dir.validated_policy(), &bytes)?;
+            write_whole(&run_dir.validated_score(), serde_json::to_string(&score)?.as_bytes())?;
             self.best = Some((score, weights.clone()));
         }
         let chosen = self.best.as_ref().map(|(b, _)| b.rounds).unwrap_or(score.rounds);
@@ -130,6 +143,13 @@ impl Validation {
     pub fn best(&self) -> Option<&(Score, PolicyWeights)> {
         self.best.as_ref()
     }
+}
+
+/// Writes `bytes` to a sibling temporary file, then renames it over `path`.
+fn write_whole(path: &std::path::Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let partial = path.with_extension("partial");
+    std::fs::write(&partial, bytes).with_context(|| format!("cannot write {}", partial.display()))?;
+    std::fs::rename(&partial, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 #[cfg(test)]
@@ -169,11 +189,17 @@ mod tests {
         assert!(Validation::open(&config, 0, 10, &dir).unwrap().is_none(), "0 episodes is off");
         let other = Validation::open(&config, 5, 10, &dir).unwrap().expect("on");
         assert!(other.best().is_none(), "a score on 6 episodes carried over to 5");
+        // A score that does not belong to the policy beside it is a one-line error.
+        let mut torn = *score;
+        torn.rounds += 1;
+        std::fs::write(dir.validated_score(), serde_json::to_string(&torn).unwrap()).unwrap();
+        let err = Validation::open(&config, 6, 10, &dir).err().expect("refused").to_string();
+        assert!(err.contains("remove both"), "{err}");
         let _ = std::fs::remove_dir_all(&dir.0);
     }
 
-    /// A run with validation delivers the policy validation chose among the first, every
-    /// `validate_every_rounds`-th and the last.
+    /// A run with validation scores the first, every `validate_every_rounds`-th and the last
+    /// policy, and delivers the best of them.
     #[test]
     fn a_validated_run_delivers_the_chosen_policy() {
         let toml = "[run]\nepisodes = 12\n[actor]\nenvs = 4\n\
@@ -184,13 +210,21 @@ mod tests {
         let dir = scratch("run");
         let mut trainer = Trainer::new(config, settings, &dir).unwrap();
         crate::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
-        let delivered = trainer.write_policy().unwrap();
+        let delivered = trainer.write_policy(false).unwrap();
         let run = RunDir(dir.clone());
         assert_eq!(std::fs::read(&delivered).unwrap(), std::fs::read(run.validated_policy()).unwrap());
         let score: Score =
             serde_json::from_str(&std::fs::read_to_string(run.validated_score()).unwrap()).unwrap();
-        assert!(score.rounds <= trainer.rounds(), "{score:?}");
-        assert!(score.rounds.is_multiple_of(6) || score.rounds == trainer.rounds(), "{score:?}");
+        let history = trainer.validation_history();
+        let rounds: Vec<u64> = history.iter().map(|s| s.rounds).collect();
+        let mut expected: Vec<u64> = (0..=trainer.rounds()).step_by(6).collect();
+        if !trainer.rounds().is_multiple_of(6) {
+            expected.push(trainer.rounds());
+        }
+        assert_eq!(rounds, expected, "the first, every sixth and the last round are scored");
+        let top = history.iter().map(|s| s.return_mean).fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(score.return_mean, top, "the delivered policy is not the best scored");
+        assert!(history.contains(&score));
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

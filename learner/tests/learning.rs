@@ -48,7 +48,7 @@ fn trained_bodyguard_beats_the_random_policy() {
     let _ = std::fs::remove_dir_all(&dir);
     let mut trainer = Trainer::new(config.clone(), settings, &dir).unwrap();
     learner::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
-    let policy = trainer.write_policy().unwrap();
+    let policy = trainer.write_policy(false).unwrap();
 
     let episodes = 2000;
     let trained = play_episodes(&config, &PolicySpec::Weights(policy), episodes, 99, false).unwrap();
@@ -71,7 +71,7 @@ fn in_process_training_is_deterministic_for_a_seed() {
         let mut trainer = Trainer::new(config.clone(), settings, &dir).unwrap();
         learner::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
         assert!(trainer.rounds() > 100, "long enough to train: {} rounds", trainer.rounds());
-        let bytes = std::fs::read(trainer.write_policy().unwrap()).unwrap();
+        let bytes = std::fs::read(trainer.write_policy(false).unwrap()).unwrap();
         std::fs::remove_dir_all(&dir).ok();
         bytes
     };

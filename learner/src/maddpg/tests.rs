@@ -582,28 +582,47 @@ fn the_threat_from_an_observation_is_the_worlds() {
 
 #[test]
 fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
-    assert_cloning_gradient_is_autograds(CriticKind::Global, false);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, false, false, false);
 }
 
 /// With the Q-filter, the same loss counted only where the critic, written out naively,
-/// values the demonstrated action above the actor's own: for a global and a local critic.
+/// values the demonstrated action above the actor's own: for a global and a local critic,
+/// and as `configs/mall.toml` has it, a shared (rotated) critic of a residual actor.
 #[test]
 fn q_filtered_cloning_gradient_equals_autograd_under_the_critics_mask() {
-    assert_cloning_gradient_is_autograds(CriticKind::Global, true);
-    assert_cloning_gradient_is_autograds(CriticKind::Local, true);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, true, false, false);
+    assert_cloning_gradient_is_autograds(CriticKind::Local, true, false, false);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, true, true, true);
 }
 
-fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool) {
-    let scenario = paper_scenario();
-    let hp = MaddpgConfig { critic, cloning_q_filter: q_filter, ..MaddpgConfig::default() };
+fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool, shared: bool, residual: bool) {
+    let mut scenario = paper_scenario();
+    scenario.observation.shield_advice = residual;
+    let advice_at = scenario.shield_advice_offset().map(|at| at as i64);
+    let hp = MaddpgConfig {
+        critic,
+        cloning_q_filter: q_filter,
+        cloning_weight: 1.0,
+        share_parameters: shared,
+        residual,
+        ..MaddpgConfig::default()
+    };
     let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
     let (b, weight) = (48, 2.5);
     let demo = random_batch(b, &scenario, 77);
     let st = Stacking::unsliced(scenario.bodyguards as i64, b as i64);
     let (grads, loss) = tch::no_grad(|| learner.cloning_gradient(&demo, &st, weight, q_filter));
     let demonstrated: Vec<Tensor> = (0..3).map(|j| demo.act.select(1, j)).collect();
+    let u = scenario.act_dim() as i64;
+    let advice = |i: i64| advice_at.map(|at| naive_advice(&demo.obs.select(1, i), at, u));
+    // A shared global critic reads the team from the agent it values on (`TeamView::Rotated`).
     let critic_input = |i: i64, act: &[Tensor]| match critic {
-        CriticKind::Global => Tensor::cat(&[demo.obs.reshape([b as i64, -1]), Tensor::cat(act, 1)], 1),
+        CriticKind::Global => {
+            let from_i: Vec<i64> = (0..3).map(|k| if shared { (i + k) % 3 } else { k }).collect();
+            let obs = demo.obs.index_select(1, &Tensor::from_slice(&from_i)).reshape([b as i64, -1]);
+            let act: Vec<&Tensor> = from_i.iter().map(|&k| &act[k as usize]).collect();
+            Tensor::cat(&[obs, Tensor::cat(&act, 1)], 1)
+        }
         CriticKind::Local => Tensor::cat(&[demo.obs.select(1, i), act[i as usize].shallow_clone()], 1),
     };
     let mut kept_somewhere = (false, false);
@@ -618,7 +637,7 @@ fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool) {
         let mask = if q_filter {
             tch::no_grad(|| {
                 let mut own = demonstrated.iter().map(Tensor::shallow_clone).collect::<Vec<_>>();
-                own[i as usize] = soft.detach();
+                own[i as usize] = advice(i).map_or_else(|| soft.detach(), |a| soft.detach() + a);
                 let q_demo = mlp(&agent.critic, &critic_input(i, &demonstrated)).squeeze_dim(1);
                 let q_own = mlp(&agent.critic, &critic_input(i, &own)).squeeze_dim(1);
                 q_demo.gt_tensor(&q_own).to_kind(Kind::Float)
@@ -628,7 +647,9 @@ fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool) {
         };
         let kept = f64::try_from(mask.sum(Kind::Float)).unwrap();
         kept_somewhere = (kept_somewhere.0 || kept > 0.0, kept_somewhere.1 || kept < b as f64);
-        let error = (&soft - demo.act.select(1, i)) * mask.unsqueeze(1);
+        // A residual actor clones what the demonstration adds to the advice.
+        let target = advice(i).map_or_else(|| demo.act.select(1, i), |a| demo.act.select(1, i) - a);
+        let error = (&soft - target) * mask.unsqueeze(1);
         // The force a movement makes, (a1 − a2, a3 − a4), and the utterance as it is.
         let force = Tensor::stack(
             &[error.select(1, 1) - error.select(1, 2), error.select(1, 3) - error.select(1, 4)],
