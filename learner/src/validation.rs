@@ -10,7 +10,8 @@
 //! only where that beat the team it started as.
 //!
 //! The best policy so far lives in the run directory (`validated-policy.bin` and
-//! `validated.json`), so a resumed run keeps choosing among every policy the run has made.
+//! `validated.json`), so a resumed run keeps choosing among every policy the run has made,
+//! including one scored after the checkpoint it resumed from, before the run stopped.
 
 use crate::trainer::RunDir;
 use actor::eval::{play_built, MetricSummary};
