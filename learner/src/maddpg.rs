@@ -152,8 +152,8 @@ pub struct MaddpgConfig {
     /// swapped, the others' as demonstrated), so the actor may leave the teacher only where
     /// its critic prefers where it went. Off in pretraining, where the critic knows nothing;
     /// with `twin_critics`, the first critic judges, the one the policy gradient follows. On
-    /// `configs/mall.toml` it changed nothing (docs/results/notes.md, hypothesis 10).
-    /// (default: false)
+    /// `configs/mall.toml` it changed nothing, and with `cloning_movement_weight = 0.01` it
+    /// made the team worse (docs/results/notes.md, hypothesis 10). (default: false)
     pub cloning_q_filter: bool,
     /// Demonstrations per cloning minibatch. Smaller is cheaper and clones worse: on
     /// `configs/mall.toml`, 256 cost 0.09 of return against 1024 (seeds 1, 2). (default: 1024)
