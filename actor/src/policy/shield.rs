@@ -107,9 +107,17 @@ impl Policy for Shield {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
         let Shield { tuning, plan } = self;
         let act_dim = envs.act_dim();
+        let default_tuning = *tuning == Tuning::default();
         for_each_world(envs, actions, |world, out| {
             let s = world.scenario();
-            plan.make(&Scene::of(world), s, tuning);
+            // A world that observes shield's advice has planned this state already.
+            let plan = match world.shield_plan().filter(|_| default_tuning) {
+                Some(made) => made,
+                None => {
+                    plan.make(&Scene::of(world), s, tuning);
+                    &*plan
+                }
+            };
             for (force, a) in plan.forces.iter().zip(out.chunks_exact_mut(act_dim)) {
                 let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
                 let [x, y] = movement_of(*force, s);
@@ -367,6 +375,24 @@ mod tests {
 
     fn scenario() -> Scenario {
         proto::config::Config::parse("").unwrap().scenario
+    }
+
+    /// The plan a world that observes the advice keeps, which `Shield` acts on, is the plan of
+    /// the state the policy acts in, after resets and steps alike.
+    #[test]
+    fn the_worlds_plan_is_the_plan_of_its_current_state() {
+        let mut s = scenario();
+        s.observation.shield_advice = true;
+        let mut rollout =
+            crate::rollout::Rollout::new(VecEnv::new(std::sync::Arc::new(s.clone()), 4, 5, true));
+        let mut own = Plan::default();
+        for _ in 0..60 {
+            for world in rollout.envs().worlds() {
+                own.make(&Scene::of(world), &s, &Tuning::default());
+                assert_eq!(world.shield_plan().expect("observed").forces, own.forces);
+            }
+            rollout.step(&mut Shield::default());
+        }
     }
 
     /// Three bodyguards evenly at radius 0.24 around the VIP (at the origin), the first at

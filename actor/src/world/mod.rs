@@ -503,6 +503,13 @@ impl World {
         self.timing.as_deref()
     }
 
+    /// `shield`'s plan for the current state, when the scenario observes its advice (the
+    /// world made it for the observation): a `shield` with the default tuning acts on it
+    /// instead of planning again.
+    pub fn shield_plan(&self) -> Option<&crate::policy::shield::Plan> {
+        (self.scenario.observation.shield_advice && self.guards_present).then_some(&self.advice_plan)
+    }
+
     pub fn scenario(&self) -> &Scenario {
         &self.scenario
     }
