@@ -4,6 +4,7 @@
 //! ```text
 //! tensors   {actor,critic}/{online,target,adam_m,adam_v}/<layer tensor>  f32 [agents, rows, cols]
 //!           replay/{obs,act,rew,next_obs,done}   f32, the first `replay_len` rows (optional)
+//!           replay/{serial,successor,successor_serial}  u64, the same rows' n-step links
 //! metadata  format, config (the run's TOML), rounds, actor_adam_step, critic_adam_step,
 //!           replay_inserted, replay_len, replay_cursor, episodes
 //! ```
@@ -81,8 +82,16 @@ pub fn save(
             let floats = &data[..shape.iter().product::<usize>()];
             tensors.push((
                 format!("replay/{name}"),
-                Blob { shape, bytes: Cow::Borrowed(bytemuck::cast_slice(floats)) },
+                Blob { dtype: Dtype::F32, shape, bytes: Cow::Borrowed(bytemuck::cast_slice(floats)) },
             ));
+        }
+        for (name, data) in [
+            ("serial", &replay.serial),
+            ("successor", &replay.successor),
+            ("successor_serial", &replay.successor_serial),
+        ] {
+            let bytes = Cow::Borrowed(bytemuck::cast_slice(&data[..n]));
+            tensors.push((format!("replay/{name}"), Blob { dtype: Dtype::U64, shape: vec![n], bytes }));
         }
     }
     let mut metadata = HashMap::from([
@@ -194,6 +203,17 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
             let values = floats(&file, &format!("replay/{name}"), &shape)?;
             data[..values.len()].copy_from_slice(&values);
         }
+        // Links for n-step targets; a checkpoint from before them restores none (its
+        // transitions sample as one-step ones until overwritten).
+        if file.names().contains(&"replay/serial") {
+            for (name, data) in [
+                ("serial", &mut replay.serial),
+                ("successor", &mut replay.successor),
+                ("successor_serial", &mut replay.successor_serial),
+            ] {
+                data[..n].copy_from_slice(&counts(&file, &format!("replay/{name}"), n)?);
+            }
+        }
         (replay.len, replay.cursor) = (n, cursor);
     }
     let episodes = number("episodes")?;
@@ -221,8 +241,18 @@ fn floats<'a>(file: &SafeTensors<'a>, key: &str, shape: &[usize]) -> anyhow::Res
     })
 }
 
-/// An f32 array to write, owned (copied off a tensor) or borrowed (the replay's arrays).
+/// Tensor `key` as `n` u64 values.
+fn counts(file: &SafeTensors<'_>, key: &str, n: usize) -> anyhow::Result<Vec<u64>> {
+    let view = file.tensor(key).map_err(|_| anyhow!("lacks tensor {key:?}"))?;
+    if view.dtype() != Dtype::U64 || view.shape() != [n] {
+        bail!("tensor {key:?} is {:?} {:?}, expected U64 [{n}]", view.dtype(), view.shape());
+    }
+    Ok(view.data().chunks_exact(8).map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes"))).collect())
+}
+
+/// An f32 (or u64) array to write, owned (copied off a tensor) or borrowed (the replay's).
 struct Blob<'a> {
+    dtype: Dtype,
     shape: Vec<usize>,
     bytes: Cow<'a, [u8]>,
 }
@@ -231,13 +261,13 @@ impl Blob<'_> {
     fn from_tensor(t: &Tensor) -> anyhow::Result<Blob<'static>> {
         let shape = t.size().iter().map(|&d| d as usize).collect();
         let values = Vec::<f32>::try_from(t.to_device(Device::Cpu).contiguous().flatten(0, -1))?;
-        Ok(Blob { shape, bytes: Cow::Owned(bytemuck::cast_slice(&values).to_vec()) })
+        Ok(Blob { dtype: Dtype::F32, shape, bytes: Cow::Owned(bytemuck::cast_slice(&values).to_vec()) })
     }
 }
 
 impl View for Blob<'_> {
     fn dtype(&self) -> Dtype {
-        Dtype::F32
+        self.dtype
     }
     fn shape(&self) -> &[usize] {
         &self.shape
@@ -252,11 +282,12 @@ impl View for Blob<'_> {
 
 // safetensors stores little-endian values; the arrays are written as they lie in memory.
 #[cfg(target_endian = "big")]
-compile_error!("checkpoints write f32 arrays as they lie in memory, which is little-endian only");
+compile_error!("checkpoints write f32 and u64 arrays as they lie in memory, which is little-endian only");
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use proto::wire::TransitionBatch;
     use rand::{Rng as _, SeedableRng as _};
 
     fn config() -> Config {
@@ -272,9 +303,29 @@ mod tests {
         let mut replay = ReplayBuffer::new(500, a, o, u).unwrap();
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(1);
         let mut random = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        // One env's episodes of 50 steps, each step leading to the next, so that n-step
+        // samples have links to follow.
+        let mut batch = TransitionBatch {
+            actor: "actor".into(),
+            agents: a as u32,
+            obs_dim: o as u32,
+            act_dim: u as u32,
+            sent: n as u64,
+            observations: random(a * o).into(),
+            ..TransitionBatch::default()
+        };
         for t in 0..n {
-            replay.insert(&random(a * o), &random(a * u), &random(a), &random(a * o), t % 50 == 49).unwrap();
+            batch.observations.0.extend(random(a * o));
+            batch.obs_row.push(t as u32);
+            batch.next_obs_row.push(t as u32 + 1);
+            batch.actions.0.extend(random(a * u));
+            batch.rewards.0.extend(random(a));
+            batch.terminal.push(t % 50 == 49);
+            batch.env.push(0);
+            batch.episode.push(t as u64 / 50);
+            batch.policy_version.push(0);
         }
+        replay.insert_batch(&batch).unwrap();
         replay
     }
 
@@ -307,7 +358,17 @@ mod tests {
             config.maddpg.insert(key.into(), toml::Value::Boolean(true));
         }
         config.maddpg.insert("train_threat_weight".into(), toml::Value::Float(2.0));
+        config.maddpg.insert("n_step".into(), toml::Value::Integer(3));
         resumes_exactly(config, "levers");
+    }
+
+    /// The same with the crowd critic, whose parameters are a stack of another layout.
+    #[test]
+    fn resumed_run_with_the_crowd_critic_makes_the_same_updates() {
+        let mut config = config();
+        config.maddpg.insert("critic_architecture".into(), toml::Value::String("deep-sets".into()));
+        config.maddpg.insert("share_parameters".into(), toml::Value::Boolean(true));
+        resumes_exactly(config, "crowd");
     }
 
     fn resumes_exactly(config: Config, name: &str) {

@@ -111,8 +111,9 @@ struct Step {
     terminal: bool,
 }
 
-/// Checks the critic of the run in `run_dir` on `episodes` episodes of evaluation seed `seed`.
-pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticCheck> {
+/// Checks the critic of the run in `run_dir` on `episodes` episodes of evaluation seed `seed`,
+/// and writes the scored steps to `dump` when given (`write_dump`).
+pub fn check(run_dir: &Path, episodes: u64, seed: u64, dump: Option<&Path>) -> anyhow::Result<CriticCheck> {
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let restored = crate::checkpoint::load(&run_dir.join("checkpoint"), Device::Cpu)?;
     let (config, learner) = (restored.config, restored.learner);
@@ -159,7 +160,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<CriticC
             }
         }
     }
-    score(&learner, &played, limit, gamma, episodes)
+    score(&learner, &played, limit, gamma, episodes, dump)
 }
 
 /// Q and the discounted returns of every step `t < limit` of every episode, compared per term.
@@ -169,6 +170,7 @@ fn score(
     limit: usize,
     gamma: f64,
     episodes: u64,
+    dump: Option<&Path>,
 ) -> anyhow::Result<CriticCheck> {
     let flat = |pick: fn(&Step) -> &[f32]| -> Vec<f32> {
         played.iter().flat_map(|ep| ep.iter().flat_map(pick).copied()).collect()
@@ -183,6 +185,7 @@ fn score(
         done: Tensor::from_slice(
             &played.iter().flatten().map(|s| s.terminal as u8 as f32).collect::<Vec<_>>(),
         ),
+        ahead: None,
     };
     // Rewards as the critic was trained on them, per term: [n, a] each.
     let terms = learner.training_terms(&batch);
@@ -222,6 +225,10 @@ fn score(
     } else {
         (q_total.iter().zip(&g_own).map(|(q, g)| q - g).collect(), q_total.clone())
     };
+    if let Some(path) = dump {
+        let columns = Dump { played, batch: &batch, g_threat: &g_threat, g_own: &g_own, q: &q_total, limit };
+        write_dump(path, &columns)?;
+    }
     let mut fits =
         vec![fit("total", &q_total, &g_total, &scored), fit("threat", &q_threat, &g_threat, &scored)];
     if heads == 2 {
@@ -251,6 +258,54 @@ fn score(
         fits,
         actions,
     })
+}
+
+/// What `write_dump` writes: the played steps and their per-term returns, bodyguard-major
+/// within a step as everywhere (`[n, A]` flattened).
+struct Dump<'a> {
+    played: &'a [Vec<Step>],
+    batch: &'a Batch,
+    g_threat: &'a [f32],
+    g_own: &'a [f32],
+    q: &'a [f32],
+    limit: usize,
+}
+
+/// The scored steps (`t < limit` of each episode) as a safetensors file, for fitting other
+/// value functions to the same returns offline (what can any critic explain of them?):
+/// `obs [m, A, o]`, `act [m, A, u]`, the discounted returns `g_threat`, `g_own` and the
+/// critic's `q` (its whole Q) `[m, A]`, and each step's `episode` and `step` `[m]` (f32).
+fn write_dump(path: &Path, d: &Dump) -> anyhow::Result<()> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let rows: Vec<(usize, usize)> =
+        d.played.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect();
+    let keep: Vec<usize> = (0..rows.len()).filter(|&k| rows[k].1 < d.limit).collect();
+    let per_row = |values: &[f32], width: usize| -> Vec<f32> {
+        keep.iter().flat_map(|&k| values[k * width..(k + 1) * width].iter().copied()).collect()
+    };
+    let flat = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 values");
+    let size = d.batch.obs.size();
+    let (a, o, u) = (size[1] as usize, size[2] as usize, d.batch.act.size()[2] as usize);
+    let m = keep.len();
+    let columns: Vec<(&str, Vec<f32>, Vec<usize>)> = vec![
+        ("obs", per_row(&flat(&d.batch.obs), a * o), vec![m, a, o]),
+        ("act", per_row(&flat(&d.batch.act), a * u), vec![m, a, u]),
+        ("g_threat", per_row(d.g_threat, a), vec![m, a]),
+        ("g_own", per_row(d.g_own, a), vec![m, a]),
+        ("q", per_row(d.q, a), vec![m, a]),
+        ("episode", keep.iter().map(|&k| rows[k].0 as f32).collect(), vec![m]),
+        ("step", keep.iter().map(|&k| rows[k].1 as f32).collect(), vec![m]),
+    ];
+    let views = columns
+        .iter()
+        .map(|(name, values, shape)| {
+            TensorView::new(Dtype::F32, shape.clone(), bytemuck::cast_slice(values))
+                .map(|view| (name.to_string(), view))
+                .map_err(|e| anyhow::anyhow!("critic-check dump: {e}"))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    safetensors::serialize_to_file(views, None, path)
+        .map_err(|e| anyhow::anyhow!("critic-check: cannot write {}: {e}", path.display()))
 }
 
 fn fit(term: &'static str, q: &[f32], g: &[f32], keep: &[bool]) -> TermFit {

@@ -190,7 +190,7 @@ pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
         }
         arm.behaviour = Some(sum);
         if matches!(arm.role, Role::Best | Role::Reference) {
-            arm.critic = Some(critic_check::check(&arm.runs[0].dir, 200, plan.eval_seed + 1)?);
+            arm.critic = Some(critic_check::check(&arm.runs[0].dir, 200, plan.eval_seed + 1, None)?);
         }
     }
     let mut scripted = Scripted { table: Vec::new(), behaviours: Vec::new() };

@@ -30,10 +30,12 @@ use tch::{Device, Kind, Tensor};
 
 use crate::replay::{Batch, ReplayBuffer};
 use blocking::ThreatGeometry;
+use crowd::CrowdView;
 use stack::{backward, forward, Input, Layout, Nets, Stacking};
 use symmetry::Symmetries;
 
 mod blocking;
+mod crowd;
 pub(crate) mod stack;
 mod symmetry;
 #[cfg(test)]
@@ -53,6 +55,16 @@ pub enum CriticKind {
     Local,
 }
 
+/// How a critic reads its inputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticArchitecture {
+    /// The reference's: one MLP over the concatenated observations and actions.
+    Mlp,
+    /// Each observed bystander through one network, summed, then the rest (`crowd.rs`).
+    DeepSets,
+}
+
 /// Every learning hyperparameter, with the reference's value as its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -69,6 +81,11 @@ pub struct MaddpgConfig {
     pub residual: bool,
     /// Critic hidden widths. (default: [64, 64])
     pub critic_hidden: Vec<usize>,
+    /// "mlp" (the reference's) or "deep-sets": the crowd read as a set, each bystander through
+    /// one network `φ` and summed, then `ρ` over the sum and the rest (`crowd.rs`; every layer
+    /// `critic_hidden[0]` wide). Through autograd, so slower; not with `twin_critics`,
+    /// `cloning_q_filter` or `threat_features`. (default: "mlp")
+    pub critic_architecture: CriticArchitecture,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
     /// Adam β1, β2. (default: [0.9, 0.999], TF's and PyTorch's)
@@ -123,6 +140,14 @@ pub struct MaddpgConfig {
     /// critics values the next step lower. The actor follows the first critic. Counters the
     /// critic's overestimation. (default: false)
     pub twin_critics: bool,
+    /// n-step targets: `y = Σ_{k<n} γ^k r_{t+k} + γ^n Q'(o_{t+n}, a'_{t+n})`, the steps
+    /// followed through the replay's links within the sample's episode (shorter where the
+    /// episode ended: a terminal bootstraps nothing, a truncation from its last observation).
+    /// The steps are the behaviour policy's, uncorrected (as Ape-X and D4PG use them): less
+    /// bias from the bootstrap, which near `shield` is most of the critic's error, for some
+    /// off-policy error. Each step's reward is split and reweighted as the one step's is.
+    /// (default: 1, the reference's one-step target)
+    pub n_step: usize,
     /// Weight of each bodyguard's own share of the protection in the reward it trains on: how
     /// much higher the residual threat would be without its disc (`blocking.rs`, a difference
     /// reward), added to its own term. The team threat is mostly what bystanders do on their
@@ -188,6 +213,7 @@ impl Default for MaddpgConfig {
             actor_hidden: vec![64, 64],
             residual: false,
             critic_hidden: vec![64, 64],
+            critic_architecture: CriticArchitecture::Mlp,
             lr: 0.01,
             adam_betas: [0.9, 0.999],
             adam_eps: 1e-8,
@@ -205,6 +231,7 @@ impl Default for MaddpgConfig {
             train_threat_weight: 1.0,
             train_ring_weight: 1.0,
             twin_critics: false,
+            n_step: 1,
             train_blocking_weight: 0.0,
             lr_decay_rounds: 0,
             lr_final: 0.001,
@@ -268,6 +295,11 @@ impl MaddpgConfig {
         }
         ensure!((0.0..=1.0).contains(&self.gamma), "maddpg.gamma must be in [0, 1], got {}", self.gamma);
         ensure!(
+            self.critic_architecture == CriticArchitecture::Mlp
+                || !(self.twin_critics || self.cloning_q_filter),
+            "maddpg.critic_architecture = \"deep-sets\" has no twin critics and no Q-filter yet"
+        );
+        ensure!(
             !self.cloning_q_filter || self.cloning_weight > 0.0,
             "maddpg.cloning_q_filter filters the cloning term: it needs cloning_weight > 0"
         );
@@ -284,6 +316,7 @@ impl MaddpgConfig {
             ensure!(v > 0, "maddpg.{key} must be at least 1");
         }
         ensure!(self.env_steps_per_round > 0, "maddpg.env_steps_per_round must be at least 1");
+        ensure!(self.n_step > 0, "maddpg.n_step must be at least 1 (1 is the one-step target)");
         ensure!(
             self.warmup_transitions <= self.replay_capacity,
             "maddpg.warmup_transitions ({}) exceeds maddpg.replay_capacity ({}): learning would never start",
@@ -353,6 +386,8 @@ pub struct Maddpg {
     symmetries: Option<Symmetries>,
     /// With `residual`: the observation column of the advice the actors' movement adds to.
     advice_at: Option<i64>,
+    /// With `critic_architecture = "deep-sets"`: what its critics read.
+    crowd: Option<CrowdView>,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
@@ -387,7 +422,14 @@ impl Maddpg {
         };
         let critic_inputs = [("obs", obs_in), ("act", act_in)];
         let heads = if hp.reward_heads { 2 } else { 1 };
-        let critic_layout = Layout::mlp(agents, &critic_inputs, &hp.critic_hidden, heads);
+        let crowd = match hp.critic_architecture {
+            CriticArchitecture::Mlp => None,
+            CriticArchitecture::DeepSets => Some(CrowdView::new(scenario, hp.critic == CriticKind::Global)?),
+        };
+        let critic_layout = match &crowd {
+            Some(crowd) => crowd.layout(hp.critic_hidden[0], heads),
+            None => Layout::mlp(agents, &critic_inputs, &hp.critic_hidden, heads),
+        };
         let twin = hp.twin_critics.then(|| Nets::new(critic_layout.clone(), &mut init, hp, device));
         let critics = Nets::new(critic_layout, &mut init, hp, device);
         Ok(Maddpg {
@@ -401,6 +443,7 @@ impl Maddpg {
             cloning_projection: cloning_projection(act_dim, hp.cloning_movement_weight, device),
             symmetries: hp.cloning_symmetries.then(|| Symmetries::new(scenario, device)),
             advice_at,
+            crowd,
             device,
             actors,
             critics,
@@ -450,7 +493,12 @@ impl Maddpg {
         demonstrations: Option<&ReplayBuffer>,
     ) -> anyhow::Result<RoundStats> {
         let start = Instant::now();
-        let batch = replay.sample(self.hp.batch_size, &mut self.stream("learner/replay"), self.device)?;
+        let batch = replay.sample_n_step(
+            self.hp.batch_size,
+            self.hp.n_step,
+            &mut self.stream("learner/replay"),
+            self.device,
+        )?;
         let demo = match demonstrations.filter(|d| !d.is_empty() && self.cloning_weight() > 0.0) {
             Some(d) => Some(d.sample(
                 self.hp.cloning_batch_size,
@@ -523,6 +571,8 @@ impl Maddpg {
         }
         let (a, b, u) = (self.agents as i64, batch.obs.size()[0], self.act_dim as i64);
         let st = match self.slices {
+            // The crowd critic reads and writes the unsliced layout.
+            _ if self.crowd.is_some() => Stacking::unsliced(a, b),
             Some(slices) => Stacking::sliced(a, b, slices),
             None => Stacking::new(a, b, self.device),
         };
@@ -536,39 +586,50 @@ impl Maddpg {
         let noise = -(-Tensor::from_slice(uniforms).to_device(self.device).view([2, a, u, b]).log()).log();
         // Each agent's own observation and action, `[S·A, dim, B/S]` (see `Stacking`).
         let (obs, act) = (st.per_agent(&batch.obs), st.per_agent(&batch.act));
-        let reward = st.per_agent(&self.training_reward(batch));
+        let (reward, last, discount) = self.n_step_target(batch);
+        let reward = st.per_agent(&reward);
         let view = self.team_view();
-        let not_done = st.per_agent(&(1.0f64 - &batch.done).view([b, 1, 1]).expand([b, a, 1], false));
+        let discount = st.per_agent(&discount.view([b, 1, 1]).expand([b, a, 1], false));
 
         // Critic target, no gradient: y_i = r_i + γ(1 − done)·Q'_i(o', a'_1..a'_N), with the
-        // target actions a'_j = gumbel_softmax(target_actor_j(o'_j)).
-        let next_obs = st.per_agent(&batch.next_obs);
+        // target actions a'_j = gumbel_softmax(target_actor_j(o'_j)) (n-step: the discounted
+        // rewards of the steps taken, and γ^k from the last one's o').
+        let next_obs = st.per_agent(&last.next_obs);
         let next_logits =
             forward(&self.actors.target_views, vec![Input::Own(next_obs.shallow_clone())], &st).out;
         let next_act =
             self.plus_advice(self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0))), &next_obs);
         let next_inputs =
-            || vec![view.input(&st, Some(&batch.next_obs), &next_obs), view.input(&st, None, &next_act)];
-        let mut next_q = forward(&self.critics.target_views, next_inputs(), &st).out;
+            || vec![view.input(&st, Some(&last.next_obs), &next_obs), view.input(&st, None, &next_act)];
+        let mut next_q = match &self.crowd {
+            Some(crowd) => crowd.q(&self.critics.target_views, &last.next_obs, &next_act),
+            None => forward(&self.critics.target_views, next_inputs(), &st).out,
+        };
         if let Some(twin) = &self.twin {
             // The pessimistic target critic, chosen per sample on its whole Q (all heads).
             let other = forward(&twin.target_views, next_inputs(), &st).out;
             let sum = |q: &Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
             next_q = other.where_self(&sum(&other).lt_tensor(&sum(&next_q)), &next_q);
         }
-        let y = reward + hp.gamma * not_done * next_q;
+        let y = reward + discount * next_q;
         timings.critic_target = lap();
 
         // Critic: minimise mean((Q_i(o, a_1..a_N) − y_i)²), a_j the batch's actions.
         let critic_inputs =
             || vec![view.input(&st, Some(&batch.obs), &obs), view.input(&st, Some(&batch.act), &act)];
-        let pass = forward(&self.critics.views, critic_inputs(), &st);
-        let td = &pass.out - &y;
+        let (q, grads) = match &self.crowd {
+            Some(crowd) => crowd.fit(&self.critics.views, (&batch.obs, &batch.act), &y),
+            None => {
+                let pass = forward(&self.critics.views, critic_inputs(), &st);
+                let d_q = (&pass.out - &y) * (2.0 / b as f64);
+                (pass.out.shallow_clone(), backward(&self.critics.views, &pass, d_q, &st, true, None).0)
+            }
+        };
+        let td = &q - &y;
         // Summed over heads: the loss of each head, and Q itself, is the sum of its terms'.
-        let heads = pass.out.size()[1] as f64;
+        let heads = q.size()[1] as f64;
         let critic_loss = st.agent_mean(&td.square()) * heads;
-        let q_mean = st.agent_mean(&pass.out) * heads;
-        let (grads, _) = backward(&self.critics.views, &pass, td * (2.0 / b as f64), &st, true, None);
+        let q_mean = st.agent_mean(&q) * heads;
         timings.critic_forward_backward = lap();
         self.critics.apply(&grads, hp.grad_clip);
         if let Some(twin) = &mut self.twin {
@@ -587,11 +648,19 @@ impl Maddpg {
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
         let own = self.plus_advice(soft_own.shallow_clone(), &obs);
         let team = (&batch.obs, &batch.act);
-        let (critic_params, inputs, own_input) = self.critic_with_own_action(&st, team, &obs, &act, &own);
-        let q_pass = forward(&critic_params, inputs, &st);
-        let actor_loss = -st.agent_mean(&q_pass.out) * heads + hp.logits_l2 * st.agent_mean(&logits.square());
-        let d_q = q_pass.out.full_like(-1.0 / b as f64);
-        let d_own = backward(&critic_params, &q_pass, d_q, &st, false, Some(own_input)).1.expect("asked for");
+        let (q_own, d_own) = match &self.crowd {
+            Some(crowd) => crowd.own_action_gradient(&self.critics.views, team, &own),
+            None => {
+                let (critic_params, inputs, own_input) =
+                    self.critic_with_own_action(&st, team, &obs, &act, &own);
+                let q_pass = forward(&critic_params, inputs, &st);
+                let d_q = q_pass.out.full_like(-1.0 / b as f64);
+                let d_own =
+                    backward(&critic_params, &q_pass, d_q, &st, false, Some(own_input)).1.expect("asked for");
+                (q_pass.out, d_own)
+            }
+        };
+        let actor_loss = -st.agent_mean(&q_own) * heads + hp.logits_l2 * st.agent_mean(&logits.square());
         let d_logits =
             self.gumbel_softmax_backward(&soft_own, &d_own) + logits * (2.0 * hp.logits_l2 / (b * u) as f64);
         let (mut grads, _) = backward(&self.actors.views, &actor_pass, d_logits, &st, true, None);
@@ -786,6 +855,10 @@ impl Maddpg {
         let (a, b) = (self.agents as i64, obs.size()[0]);
         let st = Stacking::unsliced(a, b);
         let (obs, act) = (obs.to_device(self.device), act.to_device(self.device));
+        if let Some(crowd) = &self.crowd {
+            let q = tch::no_grad(|| crowd.q(&self.critics.views, &obs, &st.per_agent(&act)));
+            return q.permute([2, 0, 1]).to_device(Device::Cpu);
+        }
         let view = self.team_view();
         let inputs = vec![
             view.input(&st, Some(&obs), &st.per_agent(&obs)),
@@ -816,6 +889,25 @@ impl Maddpg {
         } else {
             (threat + own).unsqueeze(-1)
         }
+    }
+
+    /// The critic target's parts, sample-major: the training reward summed over the steps
+    /// each sample's episode reached, `Σ_k γ^k r_{t+k}` (`[B, A, heads]`); the step whose
+    /// `next_obs` the target bootstraps from; and its discount, `γ^k (1 − done)` (`[B]`).
+    pub(crate) fn n_step_target<'b>(&self, batch: &'b Batch) -> (Tensor, &'b Batch, Tensor) {
+        let gamma = self.hp.gamma;
+        let mut reward = self.training_reward(batch);
+        let Some(ahead) = &batch.ahead else { return (reward, batch, gamma * (1.0f64 - &batch.done)) };
+        let b = batch.obs.size()[0];
+        let mut discount = Tensor::full([b], gamma, (Kind::Float, self.device));
+        for (step, reached) in ahead.steps.iter().zip(&ahead.reached) {
+            // Where the episode reached this step, its reward counts at γ^k and the bootstrap
+            // moves one step further; elsewhere nothing changes.
+            reward += self.training_reward(step) * (&discount * reached).view([b, 1, 1]);
+            discount = &discount * (reached * (gamma - 1.0) + 1.0);
+        }
+        let last = ahead.steps.last().unwrap_or(batch);
+        (reward, last, discount * (1.0f64 - &last.done))
     }
 
     /// The trained reward's two terms, `[B, A]` each: the team's (`train_threat_weight` times

@@ -118,6 +118,10 @@ enum Command {
         seed: u64,
         #[arg(long)]
         json: bool,
+        /// Also write the scored steps (observations, actions, per-term returns, Q) to this
+        /// safetensors file, to fit other value functions to the same returns offline.
+        #[arg(long)]
+        dump: Option<PathBuf>,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -338,8 +342,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             let written = experiment::run(&plan)?;
             eprintln!("wrote {}", written.display());
         }
-        Command::CriticCheck { run_dir, episodes, seed, json } => {
-            let check = critic_check::check(&run_dir, episodes, seed)?;
+        Command::CriticCheck { run_dir, episodes, seed, json, dump } => {
+            let check = critic_check::check(&run_dir, episodes, seed, dump.as_deref())?;
             if json {
                 println!("{}", serde_json::to_string(&check)?);
             } else {

@@ -5,11 +5,18 @@
 //! A transition is one environment step of the whole team. Arrays are plain contiguous `f32`
 //! (`obs` is `capacity × agents × obs_dim`, and so on) so that inserting is a copy, sampling a
 //! gather, and a checkpoint can write them out as they are.
+//!
+//! For n-step targets (`[maddpg] n_step`) each transition also knows its successor: the next
+//! step of the same actor's env in the same episode, linked on arrival (`insert_batch`) when
+//! its observation is exactly the one the predecessor led to, so a lost or dropped batch
+//! breaks the chain instead of joining steps that did not follow each other. A link names the
+//! successor's slot and insertion serial, and holds only while that slot still holds it.
 
 use anyhow::{bail, ensure};
 use proto::wire::TransitionBatch;
 use rand::Rng as _;
 use rand_xoshiro::Xoshiro256PlusPlus;
+use std::collections::HashMap;
 use tch::{Device, Kind, Tensor};
 
 /// A sampled minibatch, sample-major as stored (`B` = batch size, `A` = agents).
@@ -24,6 +31,31 @@ pub struct Batch {
     pub next_obs: Tensor,
     /// `[B]`: 1 where the step was a true terminal (never for truncation at T).
     pub done: Tensor,
+    /// The steps after these in their episodes, for n-step targets (`sample_n_step`).
+    pub ahead: Option<Ahead>,
+}
+
+/// The `n − 1` steps after a sampled minibatch's, each a `Batch` of the same samples one step
+/// further. Where a sample's chain stops sooner (its episode ended, or what the buffer holds
+/// of it), its later steps repeat its last one, so the last step's `next_obs` and `done` are
+/// always what an n-step target bootstraps from; `reached` says which steps are real.
+pub struct Ahead {
+    /// Steps 1, 2, …, n − 1 after the sampled one. Their `obs` are the previous step's
+    /// `next_obs` (true where reached; never read otherwise), and their own `ahead` is `None`.
+    pub steps: Vec<Batch>,
+    /// `[B]` per step: 1 where the sample's episode reached that step.
+    pub reached: Vec<Tensor>,
+}
+
+/// No successor.
+const NONE: u64 = u64::MAX;
+
+/// The newest transition of one actor's env, which the env's next step links to.
+#[derive(Clone, Copy)]
+struct ChainEnd {
+    episode: u64,
+    slot: usize,
+    serial: u64,
 }
 
 /// A fixed-capacity ring: once full, each insert overwrites the oldest transition.
@@ -42,6 +74,13 @@ pub struct ReplayBuffer {
     pub(crate) len: usize,
     /// Transitions ever inserted (a counter for replay ratios; it survives wraparound).
     pub(crate) inserted: u64,
+    /// Per slot: the insertion serial (the `inserted` count before it) of what it holds.
+    pub(crate) serial: Vec<u64>,
+    /// Per slot: the successor's slot and serial (`NONE` for none); see the module doc.
+    pub(crate) successor: Vec<u64>,
+    pub(crate) successor_serial: Vec<u64>,
+    /// Per actor and env: where its chain ends now.
+    chain_ends: HashMap<String, HashMap<u32, ChainEnd>>,
 }
 
 impl ReplayBuffer {
@@ -58,7 +97,8 @@ impl ReplayBuffer {
             agents > 0 && obs_dim > 0 && act_dim > 0,
             "replay needs at least one agent, observation and action"
         );
-        let per_transition = agents * (2 * obs_dim + act_dim + 1) + 1;
+        // In 4-byte units: the floats, and the three u64 link arrays at two units each.
+        let per_transition = agents * (2 * obs_dim + act_dim + 1) + 1 + 3 * 2;
         ensure!(
             capacity.checked_mul(per_transition).is_some_and(|n| n <= isize::MAX as usize / 4),
             "replay capacity {capacity} is too large to allocate"
@@ -76,6 +116,10 @@ impl ReplayBuffer {
             cursor: 0,
             len: 0,
             inserted: 0,
+            serial: vec![NONE; capacity],
+            successor: vec![NONE; capacity],
+            successor_serial: vec![NONE; capacity],
+            chain_ends: HashMap::new(),
         })
     }
 
@@ -107,6 +151,8 @@ impl ReplayBuffer {
         self.act[i * u..(i + 1) * u].copy_from_slice(act);
         self.rew[i * a..(i + 1) * a].copy_from_slice(rew);
         self.done[i] = if done { 1.0 } else { 0.0 };
+        self.serial[i] = self.inserted;
+        self.successor[i] = NONE;
         self.cursor = (i + 1) % self.capacity;
         self.len = (self.len + 1).min(self.capacity);
         self.inserted += 1;
@@ -114,15 +160,38 @@ impl ReplayBuffer {
     }
 
     /// Stores every transition of an actor's batch, after checking it against the buffer's
-    /// dimensions (nothing malformed reaches the arrays). Returns how many were stored.
+    /// dimensions (nothing malformed reaches the arrays), each linked to its predecessor in
+    /// its episode where that is still held. Returns how many were stored.
     pub fn insert_batch(&mut self, batch: &TransitionBatch) -> anyhow::Result<usize> {
         batch.validate(self.agents, self.obs_dim, self.act_dim)?;
+        let mut ends = self.chain_ends.remove(&batch.actor).unwrap_or_default();
         for t in 0..batch.len() {
             let (obs, next_obs) =
                 (batch.observation(batch.obs_row[t]), batch.observation(batch.next_obs_row[t]));
+            let (slot, serial) = (self.cursor, self.inserted);
             self.insert(obs, batch.action(t), batch.reward(t), next_obs, batch.terminal[t])?;
+            let episode = batch.episode[t];
+            if let Some(end) = ends.get(&batch.env[t]).filter(|end| end.episode == episode) {
+                let o = self.agents * self.obs_dim;
+                let held = self.serial[end.slot] == end.serial;
+                if held
+                    && self.done[end.slot] == 0.0
+                    && self.next_obs[end.slot * o..(end.slot + 1) * o] == *obs
+                {
+                    self.successor[end.slot] = slot as u64;
+                    self.successor_serial[end.slot] = serial;
+                }
+            }
+            ends.insert(batch.env[t], ChainEnd { episode, slot, serial });
         }
+        self.chain_ends.insert(batch.actor.clone(), ends);
         Ok(batch.len())
+    }
+
+    /// The slot holding `slot`'s successor, while it still does.
+    fn successor_of(&self, slot: usize) -> Option<usize> {
+        let next = self.successor[slot];
+        (next != NONE && self.serial[next as usize] == self.successor_serial[slot]).then_some(next as usize)
     }
 
     /// `batch_size` transitions drawn uniformly with replacement (as the reference's
@@ -133,18 +202,53 @@ impl ReplayBuffer {
         rng: &mut Xoshiro256PlusPlus,
         device: Device,
     ) -> anyhow::Result<Batch> {
+        self.sample_n_step(batch_size, 1, rng, device)
+    }
+
+    /// `sample`, with the `n − 1` steps after each sample in its episode (`Batch::ahead`;
+    /// none for `n = 1`). The same rows are drawn as by `sample`.
+    pub fn sample_n_step(
+        &self,
+        batch_size: usize,
+        n: usize,
+        rng: &mut Xoshiro256PlusPlus,
+        device: Device,
+    ) -> anyhow::Result<Batch> {
         ensure!(self.len > 0, "cannot sample from an empty replay buffer");
         ensure!(batch_size > 0, "cannot sample a batch of 0");
-        let rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..self.len)).collect();
+        ensure!(n > 0, "an n-step sample needs n ≥ 1");
+        let mut rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..self.len)).collect();
         let (b, a) = (batch_size as i64, self.agents as i64);
         let (o, u) = (self.obs_dim as i64, self.act_dim as i64);
-        Ok(Batch {
-            obs: gather(&self.obs, &rows, &[b, a, o], device),
-            act: gather(&self.act, &rows, &[b, a, u], device),
-            rew: gather(&self.rew, &rows, &[b, a], device),
-            next_obs: gather(&self.next_obs, &rows, &[b, a, o], device),
-            done: gather(&self.done, &rows, &[b], device),
-        })
+        let step = |rows: &[usize], obs: Tensor| Batch {
+            obs,
+            act: gather(&self.act, rows, &[b, a, u], device),
+            rew: gather(&self.rew, rows, &[b, a], device),
+            next_obs: gather(&self.next_obs, rows, &[b, a, o], device),
+            done: gather(&self.done, rows, &[b], device),
+            ahead: None,
+        };
+        let mut first = step(&rows, gather(&self.obs, &rows, &[b, a, o], device));
+        if n == 1 {
+            return Ok(first);
+        }
+        let mut going = vec![true; batch_size];
+        let (mut steps, mut reached) = (Vec::with_capacity(n - 1), Vec::with_capacity(n - 1));
+        for _ in 1..n {
+            for (row, going) in rows.iter_mut().zip(&mut going) {
+                match self.successor_of(*row) {
+                    Some(next) if *going => *row = next,
+                    _ => *going = false,
+                }
+            }
+            let mask: Vec<f32> = going.iter().map(|&g| g as u8 as f32).collect();
+            reached.push(Tensor::from_slice(&mask).to_device(device));
+            let previous: &Batch = steps.last().unwrap_or(&first);
+            let obs = previous.next_obs.shallow_clone();
+            steps.push(step(&rows, obs));
+        }
+        first.ahead = Some(Ahead { steps, reached });
+        Ok(first)
     }
 
     /// Transitions held now (at most `capacity`).
@@ -173,7 +277,8 @@ impl ReplayBuffer {
 
     /// Bytes the arrays take at full capacity (what the buffer will occupy once full).
     pub fn memory_bytes(&self) -> usize {
-        4 * (self.obs.len() + self.act.len() + self.rew.len() + self.next_obs.len() + self.done.len())
+        let floats = self.obs.len() + self.act.len() + self.rew.len() + self.next_obs.len() + self.done.len();
+        4 * floats + 8 * (self.serial.len() + self.successor.len() + self.successor_serial.len())
     }
 }
 
@@ -225,6 +330,133 @@ mod tests {
         buffer
             .insert(&vec![v; a * o], &vec![v; a * u], &vec![v; a], &vec![v + 0.5; a * o], k % 2 == 1)
             .unwrap();
+    }
+
+    /// One step of a test chain: `(env, episode, step, terminal)`.
+    type Step = (u32, u64, u32, bool);
+
+    /// The one-float observation of `env`'s `step` in `episode`, distinct for every step.
+    fn step_obs(env: u32, episode: u64, step: u32) -> f32 {
+        (1000 * env + 100 * (episode % 10) as u32 + step) as f32
+    }
+
+    /// `actor`'s batch of 1-agent, 1-float transitions: each leads to its next step's
+    /// observation, and its reward is its step.
+    fn chain_batch(actor: &str, steps: &[Step]) -> TransitionBatch {
+        let mut batch = TransitionBatch {
+            actor: actor.into(),
+            agents: 1,
+            obs_dim: 1,
+            act_dim: 1,
+            sent: steps.len() as u64,
+            ..TransitionBatch::default()
+        };
+        for (t, &(env, episode, step, terminal)) in steps.iter().enumerate() {
+            batch.observations.0.extend([step_obs(env, episode, step), step_obs(env, episode, step + 1)]);
+            batch.obs_row.push(2 * t as u32);
+            batch.next_obs_row.push(2 * t as u32 + 1);
+            batch.actions.0.push(0.0);
+            batch.rewards.0.push(step as f32);
+            batch.terminal.push(terminal);
+            batch.env.push(env);
+            batch.episode.push(episode);
+            batch.policy_version.push(0);
+        }
+        batch
+    }
+
+    fn floats(t: &Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()
+    }
+
+    /// Two envs' episodes interleaved over two batches, one ending on a terminal: every n-step
+    /// sample follows its own env to the end of its episode and no further.
+    #[test]
+    fn n_step_samples_follow_each_env_through_its_episode() {
+        let steps: Vec<Step> = vec![
+            (0, 0, 0, false),
+            (1, 7, 0, false),
+            (0, 0, 1, false),
+            (1, 7, 1, false),
+            (0, 0, 2, false),
+            (1, 7, 2, true),
+            (0, 0, 3, false),
+            (1, 8, 0, false),
+            (0, 0, 4, false),
+            (1, 8, 1, false),
+        ];
+        let mut buffer = ReplayBuffer::new(64, 1, 1, 1).unwrap();
+        buffer.insert_batch(&chain_batch("a", &steps[..5])).unwrap();
+        buffer.insert_batch(&chain_batch("a", &steps[5..])).unwrap();
+        let has_next = |&(env, episode, step, terminal): &Step| {
+            !terminal && steps.iter().any(|&(e, p, s, _)| (e, p, s) == (env, episode, step + 1))
+        };
+        let mut rng = Xoshiro256PlusPlus::seed_from_u64(7);
+        let n = 3;
+        let batch = buffer.sample_n_step(256, n, &mut rng, Device::Cpu).unwrap();
+        let ahead = batch.ahead.as_ref().unwrap();
+        let obs = floats(&batch.obs);
+        let rewards: Vec<Vec<f32>> =
+            std::iter::once(&batch).chain(&ahead.steps).map(|step| floats(&step.rew)).collect();
+        let reached: Vec<Vec<f32>> = ahead.reached.iter().map(floats).collect();
+        let last = ahead.steps.last().unwrap();
+        let (last_next, last_done) = (floats(&last.next_obs), floats(&last.done));
+        let mut followed = 0;
+        for b in 0..256 {
+            let mut step = *steps.iter().find(|&&(e, p, s, _)| step_obs(e, p, s) == obs[b]).unwrap();
+            for k in 1..n {
+                let goes = has_next(&step) && (k == 1 || reached[k - 2][b] == 1.0);
+                assert_eq!(reached[k - 1][b], goes as u8 as f32, "sample {b} at step {k} of {step:?}");
+                if goes {
+                    step = *steps
+                        .iter()
+                        .find(|&&(e, p, s, _)| (e, p, s) == (step.0, step.1, step.2 + 1))
+                        .unwrap();
+                    followed += 1;
+                }
+                assert_eq!(rewards[k][b], step.2 as f32, "step {k} of sample {b} repeats its last one");
+            }
+            assert_eq!(last_next[b], step_obs(step.0, step.1, step.2 + 1));
+            assert_eq!(last_done[b], step.3 as u8 as f32);
+        }
+        assert!(followed > 100, "the samples followed {followed} links");
+        let plain = buffer.sample(256, &mut Xoshiro256PlusPlus::seed_from_u64(7), Device::Cpu).unwrap();
+        assert_eq!(floats(&plain.obs), obs, "n-step sampling draws the rows plain sampling does");
+        assert!(plain.ahead.is_none());
+    }
+
+    /// A step whose predecessor was lost, or that another actor sent, starts a new chain.
+    #[test]
+    fn chains_break_where_steps_are_missing_or_another_actors() {
+        let mut buffer = ReplayBuffer::new(64, 1, 1, 1).unwrap();
+        buffer.insert_batch(&chain_batch("a", &[(0, 0, 0, false), (0, 0, 1, false)])).unwrap();
+        // Actor b's step 2 starts where a's step 1 leads, in the same env and episode numbers.
+        buffer.insert_batch(&chain_batch("b", &[(0, 0, 2, false)])).unwrap();
+        // a's step 2 was lost; its step 3 arrives.
+        buffer.insert_batch(&chain_batch("a", &[(0, 0, 3, false), (0, 0, 4, false)])).unwrap();
+        let links: Vec<Option<usize>> = (0..5).map(|slot| buffer.successor_of(slot)).collect();
+        assert_eq!(links, [Some(1), None, None, Some(4), None]);
+    }
+
+    /// A link holds only while its successor's slot holds that successor.
+    #[test]
+    fn an_overwritten_successor_is_not_followed() {
+        let mut buffer = ReplayBuffer::new(3, 1, 1, 1).unwrap();
+        buffer
+            .insert_batch(&chain_batch("a", &[(0, 0, 0, false), (0, 0, 1, false), (0, 0, 2, false)]))
+            .unwrap();
+        assert_eq!(buffer.successor_of(0), Some(1));
+        // As after a resume into a larger buffer: the next insert lands on a successor (slot 1)
+        // before its predecessor (slot 0) is overwritten.
+        buffer.cursor = 1;
+        buffer.insert_batch(&chain_batch("b", &[(5, 0, 0, false)])).unwrap();
+        assert_eq!(buffer.successor_of(0), None);
+        // a's step 3 overwrites its own chain end (slot 2) and must not link to itself.
+        buffer.insert_batch(&chain_batch("a", &[(0, 0, 3, false)])).unwrap();
+        assert_eq!((0..3).map(|slot| buffer.successor_of(slot)).collect::<Vec<_>>(), [None; 3]);
+        let batch =
+            buffer.sample_n_step(64, 2, &mut Xoshiro256PlusPlus::seed_from_u64(1), Device::Cpu).unwrap();
+        assert!(floats(&batch.ahead.unwrap().reached[0]).iter().all(|&r| r == 0.0));
     }
 
     #[test]
@@ -281,8 +513,9 @@ mod tests {
     #[test]
     fn memory_figure_counts_every_array_at_capacity() {
         let buffer = ReplayBuffer::new(1000, 3, 60, 9).unwrap();
-        // obs + next obs (2·3·60) + act (3·9) + rew (3) + done (1) floats per transition.
-        assert_eq!(buffer.memory_bytes(), 1000 * 4 * (360 + 27 + 3 + 1));
+        // obs + next obs (2·3·60) + act (3·9) + rew (3) + done (1) floats per transition, and
+        // its serial and successor's slot and serial.
+        assert_eq!(buffer.memory_bytes(), 1000 * (4 * (360 + 27 + 3 + 1) + 3 * 8));
     }
 
     #[test]

@@ -29,7 +29,7 @@ pub(crate) struct Layout {
     pub(crate) tensors: Vec<(String, [i64; 3], usize)>,
     /// The tensors that are one variable of the reference, clipped by their joint norm: layer
     /// 0's weights together (one `fully_connected` over the concatenated input), then each other.
-    clip_groups: Vec<std::ops::Range<usize>>,
+    pub(crate) clip_groups: Vec<std::ops::Range<usize>>,
 }
 
 impl Layout {

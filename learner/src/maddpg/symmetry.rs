@@ -175,7 +175,14 @@ mod tests {
         let one = |v: &[f32], n| Tensor::from_slice(v).view([1, guards, n]).repeat([8, 1, 1]);
         let (obs, act) = (one(&envs.observations()[..(o_n * guards) as usize], o_n), one(&actions, a_n));
         let zeros = |shape: &[i64]| Tensor::zeros(shape, tch::kind::FLOAT_CPU);
-        let batch = Batch { next_obs: obs.copy(), obs, act, rew: zeros(&[8, guards]), done: zeros(&[8]) };
+        let batch = Batch {
+            next_obs: obs.copy(),
+            obs,
+            act,
+            rew: zeros(&[8, guards]),
+            done: zeros(&[8]),
+            ahead: None,
+        };
         let (obs, act) = sym.spread(&batch);
         let at = |t: &Tensor, k: usize, g: i64, i: i64| t.double_value(&[k as i64, g, i]) as f32;
         let close = |a: [f32; 2], b: [f32; 2]| (a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6;

@@ -3,7 +3,7 @@
 //! autograd for every gradient and Adam written per tensor, exactly as the reference reads.
 
 use super::*;
-use crate::replay::Batch;
+use crate::replay::{Ahead, Batch};
 use actor::policy::PolicySpec;
 use rand::Rng as _;
 
@@ -27,7 +27,7 @@ fn random_batch(b: usize, scenario: &Scenario, seed: u64) -> Batch {
     );
     let rew = Tensor::from_slice(&uniform(b * a, -2.0, 0.0)).view([b, a]);
     let done = Tensor::from_slice(&uniform(b, 0.0, 1.0)).gt(0.8).to_kind(Kind::Float);
-    Batch { obs, act, rew, next_obs, done }
+    Batch { obs, act, rew, next_obs, done, ahead: None }
 }
 
 fn uniforms(n: usize, seed: u64) -> Vec<f32> {
@@ -542,6 +542,7 @@ fn rollout_batch(policy: PolicySpec, envs: usize, steps: usize, seed: u64) -> (B
         rew: Tensor::from_slice(&replay.rew).view([n, a]),
         next_obs: Tensor::from_slice(&replay.next_obs).view([n, a, -1]),
         done: Tensor::from_slice(&replay.done),
+        ahead: None,
     };
     (batch, violations)
 }
@@ -678,4 +679,75 @@ fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool, shar
         // A random critic must split the demonstrations, or the mask was not tested.
         assert_eq!(kept_somewhere, (true, true), "the Q-filter kept all or none of them");
     }
+}
+
+/// The n-step target by hand: each step a sample's episode reached counts at γ^k, reweighted
+/// as the one step's reward is, and the bootstrap's discount is γ^k (1 − done) of the last
+/// step (where the replay repeats a sample's last reached step).
+#[test]
+fn n_step_target_discounts_each_step_its_episode_reached() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { n_step: 3, train_threat_weight: 2.0, ..MaddpgConfig::default() };
+    let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
+    let b = 4;
+    let mut batch = random_batch(b, &scenario, 1);
+    let steps = vec![random_batch(b, &scenario, 2), random_batch(b, &scenario, 3)];
+    let reached = [[1f32, 1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0]];
+    let rewards: Vec<Vec<f32>> = std::iter::once(&batch)
+        .chain(&steps)
+        .map(|s| Vec::<f32>::try_from(learner.training_reward(s).flatten(0, -1)).unwrap())
+        .collect();
+    let last_done = Vec::<f32>::try_from(&steps[1].done).unwrap();
+    batch.ahead = Some(Ahead { steps, reached: reached.iter().map(|r| Tensor::from_slice(r)).collect() });
+    let (reward, last, discount) = learner.n_step_target(&batch);
+    assert!(std::ptr::eq(last, &batch.ahead.as_ref().unwrap().steps[1]));
+    let reward = Vec::<f32>::try_from(reward.flatten(0, -1)).unwrap();
+    let discount = Vec::<f32>::try_from(discount).unwrap();
+    let (a, gamma) = (scenario.bodyguards, hp.gamma as f32);
+    for s in 0..b {
+        let taken = 1 + reached.iter().filter(|r| r[s] == 1.0).count() as i32;
+        let want = gamma.powi(taken) * (1.0 - last_done[s]);
+        assert!((discount[s] - want).abs() < 1e-6, "sample {s}: discount {} against {want}", discount[s]);
+        for i in 0..a {
+            let k = s * a + i;
+            let want = rewards[0][k]
+                + gamma * reached[0][s] * rewards[1][k]
+                + gamma * gamma * reached[1][s] * rewards[2][k];
+            assert!(
+                (reward[k] - want).abs() < 1e-5,
+                "sample {s} agent {i}: reward {} against {want}",
+                reward[k]
+            );
+        }
+    }
+}
+
+/// The crowd critic trains: rounds on one minibatch bring its TD error down, for the global
+/// and the local critic, and it is refused where it has no twin or Q-filter.
+#[test]
+fn the_crowd_critic_fits_its_targets() {
+    let scenario = paper_scenario();
+    for critic in [CriticKind::Global, CriticKind::Local] {
+        let hp = MaddpgConfig {
+            critic,
+            critic_architecture: CriticArchitecture::DeepSets,
+            share_parameters: true,
+            lr: 0.003,
+            ..MaddpgConfig::default()
+        };
+        let mut learner = Maddpg::new(&hp, &scenario, 8, Device::Cpu).unwrap();
+        let batch = random_batch(64, &scenario, 9);
+        let losses: Vec<f32> = (0..60).map(|_| learner.update(&batch, None).critic_loss[0]).collect();
+        assert!(losses.iter().all(|l| l.is_finite()));
+        assert!(losses[59] < 0.5 * losses[0], "{critic:?}: critic loss {} → {}", losses[0], losses[59]);
+        let q = learner.q_values(&batch.obs, &batch.act);
+        assert_eq!(q.size(), [64, scenario.bodyguards as i64, 1]);
+    }
+    let twin = MaddpgConfig {
+        critic_architecture: CriticArchitecture::DeepSets,
+        twin_critics: true,
+        ..MaddpgConfig::default()
+    };
+    let err = Maddpg::new(&twin, &scenario, 1, Device::Cpu).err().expect("no twin crowd critics");
+    assert!(err.to_string().contains("deep-sets"), "{err}");
 }
