@@ -213,6 +213,9 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
             ] {
                 data[..n].copy_from_slice(&counts(&file, &format!("replay/{name}"), n)?);
             }
+            // A link must name a restored row (or none): sampling follows it unchecked.
+            let stray = replay.successor[..n].iter().find(|&&slot| slot != u64::MAX && slot >= n as u64);
+            ensure!(stray.is_none(), "replay link to row {} of {n}", stray.copied().unwrap_or_default());
         }
         (replay.len, replay.cursor) = (n, cursor);
     }
@@ -401,6 +404,20 @@ mod tests {
         assert!(err.contains("safetensors") && !err.contains('\n'), "{err}");
         let missing = load(Path::new("/nonexistent/learner.safetensors"), Device::Cpu).err().unwrap();
         assert!(format!("{missing:#}").contains("cannot read checkpoint"));
+    }
+
+    /// A restored link beyond the restored rows would send sampling astray: refused.
+    #[test]
+    fn a_replay_link_beyond_the_rows_is_refused() {
+        let config = config();
+        let learner = Maddpg::from_config(&config, Device::Cpu).unwrap();
+        let mut replay = filled_replay(&config, 300);
+        replay.successor[0] = 400;
+        let path = std::env::temp_dir().join(format!("bodyguard-checkpoint-link-{}", std::process::id()));
+        save(&path, &config, &learner, &replay, true, 0).unwrap();
+        let err = format!("{:#}", load(&path, Device::Cpu).err().expect("a stray link"));
+        std::fs::remove_file(&path).unwrap();
+        assert!(err.contains("replay link to row 400 of 300") && !err.contains('\n'), "{err}");
     }
 
     #[test]
