@@ -15,7 +15,9 @@ use zenoh::Wait as _;
 #[test]
 fn a_second_learner_of_the_run_is_refused_and_the_first_ones_actors_stay() {
     let run = "t-second";
-    let toml = small_config(run, 3000);
+    // Long enough that the first learner is still training when the stray leaves: at 3,000
+    // episodes (under 3 s idle) it once finished before, and the stray's exit went unseen.
+    let toml = small_config(run, 15000);
     let setup = Setup::new("second-learner", &toml);
     let fp = proto::config::Config::parse(&toml).expect("the test config parses").fingerprint();
     let ep = &setup.ep;
