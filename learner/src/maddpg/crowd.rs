@@ -118,9 +118,7 @@ impl CrowdView {
         }
         (Tensor::stack(&rows, 0), Tensor::stack(&contexts, 0))
     }
-}
 
-impl CrowdView {
     /// Q `[A, heads, B]` (the unsliced stack layout) of the sample-major team `obs` and the
     /// actions `act` in the stack layout `[A, act_dim, B]`.
     pub(crate) fn q(&self, params: &[Tensor], obs: &Tensor, act: &Tensor) -> Tensor {
