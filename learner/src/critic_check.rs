@@ -215,7 +215,6 @@ fn score(
         .flat_map(|ep| (0..ep.len()).map(move |t| t < limit))
         .flat_map(|keep| std::iter::repeat_n(keep, a as usize))
         .collect();
-    let column = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 values");
     let (g_threat, g_own) = (returns(&terms[0]), returns(&terms[1]));
     let g_total: Vec<f32> = g_threat.iter().zip(&g_own).map(|(x, y)| x + y).collect();
     let heads = q.size()[2];
@@ -283,13 +282,12 @@ fn write_dump(path: &Path, d: &Dump) -> anyhow::Result<()> {
     let per_row = |values: &[f32], width: usize| -> Vec<f32> {
         keep.iter().flat_map(|&k| values[k * width..(k + 1) * width].iter().copied()).collect()
     };
-    let flat = |t: &Tensor| Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 values");
     let size = d.batch.obs.size();
     let (a, o, u) = (size[1] as usize, size[2] as usize, d.batch.act.size()[2] as usize);
     let m = keep.len();
     let columns: Vec<(&str, Vec<f32>, Vec<usize>)> = vec![
-        ("obs", per_row(&flat(&d.batch.obs), a * o), vec![m, a, o]),
-        ("act", per_row(&flat(&d.batch.act), a * u), vec![m, a, u]),
+        ("obs", per_row(&column(&d.batch.obs), a * o), vec![m, a, o]),
+        ("act", per_row(&column(&d.batch.act), a * u), vec![m, a, u]),
         ("g_threat", per_row(d.g_threat, a), vec![m, a]),
         ("g_own", per_row(d.g_own, a), vec![m, a]),
         ("q", per_row(d.q, a), vec![m, a]),
@@ -306,6 +304,11 @@ fn write_dump(path: &Path, d: &Dump) -> anyhow::Result<()> {
         .collect::<anyhow::Result<Vec<_>>>()?;
     safetensors::serialize_to_file(views, None, path)
         .map_err(|e| anyhow::anyhow!("critic-check: cannot write {}: {e}", path.display()))
+}
+
+/// A tensor's values in order.
+fn column(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.contiguous().flatten(0, -1)).expect("f32 values")
 }
 
 fn fit(term: &'static str, q: &[f32], g: &[f32], keep: &[bool]) -> TermFit {

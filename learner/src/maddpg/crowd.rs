@@ -205,7 +205,8 @@ mod tests {
             Nets::new(layout, &mut rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(3), &hp, Device::Cpu);
         let (a, o, u, k) = (view.agents, view.obs_dim, view.act_dim, view.bystanders);
         let (obs, act) = (random(&[5, a, o], 1), random(&[5, a, u], 2));
-        let q = forward(&nets.views, (&view.inputs(&obs, &act, None).0, &view.inputs(&obs, &act, None).1));
+        let (rows, context) = view.inputs(&obs, &act, None);
+        let q = forward(&nets.views, (&rows, &context));
         assert_eq!(q.size(), [a, 5, 1]);
         // Reverse every bodyguard's list of bystanders.
         let order: Vec<i64> = (0..view.bystanders_at)
