@@ -17,6 +17,9 @@ pub struct FinishedEpisode {
     pub stats: EpisodeStats,
 }
 
+/// Cloning copies every world, random streams included: a clone steps exactly as the original
+/// would (what `learner critic-slope` uses to try two actions from one state).
+#[derive(Clone)]
 pub struct VecEnv {
     worlds: Vec<World>,
     base_seed: u64,

@@ -20,6 +20,7 @@ use actor::policy::PolicySpec;
 use actor::rng::{mix, Rng};
 use actor::rollout::Rollout;
 use actor::vec_env::VecEnv;
+use proto::config::Scenario;
 use rand::SeedableRng as _;
 use serde::Serialize;
 use std::path::Path;
@@ -101,14 +102,41 @@ impl CriticCheck {
 const TEACHERS: [(&str, PolicySpec); 2] = [("shield", PolicySpec::Shield), ("circle", PolicySpec::Circle)];
 
 /// One step of one env: what the critic is asked about, and what it was paid.
-struct Step {
-    obs: Vec<f32>,
-    act: Vec<f32>,
+pub(crate) struct Step {
+    pub(crate) obs: Vec<f32>,
+    pub(crate) act: Vec<f32>,
     /// What each scripted team (`TEACHERS`) would have done in this state.
-    alternatives: Vec<Vec<f32>>,
-    rew: Vec<f32>,
-    next_obs: Vec<f32>,
-    terminal: bool,
+    pub(crate) alternatives: Vec<Vec<f32>>,
+    pub(crate) rew: Vec<f32>,
+    pub(crate) next_obs: Vec<f32>,
+    pub(crate) terminal: bool,
+}
+
+/// The scenario the scored episodes are played in, and the episode limit `T` whose steps are
+/// scored: episodes run `tail` steps past `T`, so that the return of every scored step is
+/// complete up to `γ^tail` (the learner bootstraps through truncation, so its Q of a step near
+/// `T` includes what follows `T`).
+pub(crate) fn scoring_scenario(scenario: &Scenario, gamma: f64) -> (Arc<Scenario>, usize) {
+    let limit = scenario.episode_steps as usize;
+    let tail = if gamma < 1.0 { (1e-3f64.ln() / gamma.ln()).ceil() as usize } else { 200 };
+    let mut long = scenario.clone();
+    long.episode_steps = (limit + tail) as u32;
+    (Arc::new(long), limit)
+}
+
+/// The steps as one replay-shaped batch, in order (`[n, A, ·]`).
+pub(crate) fn batch_of<'a>(learner: &Maddpg, steps: impl Iterator<Item = &'a Step> + Clone) -> Batch {
+    let flat = |pick: fn(&Step) -> &[f32]| -> Vec<f32> { steps.clone().flat_map(pick).copied().collect() };
+    let n = steps.clone().count() as i64;
+    let (a, o, u) = (learner.agents as i64, learner.obs_dim() as i64, learner.act_dim as i64);
+    Batch {
+        obs: Tensor::from_slice(&flat(|s| &s.obs)).view([n, a, o]),
+        act: Tensor::from_slice(&flat(|s| &s.act)).view([n, a, u]),
+        rew: Tensor::from_slice(&flat(|s| &s.rew)).view([n, a]),
+        next_obs: Tensor::from_slice(&flat(|s| &s.next_obs)).view([n, a, o]),
+        done: Tensor::from_slice(&steps.map(|s| s.terminal as u8 as f32).collect::<Vec<_>>()),
+        ahead: None,
+    }
 }
 
 /// Checks the critic of the run in `run_dir` on `episodes` episodes of evaluation seed `seed`,
@@ -118,11 +146,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64, dump: Option<&Path>) -> a
     let restored = crate::checkpoint::load(&run_dir.join("checkpoint"), Device::Cpu)?;
     let (config, learner) = (restored.config, restored.learner);
     let gamma = learner.config().gamma;
-    let limit = config.scenario.episode_steps as usize;
-    let tail = if gamma < 1.0 { (1e-3f64.ln() / gamma.ln()).ceil() as usize } else { 200 };
-    let mut scenario = config.scenario.clone();
-    scenario.episode_steps = (limit + tail) as u32;
-    let scenario = Arc::new(scenario);
+    let (scenario, limit) = scoring_scenario(&config.scenario, gamma);
 
     let envs = VecEnv::new(Arc::clone(&scenario), episodes.min(64) as usize, seed, true)
         .with_episode_limit(episodes);
@@ -172,21 +196,9 @@ fn score(
     episodes: u64,
     dump: Option<&Path>,
 ) -> anyhow::Result<CriticCheck> {
-    let flat = |pick: fn(&Step) -> &[f32]| -> Vec<f32> {
-        played.iter().flat_map(|ep| ep.iter().flat_map(pick).copied()).collect()
-    };
-    let n = played.iter().map(Vec::len).sum::<usize>() as i64;
-    let (a, o, u) = (learner.agents as i64, learner.obs_dim() as i64, learner.act_dim as i64);
-    let batch = Batch {
-        obs: Tensor::from_slice(&flat(|s| &s.obs)).view([n, a, o]),
-        act: Tensor::from_slice(&flat(|s| &s.act)).view([n, a, u]),
-        rew: Tensor::from_slice(&flat(|s| &s.rew)).view([n, a]),
-        next_obs: Tensor::from_slice(&flat(|s| &s.next_obs)).view([n, a, o]),
-        done: Tensor::from_slice(
-            &played.iter().flatten().map(|s| s.terminal as u8 as f32).collect::<Vec<_>>(),
-        ),
-        ahead: None,
-    };
+    let batch = batch_of(learner, played.iter().flatten());
+    let n = batch.obs.size()[0];
+    let (a, u) = (learner.agents as i64, learner.act_dim as i64);
     // Rewards as the critic was trained on them, per term: [n, a] each.
     let terms = learner.training_terms(&batch);
     let terms = [terms.0, terms.1];

@@ -65,6 +65,25 @@ pub enum CriticArchitecture {
     DeepSets,
 }
 
+/// What a critic reads of a bodyguard's action. The information is the same in each (the
+/// advice is in the observation, the target actor a function of it); what differs is how much
+/// of the action input is a function of the state. In the replay the whole action is mostly
+/// the policy's (and with `[policy] residual` the advice's) response to the state, so a critic
+/// can fit state structure through its action input, and its slope in the action, which is all
+/// the policy gradient takes from it, need not follow the world's (`learner critic-slope`
+/// measures that).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CriticAction {
+    /// The action the world applies (the reference's).
+    Whole,
+    /// The residual actor's own part: the action less the observed advice.
+    Correction,
+    /// The action less the target actor's noise-free action in the same observation (plus the
+    /// advice, residual): what exploration added, nearly independent of the state.
+    Deviation,
+}
+
 /// Every learning hyperparameter, with the reference's value as its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -86,6 +105,11 @@ pub struct MaddpgConfig {
     /// `critic_hidden[0]` wide). Through autograd, so slower; not with `twin_critics`,
     /// `cloning_q_filter` or `threat_features`. (default: "mlp")
     pub critic_architecture: CriticArchitecture,
+    /// What the critics read of each bodyguard's action (`CriticAction`): "whole" (the
+    /// reference's), "correction" (with `[policy] residual`: less the observed advice) or
+    /// "deviation" (less the target actor's own noise-free action: the exploration's part).
+    /// Not with `cloning_q_filter`. (default: "whole")
+    pub critic_action: CriticAction,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
     /// Adam β1, β2. (default: [0.9, 0.999], TF's and PyTorch's)
@@ -214,6 +238,7 @@ impl Default for MaddpgConfig {
             residual: false,
             critic_hidden: vec![64, 64],
             critic_architecture: CriticArchitecture::Mlp,
+            critic_action: CriticAction::Whole,
             lr: 0.01,
             adam_betas: [0.9, 0.999],
             adam_eps: 1e-8,
@@ -264,6 +289,10 @@ impl MaddpgConfig {
     pub fn validate_for(&self, scenario: &Scenario) -> anyhow::Result<()> {
         scenario.residual_advice_at(self.residual)?;
         ensure!(
+            self.critic_action != CriticAction::Correction || self.residual,
+            "maddpg.critic_action = \"correction\" needs [policy] residual: there is no advice to take off"
+        );
+        ensure!(
             !(self.cloning_symmetries && scenario.observation.shield_advice),
             "maddpg.cloning_symmetries does not turn the shield_advice columns: use one or the other"
         );
@@ -298,6 +327,10 @@ impl MaddpgConfig {
             self.critic_architecture == CriticArchitecture::Mlp
                 || !(self.twin_critics || self.cloning_q_filter),
             "maddpg.critic_architecture = \"deep-sets\" has no twin critics and no Q-filter yet"
+        );
+        ensure!(
+            self.critic_action == CriticAction::Whole || !self.cloning_q_filter,
+            "maddpg.critic_action other than \"whole\" has no Q-filter yet: use one or the other"
         );
         ensure!(
             !self.cloning_q_filter || self.cloning_weight > 0.0,
@@ -584,8 +617,13 @@ impl Maddpg {
             t
         };
         let noise = -(-Tensor::from_slice(uniforms).to_device(self.device).view([2, a, u, b]).log()).log();
-        // Each agent's own observation and action, `[S·A, dim, B/S]` (see `Stacking`).
-        let (obs, act) = (st.per_agent(&batch.obs), st.per_agent(&batch.act));
+        // Each agent's own observation and action as the critics read it, `[S·A, dim, B/S]`
+        // (see `Stacking`).
+        let obs = st.per_agent(&batch.obs);
+        let center = self.center(&obs, &st);
+        let team_act =
+            self.critic_reads_team(&batch.obs, &batch.act, center.as_ref().map(|c| st.sample_major(c)));
+        let act = st.per_agent(&team_act);
         let (reward, last, discount) = self.n_step_target(batch);
         let reward = st.per_agent(&reward);
         let view = self.team_view();
@@ -597,8 +635,10 @@ impl Maddpg {
         let next_obs = st.per_agent(&last.next_obs);
         let next_logits =
             forward(&self.actors.target_views, vec![Input::Own(next_obs.shallow_clone())], &st).out;
-        let next_act =
-            self.plus_advice(self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0))), &next_obs);
+        let next_center = (hp.critic_action == CriticAction::Deviation)
+            .then(|| self.plus_advice(self.softmax_groups(&next_logits, 1.0), &next_obs));
+        let next_soft = self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0)));
+        let next_act = self.critic_reads(next_soft, &next_obs, next_center.as_ref());
         let next_inputs =
             || vec![view.input(&st, Some(&last.next_obs), &next_obs), view.input(&st, None, &next_act)];
         let mut next_q = match &self.crowd {
@@ -616,9 +656,9 @@ impl Maddpg {
 
         // Critic: minimise mean((Q_i(o, a_1..a_N) − y_i)²), a_j the batch's actions.
         let critic_inputs =
-            || vec![view.input(&st, Some(&batch.obs), &obs), view.input(&st, Some(&batch.act), &act)];
+            || vec![view.input(&st, Some(&batch.obs), &obs), view.input(&st, Some(&team_act), &act)];
         let (q, grads) = match &self.crowd {
-            Some(crowd) => crowd.fit(&self.critics.views, (&batch.obs, &batch.act), &y),
+            Some(crowd) => crowd.fit(&self.critics.views, (&batch.obs, &team_act), &y),
             None => {
                 let pass = forward(&self.critics.views, critic_inputs(), &st);
                 let d_q = (&pass.out - &y) * (2.0 / b as f64);
@@ -646,8 +686,8 @@ impl Maddpg {
         let actor_pass = forward(&self.actors.views, vec![Input::Own(obs.shallow_clone())], &st);
         let logits = &actor_pass.out;
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
-        let own = self.plus_advice(soft_own.shallow_clone(), &obs);
-        let team = (&batch.obs, &batch.act);
+        let own = self.critic_reads(soft_own.shallow_clone(), &obs, center.as_ref());
+        let team = (&batch.obs, &team_act);
         let (q_own, d_own) = match &self.crowd {
             Some(crowd) => crowd.own_action_gradient(&self.critics.views, team, &own),
             None => {
@@ -830,6 +870,42 @@ impl Maddpg {
         }
     }
 
+    /// With `critic_action = "deviation"`: the target actor's noise-free action in each
+    /// agent's `obs` (stack layout), which the critics' action inputs are taken relative to.
+    fn center(&self, obs: &Tensor, st: &Stacking) -> Option<Tensor> {
+        (self.hp.critic_action == CriticAction::Deviation).then(|| {
+            let logits = forward(&self.actors.target_views, vec![Input::Own(obs.shallow_clone())], st).out;
+            self.plus_advice(self.softmax_groups(&logits, 1.0), obs)
+        })
+    }
+
+    /// An actor's soft one-hot (per agent) as its critic reads it (`CriticAction`): the
+    /// action it makes from `obs` (`plus_advice`), its own part, or that less `center`.
+    fn critic_reads(&self, soft: Tensor, obs: &Tensor, center: Option<&Tensor>) -> Tensor {
+        match self.hp.critic_action {
+            CriticAction::Whole => self.plus_advice(soft, obs),
+            CriticAction::Correction => soft,
+            CriticAction::Deviation => {
+                self.plus_advice(soft, obs) - center.expect("a center to deviate from")
+            }
+        }
+    }
+
+    /// A team's actions taken in `obs` (`[B, A, act_dim]`, `[B, A, obs_dim]`: the replay's
+    /// layout) as the critics read them: themselves, less the advice each bodyguard observed,
+    /// or less `center` (the same layout).
+    fn critic_reads_team(&self, obs: &Tensor, act: &Tensor, center: Option<Tensor>) -> Tensor {
+        match self.hp.critic_action {
+            CriticAction::Whole => act.shallow_clone(),
+            CriticAction::Correction => {
+                // `advice` reads features along dim 1: the team's `[B, obs_dim, A]`.
+                let advice = self.advice(&obs.permute([0, 2, 1])).expect("validated: residual");
+                act - advice.permute([0, 2, 1])
+            }
+            CriticAction::Deviation => act - center.expect("a center to deviate from"),
+        }
+    }
+
     /// This round's learning rate (`lr_decay_rounds`).
     pub fn learning_rate(&self) -> f64 {
         let hp = &self.hp;
@@ -855,6 +931,8 @@ impl Maddpg {
         let (a, b) = (self.agents as i64, obs.size()[0]);
         let st = Stacking::unsliced(a, b);
         let (obs, act) = (obs.to_device(self.device), act.to_device(self.device));
+        let center = tch::no_grad(|| self.center(&st.per_agent(&obs), &st).map(|c| st.sample_major(&c)));
+        let act = self.critic_reads_team(&obs, &act, center);
         if let Some(crowd) = &self.crowd {
             let q = tch::no_grad(|| crowd.q(&self.critics.views, &obs, &st.per_agent(&act)));
             return q.permute([2, 0, 1]).to_device(Device::Cpu);

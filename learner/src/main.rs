@@ -6,7 +6,8 @@ use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
 use learner::{
-    bench, critic_check, distributed, experiment, in_process, network, report, transport_bench, watch,
+    bench, critic_check, critic_slope, distributed, experiment, in_process, network, report, transport_bench,
+    watch,
 };
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
@@ -122,6 +123,24 @@ enum Command {
         /// safetensors file, to fit other value functions to the same returns offline.
         #[arg(long)]
         dump: Option<PathBuf>,
+    },
+    /// The critic's slope in each bodyguard's own movement against the world's, measured by
+    /// pushing the movement in copies of held-out episodes and playing them out.
+    CriticSlope {
+        /// A run directory (its checkpoint).
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Episodes played side by side (every step of each is scored).
+        #[arg(long, default_value_t = 64)]
+        episodes: u64,
+        /// Evaluation seed, distinct from the training seeds.
+        #[arg(long, default_value_t = 2000)]
+        seed: u64,
+        /// The push, in units of the movement difference a1 − a2 (or a3 − a4).
+        #[arg(long, default_value_t = 0.1)]
+        epsilon: f32,
+        #[arg(long)]
+        json: bool,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -344,6 +363,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         Command::CriticCheck { run_dir, episodes, seed, json, dump } => {
             let check = critic_check::check(&run_dir, episodes, seed, dump.as_deref())?;
+            if json {
+                println!("{}", serde_json::to_string(&check)?);
+            } else {
+                print!("{}", check.table());
+            }
+        }
+        Command::CriticSlope { run_dir, episodes, seed, epsilon, json } => {
+            let check = critic_slope::check(&run_dir, episodes, seed, epsilon)?;
             if json {
                 println!("{}", serde_json::to_string(&check)?);
             } else {

@@ -120,6 +120,30 @@ fn episodes_truncate_at_t_without_being_terminal() {
     assert!(reports[24].truncated && !reports[24].terminal);
 }
 
+/// A cloned `VecEnv` (worlds, random streams and resets) steps exactly as the original: what
+/// `learner critic-slope` relies on to try two actions from one state.
+#[test]
+fn a_cloned_vec_env_steps_exactly_as_the_original() {
+    let s = scenario();
+    let mut envs = VecEnv::new(Arc::clone(&s), 3, 23, true);
+    let mut rng = Rng::seed_from_u64(5);
+    let n = 3 * s.bodyguards * s.act_dim();
+    for _ in 0..10 {
+        envs.step(&random_actions(&mut rng, n));
+    }
+    let mut copy = envs.clone();
+    for _ in 0..40 {
+        let actions = random_actions(&mut rng, n);
+        envs.step(&actions);
+        copy.step(&actions);
+        assert_eq!(envs.observations(), copy.observations());
+        assert_eq!(
+            (0..3).map(|e| envs.rewards(e).to_vec()).collect::<Vec<_>>(),
+            (0..3).map(|e| copy.rewards(e).to_vec()).collect::<Vec<_>>()
+        );
+    }
+}
+
 /// 10,000 steps of random bodyguards shoving through the crowd, with auto-resets: no
 /// bystander's centre ever leaves the mall and everyone keeps walking errands.
 #[test]

@@ -120,6 +120,16 @@ impl Stacking {
             .reshape([-1, f, self.width])
     }
 
+    /// Each agent's own `[S·A, f, B/S]` → sample-major `[B, A, f]`: `per_agent`'s inverse.
+    pub(crate) fn sample_major(&self, t: &Tensor) -> Tensor {
+        let f = t.size()[1];
+        t.reshape([self.slices, self.agents, f, self.width]).permute([0, 3, 1, 2]).reshape([
+            -1,
+            self.agents,
+            f,
+        ])
+    }
+
     /// Sample-major `[B, A, f]` → every agent's features stacked, `[S, A·f, B/S]`, the input that
     /// every global critic shares (a view).
     pub(crate) fn shared(&self, t: &Tensor) -> Tensor {

@@ -135,12 +135,30 @@ fn naive_round(
         Some(at) => soft + naive_advice(obs, at, u),
         None => soft,
     };
+    // The target actor's noise-free action (the deviation's center), as the round starts.
+    let centers: Vec<(Tensor, Tensor)> = (0..n)
+        .map(|j| {
+            let center = |obs: &Tensor| {
+                let logits = mlp(&agents[j as usize].target_actor, obs);
+                plus_advice(gumbel_softmax(&logits, &logits.zeros_like(), 1.0), obs)
+            };
+            tch::no_grad(|| (center(&batch.obs.select(1, j)), center(&batch.next_obs.select(1, j))))
+        })
+        .collect();
+    // What the critic reads of agent j's action `whole` in `obs`.
+    let critic_reads = |whole: Tensor, obs: &Tensor, center: &Tensor| match hp.critic_action {
+        CriticAction::Whole => whole,
+        CriticAction::Correction => whole - naive_advice(obs, advice_at.expect("residual"), u),
+        CriticAction::Deviation => whole - center,
+    };
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
     let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
         CriticKind::Global => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
         CriticKind::Local => Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1),
     };
-    let batch_act: Vec<Tensor> = (0..n).map(|j| batch.act.select(1, j)).collect();
+    let batch_act: Vec<Tensor> = (0..n)
+        .map(|j| critic_reads(batch.act.select(1, j), &batch.obs.select(1, j), &centers[j as usize].0))
+        .collect();
     // Target actions first, from the targets as they stand at the start of the round.
     let next_act: Vec<Tensor> = (0..n)
         .map(|j| {
@@ -151,7 +169,7 @@ fn naive_round(
                     &g.get(0).get(j).transpose(0, 1),
                     hp.gumbel_temperature,
                 );
-                plus_advice(soft, &next_obs)
+                critic_reads(plus_advice(soft, &next_obs), &next_obs, &centers[j as usize].1)
             })
         })
         .collect();
@@ -174,7 +192,8 @@ fn naive_round(
         let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
         let logits = mlp(&actor, &batch.obs.select(1, i64_));
         let own = gumbel_softmax(&logits, &g.get(1).get(i64_).transpose(0, 1), hp.gumbel_temperature);
-        let own = plus_advice(own, &batch.obs.select(1, i64_));
+        let obs_i = batch.obs.select(1, i64_);
+        let own = critic_reads(plus_advice(own, &obs_i), &obs_i, &centers[i].0);
         let mut act: Vec<Tensor> = batch_act.iter().map(Tensor::shallow_clone).collect();
         act[i] = own;
         let q = mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act));
@@ -199,14 +218,14 @@ fn max_difference(a: &[Tensor], b: &[Tensor]) -> f64 {
 }
 
 fn stacked_matches_naive(critic: CriticKind, slices: i64) {
-    stacked_matches_naive_with(critic, slices, false);
+    stacked_matches_naive_with(critic, slices, false, CriticAction::Whole);
 }
 
-fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool) {
+fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool, critic_action: CriticAction) {
     let mut scenario = paper_scenario();
     scenario.observation.shield_advice = residual;
     let advice_at = scenario.shield_advice_offset().map(|at| at as i64);
-    let hp = MaddpgConfig { critic, residual, ..MaddpgConfig::default() };
+    let hp = MaddpgConfig { critic, residual, critic_action, ..MaddpgConfig::default() };
     let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     learner.slices = Some(slices);
     let mut agents: Vec<Agent> = (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i)).collect();
@@ -227,7 +246,14 @@ fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool) {
             ("target critic", &stacked.target_critic, &agent.target_critic),
         ] {
             let diff = max_difference(got, want);
-            assert!(diff < 1e-5, "{critic:?} critic, {slices} slices: agent {i}'s {what} differs by {diff}");
+            // Adam's step is m/√v: where an element's gradient is near zero it turns the f32
+            // rounding of two summation orders (bmm here, mm there) into up to ~1e-4 (seen with
+            // corrections and deviations on some batch seeds); a wrong gradient is off by
+            // the step itself, ~1e-2.
+            assert!(
+                diff < 1e-4,
+                "{critic:?} critic, {critic_action:?}, {slices} slices: agent {i}'s {what} differs by {diff}"
+            );
         }
         let moved = max_difference(&stacked.actor, &unstack(&initial, i as i64).actor);
         assert!(moved > 1e-3, "the rounds left agent {i}'s actor where it started");
@@ -248,12 +274,38 @@ fn sliced_global_round_equals_naive_per_agent_round() {
 /// policy gradient alike.
 #[test]
 fn residual_global_round_equals_naive_per_agent_round() {
-    stacked_matches_naive_with(CriticKind::Global, 1, true);
+    stacked_matches_naive_with(CriticKind::Global, 1, true, CriticAction::Whole);
 }
 
 #[test]
 fn residual_local_round_equals_naive_per_agent_round() {
-    stacked_matches_naive_with(CriticKind::Local, 2, true);
+    stacked_matches_naive_with(CriticKind::Local, 2, true, CriticAction::Whole);
+}
+
+/// With `critic_action = "correction"` the critics read actions less the advice, and with
+/// "deviation" less the target actor's noise-free action, in the critic's fit, its target and
+/// the policy gradient alike.
+#[test]
+fn rounds_reading_corrections_or_deviations_equal_naive_per_agent_rounds() {
+    for action in [CriticAction::Correction, CriticAction::Deviation] {
+        stacked_matches_naive_with(CriticKind::Global, 1, true, action);
+        stacked_matches_naive_with(CriticKind::Local, 2, true, action);
+    }
+    stacked_matches_naive_with(CriticKind::Global, 2, false, CriticAction::Deviation);
+}
+
+#[test]
+fn reading_corrections_needs_the_residual_and_no_q_filter() {
+    let mut scenario = paper_scenario();
+    scenario.observation.shield_advice = true;
+    let hp = MaddpgConfig { critic_action: CriticAction::Correction, ..MaddpgConfig::default() };
+    let err = Maddpg::new(&hp, &scenario, 1, Device::Cpu).err().expect("no residual");
+    assert!(err.to_string().contains("residual"), "{err}");
+    let hp = MaddpgConfig { residual: true, ..hp };
+    assert!(Maddpg::new(&hp, &scenario, 1, Device::Cpu).is_ok());
+    let filtered = MaddpgConfig { cloning_q_filter: true, cloning_weight: 1.0, ..hp };
+    let err = filtered.validate().expect_err("with the Q-filter");
+    assert!(err.to_string().contains("Q-filter"), "{err}");
 }
 
 #[test]
