@@ -10,6 +10,7 @@
 //! with each lever that is not in it added.
 
 use crate::critic_check::{self, CriticCheck};
+use crate::critic_slope::{self, CriticSlope};
 use crate::maddpg::MaddpgConfig;
 use crate::report::baselines;
 use crate::run_log::{self, LogRow};
@@ -53,6 +54,10 @@ pub struct Plan {
     /// each run one, `--threads 1`, and as many jobs as cores).
     pub jobs: usize,
 }
+
+/// Episodes `critic-slope` plays side by side for each best and reference arm (every step of
+/// each scored, one bodyguard pushed per step).
+const SLOPE_EPISODES: u64 = 64;
 
 /// The learner's departures from the reference, each named and listed by the config keys
 /// that make it, `table.key` (keys that only make sense together are one lever). An ablation
@@ -148,6 +153,8 @@ pub(crate) struct Arm {
     pub(crate) behaviour: Option<Behaviour>,
     /// The first seed's critic against Monte-Carlo returns.
     pub(crate) critic: Option<CriticCheck>,
+    /// `critic-slope` on the first seed's run (the best and reference arms).
+    pub(crate) slope: Option<CriticSlope>,
 }
 
 pub(crate) struct Run {
@@ -191,6 +198,7 @@ pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
         arm.behaviour = Some(sum);
         if matches!(arm.role, Role::Best | Role::Reference) {
             arm.critic = Some(critic_check::check(&arm.runs[0].dir, 200, plan.eval_seed + 1, None)?);
+            arm.slope = Some(critic_slope::check(&arm.runs[0].dir, SLOPE_EPISODES, plan.eval_seed + 1, 0.1)?);
         }
     }
     let mut scripted = Scripted { table: Vec::new(), behaviours: Vec::new() };
@@ -223,6 +231,7 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
         runs: Vec::new(),
         behaviour: None,
         critic: None,
+        slope: None,
     };
     let mut arms = vec![
         arm(

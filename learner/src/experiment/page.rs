@@ -416,6 +416,40 @@ pub(crate) fn write(
             }
         }
     }
+    writeln!(out, "\n## The critic's slope against the world's\n")?;
+    writeln!(
+        out,
+        "What the policy gradient takes from a critic is its slope in the bodyguard's own action. `learner critic-slope` \
+         on each arm's first seed: at every step of held-out episodes (seed {}) one bodyguard's movement is pushed by \
+         ±0.1 in copies of the worlds, each copy played to the end; the world's central difference of that bodyguard's \
+         return (as the arm trained on it) against the critic's. *Cosine*: between the two 2-d slopes, per state (1: the \
+         critic points the best way; 0: nowhere in particular). *Draws*: the world's slope measured with two draws of \
+         the future exploration noise, how much of one measurement is signal.\n",
+        plan.eval_seed + 1
+    )?;
+    writeln!(out, "| arm | states | correlation | cosine | own term: cosine | draws: correlation, cosine | slope std: critic, world |")?;
+    writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |")?;
+    for a in arms {
+        if let Some(s) = &a.slope {
+            let term = |name: &str| s.fits.iter().find(|f| f.term == name);
+            if let (Some(total), Some(own)) = (term("total"), term("own")) {
+                writeln!(
+                    out,
+                    "| {} | {} | {:.3} | {:.3} ± {:.3} | {:.3} | {:.3}, {:.3} | {:.3}, {:.3} |",
+                    a.name,
+                    s.states,
+                    total.correlation,
+                    total.cosine,
+                    total.cosine_ci95,
+                    own.cosine,
+                    s.draw_correlation,
+                    s.draw_cosine,
+                    s.critic_std,
+                    total.world_std
+                )?;
+            }
+        }
+    }
     writeln!(
         out,
         "\n## Training curves\n\n![training curves]({})\n",
