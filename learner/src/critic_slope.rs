@@ -21,6 +21,7 @@ use crate::critic_check::{batch_of, scoring_scenario, Step};
 use crate::maddpg::Maddpg;
 use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::policy::Policy as _;
+use actor::progress::Progress;
 use actor::rng::{mix, Rng};
 use actor::vec_env::VecEnv;
 use rand::SeedableRng as _;
@@ -141,10 +142,13 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64, epsilon: f32) -> anyhow::
     let (agents, act_dim) = (learner.agents, learner.act_dim);
     let mut actions = vec![0.0f32; envs.len() * agents * act_dim];
     let mut scored = Vec::new();
+    // Every step plays 8 copies of the worlds to the end: a bar, or a line every few seconds.
+    let mut progress = Progress::new("critic-slope", limit as u64, "steps");
     for t in 0..limit {
         if !envs.any_active() {
             break;
         }
+        progress.set(t as u64, || format!("{} states", scored.len()));
         policy.act(&envs, &mut actions);
         let agent = t % agents;
         let active: Vec<usize> = (0..envs.len()).filter(|&e| envs.is_active(e)).collect();
@@ -176,6 +180,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64, epsilon: f32) -> anyhow::
         }));
         envs.step(&actions);
     }
+    progress.finish(limit as u64, "done");
     Ok(summarise(&scored, episodes, epsilon))
 }
 
