@@ -803,3 +803,18 @@ fn the_crowd_critic_fits_its_targets() {
     let err = Maddpg::new(&twin, &scenario, 1, Device::Cpu).err().expect("no twin crowd critics");
     assert!(err.to_string().contains("deep-sets"), "{err}");
 }
+
+/// `Stacking::sample_major` undoes `per_agent`, sliced or not (the deviation's centre goes
+/// through both).
+#[test]
+fn sample_major_is_the_inverse_of_per_agent() {
+    let team = Tensor::arange(6 * 3 * 4, (Kind::Float, Device::Cpu)).view([6, 3, 4]);
+    for slices in [1, 2, 3] {
+        let st = Stacking::sliced(3, 6, slices);
+        let back = st.sample_major(&st.per_agent(&team));
+        assert_eq!(
+            Vec::<f32>::try_from(back.flatten(0, -1)).unwrap(),
+            Vec::<f32>::try_from(team.flatten(0, -1)).unwrap()
+        );
+    }
+}
