@@ -19,6 +19,7 @@
 
 use crate::critic_check::{batch_of, scoring_scenario, Step};
 use crate::maddpg::Maddpg;
+use actor::eval::MetricSummary;
 use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::policy::Policy as _;
 use actor::progress::Progress;
@@ -201,8 +202,7 @@ fn critic_slopes(
     let obs = Tensor::from_slice(&rows(envs.observations(), a * o)).view([n, a as i64, o as i64]);
     let q_of = |act: Vec<f32>| -> Vec<f32> {
         let act = Tensor::from_slice(&rows(&act, a * u)).view([n, a as i64, u as i64]);
-        let q = learner.q_values(&obs, &act).sum_dim_intlist(&[2i64][..], false, Kind::Float);
-        Vec::<f32>::try_from(q.select(1, agent as i64).contiguous()).expect("f32 Q")
+        agent_q(learner, &obs, &act, agent)
     };
     let mut slopes = vec![[0.0f64; 2]; active.len()];
     for direction in 0..2 {
@@ -258,8 +258,7 @@ fn continuation(
         return returns;
     }
     let (threat, own) = learner.training_terms(&batch_of(learner, played.iter().flatten()));
-    let column = |t: Tensor| Vec::<f32>::try_from(t.select(1, agent as i64).contiguous()).expect("f32 terms");
-    let terms = [column(threat), column(own)];
+    let terms = [agent_column(&threat, agent), agent_column(&own, agent)];
     let mut row = 0;
     for (e, steps) in played.iter().enumerate() {
         let mut discount = 1.0;
@@ -280,9 +279,7 @@ fn continuation(
         (0..played.len()).filter(|&e| played[e].len() > 1 && !played[e][0].terminal).collect();
     if !ahead.is_empty() {
         let next = batch_of(learner, ahead.iter().map(|&e| &played[e][1]));
-        let q = learner.q_values(&next.obs, &next.act).sum_dim_intlist(&[2i64][..], false, Kind::Float);
-        let q = Vec::<f32>::try_from(q.select(1, agent as i64).contiguous()).expect("f32 Q");
-        for (&e, q) in ahead.iter().zip(q) {
+        for (&e, q) in ahead.iter().zip(agent_q(learner, &next.obs, &next.act, agent)) {
             returns[e][4] = gamma * q as f64;
         }
     }
@@ -291,6 +288,16 @@ fn continuation(
 
 /// Which part of the world's slope a figure is of.
 type Pick<'a> = &'a dyn Fn(&Parts) -> f64;
+
+/// Agent `agent`'s column of a `[n, A]` tensor.
+fn agent_column(t: &Tensor, agent: usize) -> Vec<f32> {
+    Vec::<f32>::try_from(t.select(1, agent as i64).contiguous()).expect("f32 values")
+}
+
+/// Critic `agent`'s whole Q (its heads summed) of the team's `obs` and `act` (`[n, A, ·]`).
+fn agent_q(learner: &Maddpg, obs: &Tensor, act: &Tensor, agent: usize) -> Vec<f32> {
+    agent_column(&learner.q_values(obs, act).sum_dim_intlist(&[2i64][..], false, Kind::Float), agent)
+}
 
 fn summarise(scored: &[Slopes], episodes: u64, epsilon: f32) -> CriticSlope {
     let total = |w: &Parts| w[0] + w[1];
@@ -319,7 +326,7 @@ fn summarise(scored: &[Slopes], episodes: u64, epsilon: f32) -> CriticSlope {
         fits,
         lookahead,
         draw_correlation: correlation(&first, &second),
-        draw_cosine: mean_ci(&draw_cosines).0,
+        draw_cosine: MetricSummary::of(&draw_cosines).mean,
     }
 }
 
@@ -327,7 +334,7 @@ fn summarise(scored: &[Slopes], episodes: u64, epsilon: f32) -> CriticSlope {
 fn agreement(term: &'static str, estimate: &[f64], world: &[f64]) -> SlopeFit {
     let cosines: Vec<f64> =
         estimate.chunks_exact(2).zip(world.chunks_exact(2)).map(|(c, w)| cosine(c, w)).collect();
-    let (cosine, cosine_ci95) = mean_ci(&cosines);
+    let MetricSummary { mean: cosine, ci95: cosine_ci95 } = MetricSummary::of(&cosines);
     // Where either slope is exactly zero (nothing the push does reaches this return) there is
     // no sign to agree on.
     let signed: Vec<(f64, f64)> =
@@ -372,12 +379,6 @@ fn cosine(a: &[f64], b: &[f64]) -> f64 {
     } else {
         0.0
     }
-}
-
-/// Mean and the half-width of its normal 95% interval.
-fn mean_ci(x: &[f64]) -> (f64, f64) {
-    let n = x.len().max(2) as f64;
-    (mean(x), 1.96 * std(x) * (n / (n - 1.0)).sqrt() / n.sqrt())
 }
 
 #[cfg(test)]
