@@ -287,7 +287,6 @@ struct Dump<'a> {
 /// `obs [m, A, o]`, `act [m, A, u]`, the discounted returns `g_threat`, `g_own` and the
 /// critic's `q` (its whole Q) `[m, A]`, and each step's `episode` and `step` `[m]` (f32).
 fn write_dump(path: &Path, d: &Dump) -> anyhow::Result<()> {
-    use safetensors::tensor::{Dtype, TensorView};
     let rows: Vec<(usize, usize)> =
         d.played.iter().enumerate().flat_map(|(e, ep)| (0..ep.len()).map(move |t| (e, t))).collect();
     let keep: Vec<usize> = (0..rows.len()).filter(|&k| rows[k].1 < d.limit).collect();
@@ -306,16 +305,26 @@ fn write_dump(path: &Path, d: &Dump) -> anyhow::Result<()> {
         ("episode", keep.iter().map(|&k| rows[k].0 as f32).collect(), vec![m]),
         ("step", keep.iter().map(|&k| rows[k].1 as f32).collect(), vec![m]),
     ];
+    write_safetensors(path, &columns, "critic-check")
+}
+
+/// Named f32 columns, each with its shape, as a safetensors file (for `learner/analysis`).
+pub(crate) fn write_safetensors(
+    path: &Path,
+    columns: &[(&str, Vec<f32>, Vec<usize>)],
+    command: &str,
+) -> anyhow::Result<()> {
+    use safetensors::tensor::{Dtype, TensorView};
     let views = columns
         .iter()
         .map(|(name, values, shape)| {
             TensorView::new(Dtype::F32, shape.clone(), bytemuck::cast_slice(values))
                 .map(|view| (name.to_string(), view))
-                .map_err(|e| anyhow::anyhow!("critic-check dump: {e}"))
+                .map_err(|e| anyhow::anyhow!("{command} dump: {e}"))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     safetensors::serialize_to_file(views, None, path)
-        .map_err(|e| anyhow::anyhow!("critic-check: cannot write {}: {e}", path.display()))
+        .map_err(|e| anyhow::anyhow!("{command}: cannot write {}: {e}", path.display()))
 }
 
 /// A tensor's values in order.

@@ -73,6 +73,12 @@ pub struct CriticSlope {
     pub draw_correlation: f64,
     /// Mean cosine between the two draws' 2-d total slopes.
     pub draw_cosine: f64,
+    /// `draw_correlation` against a draw that also plays another future of the world (the
+    /// bystanders' later dwell times and errands): how much of one measured slope the present
+    /// state decides, which is all a policy or a critic can act on.
+    pub future_correlation: f64,
+    /// Mean cosine against that draw.
+    pub future_cosine: f64,
 }
 
 impl CriticSlope {
@@ -106,6 +112,10 @@ impl CriticSlope {
             "critic slope std {:.4}; the world's total slope, one noise draw against another: correlation {:.3}, cosine {:.3}\n",
             self.critic_std, self.draw_correlation, self.draw_cosine
         );
+        out += &format!(
+            "the same, against a draw in another future of the world (what the present state decides): correlation {:.3}, cosine {:.3}\n",
+            self.future_correlation, self.future_cosine
+        );
         out
     }
 }
@@ -113,14 +123,18 @@ impl CriticSlope {
 /// The parts of a bodyguard's return the world's slope is taken of: the discounted threat and
 /// own terms to the episode's end, the same two of the pushed step's own reward, and `γ` times
 /// the critic's Q of the step after (the world one step ahead, then the critic).
-const PARTS: usize = 5;
-type Parts = [f64; PARTS];
+pub(crate) const PARTS: usize = 5;
+pub(crate) type Parts = [f64; PARTS];
+
+/// Noise draws per push: two of the exploration in the same future of the world, and one in
+/// another future too.
+const DRAWS: usize = 3;
 
 /// One scored state's slopes, per direction: the critic's, and the world's per part for each
 /// noise draw.
 struct Slopes {
     critic: [f64; 2],
-    world: [[Parts; 2]; 2], // [draw][direction]
+    world: [[Parts; 2]; DRAWS], // [draw][direction]
 }
 
 /// Measures the slopes of the run in `run_dir` on `episodes` episodes of seed `seed`.
@@ -153,36 +167,80 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64, epsilon: f32) -> anyhow::
         policy.act(&envs, &mut actions);
         let agent = t % agents;
         let active: Vec<usize> = (0..envs.len()).filter(|&e| envs.is_active(e)).collect();
-        let pushed = |direction: usize, sign: f32| {
-            let mut pushed = actions.clone();
-            for team in pushed.chunks_exact_mut(agents * act_dim) {
-                let own = &mut team[agent * act_dim..];
-                for (a, d) in own.iter_mut().zip(&DIRECTIONS[direction]) {
-                    *a += sign * epsilon * d;
-                }
-            }
-            pushed
-        };
+        let push = Push { envs: &envs, actions: &actions, agent, epsilon };
+        let pushed = |direction: usize, sign: f32| push.actions(&learner, direction, sign);
         let critic = critic_slopes(&learner, &envs, &active, agent, pushed, epsilon);
-        // The world's central difference per active env, for one noise draw and direction.
-        let world = |draw: u64, direction: usize| -> anyhow::Result<Vec<Parts>> {
-            let stream = mix(mix(0xd1ff, t as u64), draw);
-            let up = continuation(&learner, &envs, explorer(stream)?, pushed(direction, 1.0), agent, gamma);
-            let down =
-                continuation(&learner, &envs, explorer(stream)?, pushed(direction, -1.0), agent, gamma);
-            let difference =
-                |e: usize| std::array::from_fn(|p| (up[e][p] - down[e][p]) / (2.0 * epsilon as f64));
-            Ok(active.iter().map(|&e| difference(e)).collect())
-        };
-        let measured = [[world(0, 0)?, world(0, 1)?], [world(1, 0)?, world(1, 1)?]];
-        scored.extend(critic.into_iter().enumerate().map(|(k, critic)| Slopes {
-            critic,
-            world: std::array::from_fn(|draw| std::array::from_fn(|direction| measured[draw][direction][k])),
-        }));
+        // The third draw also plays another future of the world.
+        let measured = (0..DRAWS as u64)
+            .map(|draw| {
+                push.world_slopes(&learner, gamma, &explorer, mix(mix(0xd1ff, t as u64), draw), draw == 2)
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        scored.extend(
+            active
+                .iter()
+                .zip(critic)
+                .map(|(&e, critic)| Slopes { critic, world: std::array::from_fn(|draw| measured[draw][e]) }),
+        );
         envs.step(&actions);
     }
     progress.finish(limit as u64, "done");
     Ok(summarise(&scored, episodes, epsilon))
+}
+
+/// One bodyguard's movement pushed at one step of every world: the worlds, the team's actions
+/// there, the bodyguard, and by how much.
+pub(crate) struct Push<'a> {
+    pub(crate) envs: &'a VecEnv,
+    pub(crate) actions: &'a [f32],
+    pub(crate) agent: usize,
+    pub(crate) epsilon: f32,
+}
+
+impl Push<'_> {
+    /// The actions, the bodyguard's moved by `sign · ε` along `DIRECTIONS[direction]` in
+    /// every world.
+    pub(crate) fn actions(&self, learner: &Maddpg, direction: usize, sign: f32) -> Vec<f32> {
+        let mut pushed = self.actions.to_vec();
+        for team in pushed.chunks_exact_mut(learner.agents * learner.act_dim) {
+            let own = &mut team[self.agent * learner.act_dim..];
+            for (a, d) in own.iter_mut().zip(&DIRECTIONS[direction]) {
+                *a += sign * self.epsilon * d;
+            }
+        }
+        pushed
+    }
+
+    /// The world's central difference of the bodyguard's return parts, per env (zero where it
+    /// is done) and direction: the `±` copies play on with `explorer(stream)`, one draw of the
+    /// future exploration, and with `another_future` in another future of the world too
+    /// (`VecEnv::reseed_futures`).
+    pub(crate) fn world_slopes(
+        &self,
+        learner: &Maddpg,
+        gamma: f64,
+        explorer: &dyn Fn(u64) -> anyhow::Result<MlpPolicy>,
+        stream: u64,
+        another_future: bool,
+    ) -> anyhow::Result<Vec<[Parts; 2]>> {
+        let mut start = self.envs.clone();
+        if another_future {
+            start.reseed_futures(stream);
+        }
+        let mut slopes = vec![[[0.0; PARTS]; 2]; start.len()];
+        for direction in 0..DIRECTIONS.len() {
+            let play = |sign: f32| -> anyhow::Result<Vec<Parts>> {
+                let first = self.actions(learner, direction, sign);
+                Ok(continuation(learner, &start, explorer(stream)?, first, self.agent, gamma))
+            };
+            let (up, down) = (play(1.0)?, play(-1.0)?);
+            for (e, slope) in slopes.iter_mut().enumerate() {
+                slope[direction] =
+                    std::array::from_fn(|p| (up[e][p] - down[e][p]) / (2.0 * self.epsilon as f64));
+            }
+        }
+        Ok(slopes)
+    }
 }
 
 /// The critic's central difference of `Q_agent` along each direction, per active env.
@@ -315,9 +373,12 @@ fn summarise(scored: &[Slopes], episodes: u64, epsilon: f32) -> CriticSlope {
     let fits = terms.iter().map(|(term, pick)| agreement(term, &critic, &world_of(0, *pick))).collect();
     // The other draw's world, so that the lookahead's next action shares no noise with it.
     let lookahead = agreement("total", &world_of(0, &lookahead), &world_of(1, &total));
-    let (first, second) = (world_of(0, &total), world_of(1, &total));
-    let draw_cosines: Vec<f64> =
-        first.chunks_exact(2).zip(second.chunks_exact(2)).map(|(a, b)| cosine(a, b)).collect();
+    let (first, second, future) = (world_of(0, &total), world_of(1, &total), world_of(2, &total));
+    let cosines = |a: &[f64], b: &[f64]| -> f64 {
+        let per_state: Vec<f64> =
+            a.chunks_exact(2).zip(b.chunks_exact(2)).map(|(a, b)| cosine(a, b)).collect();
+        MetricSummary::of(&per_state).mean
+    };
     CriticSlope {
         episodes,
         epsilon,
@@ -326,7 +387,9 @@ fn summarise(scored: &[Slopes], episodes: u64, epsilon: f32) -> CriticSlope {
         fits,
         lookahead,
         draw_correlation: correlation(&first, &second),
-        draw_cosine: MetricSummary::of(&draw_cosines).mean,
+        draw_cosine: cosines(&first, &second),
+        future_correlation: correlation(&first, &future),
+        future_cosine: cosines(&first, &future),
     }
 }
 

@@ -21,6 +21,7 @@ pub mod roster;
 pub mod run_log;
 pub mod schedule;
 pub mod settings;
+pub mod slope_follow;
 pub mod supervisor;
 pub mod trainer;
 pub mod transport_bench;

@@ -177,6 +177,15 @@ pub struct MaddpgConfig {
     /// reward), added to its own term. The team threat is mostly what bystanders do on their
     /// own; this is the part one bodyguard's position changes, without that noise. (default: 0)
     pub train_blocking_weight: f64,
+    /// Width over which the trained reward's steps are smoothed (0: not smoothed). The paper's
+    /// reward is a step function of the bodyguards' positions: a disc blocks a line of sight
+    /// or does not, a bodyguard is in its ring or is not. So the return's slope in a
+    /// bodyguard's movement is zero almost everywhere and a jump where it is not (`learner
+    /// critic-slope`), and no critic's slope in the action generalises. Smoothed, each disc
+    /// blocks by `σ((size − gap)/width)` (`blocking.rs`), and the ring term is
+    /// `−σ((ring_min − d)/width) − σ((d − ring_max)/width)`, both read off the next
+    /// observation. (default: 0)
+    pub train_smoothing: f64,
     /// The learning rate falls linearly from `lr` to `lr_final` over the first
     /// `lr_decay_rounds` rounds, then stays there: large steps find the ring, small ones refine
     /// what is worth a few hundredths per step. 0 rounds: constant `lr`. (default: 0)
@@ -258,6 +267,7 @@ impl Default for MaddpgConfig {
             twin_critics: false,
             n_step: 1,
             train_blocking_weight: 0.0,
+            train_smoothing: 0.0,
             lr_decay_rounds: 0,
             lr_final: 0.001,
             cloning_weight: 0.0,
@@ -314,6 +324,7 @@ impl MaddpgConfig {
             ("train_threat_weight", self.train_threat_weight),
             ("train_ring_weight", self.train_ring_weight),
             ("train_blocking_weight", self.train_blocking_weight),
+            ("train_smoothing", self.train_smoothing),
             ("cloning_weight", self.cloning_weight),
             ("cloning_movement_weight", self.cloning_movement_weight),
         ] {
@@ -739,6 +750,39 @@ impl Maddpg {
         }
     }
 
+    /// One actor step along slopes of the return measured in the world (`slope_follow`):
+    /// minimise `−Σ(slope · soft(actor(o)))/measured + hold · mean‖P·(soft − stay)‖²`, where
+    /// `slope` (`[N, A, act_dim]`, zero where a bodyguard was not measured) is `∂R/∂a`,
+    /// `measured` the number of measured rows, and `stay` the residual's zero correction (no
+    /// movement, silence; `P` is the cloning term's). Returns the two terms before the step.
+    pub fn follow_slopes(
+        &mut self,
+        obs: &Tensor,
+        slope: &Tensor,
+        measured: i64,
+        hold: f64,
+        lr: f64,
+    ) -> (f64, f64) {
+        let (a, n) = (self.agents as i64, obs.size()[0]);
+        let st = Stacking::unsliced(a, n);
+        let obs = st.per_agent(&obs.to_device(self.device));
+        let slope = st.per_agent(&slope.to_device(self.device)) / measured.max(1) as f64;
+        let pass = forward(&self.actors.views, vec![Input::Own(obs)], &st);
+        let soft = self.softmax_groups(&pass.out, 1.0);
+        let surrogate = -(&soft * &slope).sum(Kind::Float).double_value(&[]);
+        let stay = soft.zeros_like();
+        let _ = stay.narrow(1, MOVE_CHOICES as i64, 1).fill_(1.0);
+        let error = self.cloning_projection.matmul(&(&soft - stay));
+        let samples = (n * a) as f64;
+        let hold_loss = error.square().sum(Kind::Float).double_value(&[]) * hold / samples;
+        let d_soft = -slope + self.cloning_projection.transpose(0, 1).matmul(&error) * (2.0 * hold / samples);
+        let d_logits = self.softmax_backward(&soft, &d_soft, 1.0);
+        let (grads, _) = backward(&self.actors.views, &pass, d_logits, &st, true, None);
+        self.actors.adam.lr = lr;
+        self.actors.apply(&grads, self.hp.grad_clip);
+        (surrogate, hold_loss)
+    }
+
     /// This round's weight of the cloning term (`cloning_decay_rounds`).
     pub fn cloning_weight(&self) -> f64 {
         let hp = &self.hp;
@@ -956,8 +1000,10 @@ impl Maddpg {
     /// into its terms and reweighted (`reward_heads`, `train_*_weight`).
     fn training_reward(&self, batch: &Batch) -> Tensor {
         let hp = &self.hp;
-        let reweighted =
-            hp.train_threat_weight != 1.0 || hp.train_ring_weight != 1.0 || hp.train_blocking_weight != 0.0;
+        let reweighted = hp.train_threat_weight != 1.0
+            || hp.train_ring_weight != 1.0
+            || hp.train_blocking_weight != 0.0
+            || hp.train_smoothing != 0.0;
         if !hp.reward_heads && !reweighted {
             return batch.rew.unsqueeze(-1);
         }
@@ -992,7 +1038,15 @@ impl Maddpg {
     /// the threat term) and the bodyguard's own (ring, speaking, and its share of the blocking).
     pub(crate) fn training_terms(&self, batch: &Batch) -> (Tensor, Tensor) {
         let hp = &self.hp;
-        let (threat, ring, speak) = reward_terms(batch, &self.reward);
+        let (mut threat, mut ring, speak) = reward_terms(batch, &self.reward);
+        if hp.train_smoothing > 0.0 {
+            let width = hp.train_smoothing;
+            threat =
+                self.geometry.smooth_threat(&batch.next_obs, width) * -(self.reward.threat_weight as f64);
+            let distance = ring_distance(&batch.next_obs);
+            let (low, high) = (self.reward.ring_min as f64, self.reward.ring_max as f64);
+            ring = -(((-&distance + low) / width).sigmoid() + ((distance - high) / width).sigmoid());
+        }
         let mut own = ring * hp.train_ring_weight + speak;
         if hp.train_blocking_weight != 0.0 {
             let (with, without) = self.geometry.threat_with_and_without(&batch.next_obs);
@@ -1083,14 +1137,18 @@ fn export_views(views: &[Tensor], agents: usize, version: u64) -> PolicyWeights 
 /// ring after the step) and `p_i` from the action's utterance, both as `world::reward` does;
 /// the threat term is what remains. This keeps the wire format one reward per bodyguard.
 pub(crate) fn reward_terms(batch: &Batch, reward: &Reward) -> (Tensor, Tensor, Tensor) {
-    let offset = actor::world::observe::OWN_MINUS_VIP as i64;
-    let distance =
-        batch.next_obs.narrow(2, offset, 2).square().sum_dim_intlist(&[2i64][..], false, Kind::Float).sqrt();
+    let distance = ring_distance(&batch.next_obs);
     let inside = distance.ge(reward.ring_min as f64).logical_and(&distance.le(reward.ring_max as f64));
     let ring = inside.to_kind(Kind::Float) - 1.0;
     let speak = (batch.act.select(2, MOVE_CHOICES as i64) - 1.0) * reward.speak_penalty as f64;
     let threat = &batch.rew - &ring - &speak;
     (threat, ring, speak)
+}
+
+/// Each bodyguard's distance to the VIP in observations `[B, A, obs_dim]`, `[B, A]`.
+fn ring_distance(obs: &Tensor) -> Tensor {
+    let offset = actor::world::observe::OWN_MINUS_VIP as i64;
+    obs.narrow(2, offset, 2).square().sum_dim_intlist(&[2i64][..], false, Kind::Float).sqrt()
 }
 
 /// `[2 + dim_c, act_dim]`: an action's movement as the force it makes (`(a1 − a2, a3 − a4)`,

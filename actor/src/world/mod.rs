@@ -188,6 +188,12 @@ impl World {
         world
     }
 
+    /// Gives the world's random stream (bystanders' dwell times and next errands) a new seed,
+    /// the state kept: a copy reseeded so plays the same present into another future.
+    pub fn reseed_future(&mut self, seed: u64) {
+        self.rng = Rng::seed_from_u64(mix(self.episode_seed, seed));
+    }
+
     /// Starts the episode of `episode_seed`: the same seed gives the same episode, bit for bit.
     pub fn reset(&mut self, episode_seed: u64) {
         self.episode_seed = episode_seed;

@@ -144,6 +144,39 @@ fn a_cloned_vec_env_steps_exactly_as_the_original() {
     }
 }
 
+/// A reseeded copy starts from the same state and plays another future of the crowd (the
+/// bystanders' dwell times and errands), the same one for the same seed: what `critic-slope`
+/// uses to tell the part of a slope the present decides.
+#[test]
+fn a_reseeded_copy_keeps_the_present_and_plays_another_future() {
+    let s = scenario();
+    let mut envs = VecEnv::new(Arc::clone(&s), 4, 31, true);
+    let mut rng = Rng::seed_from_u64(6);
+    let n = 4 * s.bodyguards * s.act_dim();
+    for _ in 0..5 {
+        envs.step(&random_actions(&mut rng, n));
+    }
+    let copy = |seed: u64| {
+        let mut copy = envs.clone();
+        copy.reseed_futures(seed);
+        copy
+    };
+    let (mut same, mut again, mut other) = (envs.clone(), copy(1), copy(1));
+    let mut elsewhere = copy(2);
+    assert_eq!(again.observations(), envs.observations());
+    let mut diverged = false;
+    for _ in 0..200 {
+        let actions = random_actions(&mut rng, n);
+        for e in [&mut same, &mut again, &mut other, &mut elsewhere] {
+            e.step(&actions);
+        }
+        assert_eq!(again.observations(), other.observations());
+        diverged |=
+            elsewhere.observations() != again.observations() && same.observations() != again.observations();
+    }
+    assert!(diverged, "another seed never changed the crowd's future");
+}
+
 /// 10,000 steps of random bodyguards shoving through the crowd, with auto-resets: no
 /// bystander's centre ever leaves the mall and everyone keeps walking errands.
 #[test]

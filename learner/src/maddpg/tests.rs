@@ -633,6 +633,106 @@ fn the_threat_from_an_observation_is_the_worlds() {
     assert!(helped > 0.05, "threat-vector's bodyguards blocked on only {helped} of their steps");
 }
 
+/// Smoothed over a vanishing width the threat is the world's again (`train_smoothing`); over
+/// a real width it lies between the threat with no bodyguards and the world's blocked one
+/// where the discs are far from every line of sight, and moves where they are near one.
+#[test]
+fn the_smoothed_threat_narrows_to_the_worlds_and_has_a_slope_near_a_line_of_sight() {
+    let scenario = paper_scenario();
+    let (batch, _) = rollout_batch(PolicySpec::ThreatVector, 16, 100, 3);
+    let geometry = blocking::ThreatGeometry::new(&scenario);
+    let (with, _) = geometry.threat_with_and_without(&batch.next_obs);
+    let narrow = geometry.smooth_threat(&batch.next_obs, 1e-5);
+    let close =
+        f64::try_from((&narrow - &with).abs().le(1e-3).to_kind(Kind::Float).mean(Kind::Float)).unwrap();
+    assert!(close > 0.995, "only {close} of the bodyguard-steps agree with the unsmoothed threat");
+
+    // One bystander 0.2 from the VIP along x, and a bodyguard at `y` across the line of sight.
+    let (o, a) = (scenario.obs_dim() as i64, scenario.bodyguards as i64);
+    let threat_with_guard_at = |y: f32| -> f64 {
+        let mut obs = vec![0f32; (a * o) as usize];
+        let own_minus_vip = actor::world::observe::OWN_MINUS_VIP;
+        // Bodyguard 0 at (0.1, y), the VIP at the origin; teammates and other bystanders far off.
+        obs[own_minus_vip] = 0.1;
+        obs[own_minus_vip + 1] = y;
+        let others = 8;
+        for k in 0..(a as usize - 1) * 2 {
+            obs[others + k] = 5.0;
+        }
+        let crowd = others + 2 * (a as usize - 1);
+        for k in 0..scenario.observation.nearest_bystanders {
+            // Relative to the bodyguard: bystander 0 at (0.2, 0), the rest 5 away.
+            let (x, yy) = if k == 0 { (0.1, -y) } else { (5.0, 5.0) };
+            obs[crowd + 4 * k] = x;
+            obs[crowd + 4 * k + 1] = yy;
+        }
+        let obs = Tensor::from_slice(&obs).view([1, a, o]).narrow(1, 0, 1);
+        f64::try_from(geometry.smooth_threat(&obs, 0.03).squeeze()).unwrap()
+    };
+    let unblocked = threat_with_guard_at(1.0);
+    assert!(unblocked > 0.05, "the bystander is a threat: {unblocked}");
+    let on_the_line = threat_with_guard_at(0.0);
+    assert!(on_the_line < 0.1 * unblocked, "a disc on the line blocks: {on_the_line} of {unblocked}");
+    let edge = threat_with_guard_at(scenario.bodyguard.size);
+    assert!(
+        (edge / unblocked - 0.5).abs() < 0.05,
+        "at the disc's edge half gets through: {edge} of {unblocked}"
+    );
+    let (nearer, farther) = (threat_with_guard_at(0.07), threat_with_guard_at(0.09));
+    assert!(farther - nearer > 0.05 * unblocked, "no slope across the edge: {nearer} → {farther}");
+}
+
+/// With a vanishing width, `train_smoothing` trains on the reward it smooths: both terms equal
+/// the unsmoothed ones almost everywhere on real rollouts, and with a real width they differ.
+#[test]
+fn training_terms_smoothed_over_a_vanishing_width_are_the_rewards() {
+    let scenario = paper_scenario();
+    let (batch, _) = rollout_batch(PolicySpec::ThreatVector, 16, 100, 3);
+    let terms = |width: f64| {
+        let hp = MaddpgConfig { train_smoothing: width, ..MaddpgConfig::default() };
+        Maddpg::new(&hp, &scenario, 1, Device::Cpu).unwrap().training_terms(&batch)
+    };
+    let share_close = |a: &Tensor, b: &Tensor| {
+        f64::try_from((a - b).abs().le(1e-3).to_kind(Kind::Float).mean(Kind::Float)).unwrap()
+    };
+    let (threat, own) = terms(0.0);
+    let (narrow_threat, narrow_own) = terms(1e-6);
+    assert!(share_close(&threat, &narrow_threat) > 0.995, "the narrow threat is not the world's");
+    assert!(share_close(&own, &narrow_own) > 0.995, "the narrow ring term is not the world's");
+    let (wide_threat, wide_own) = terms(0.03);
+    assert!(share_close(&threat, &wide_threat) < 0.999 && share_close(&own, &wide_own) < 0.999);
+}
+
+/// `follow_slopes` climbs the slope it is given: with every bodyguard's slope toward +x, a few
+/// steps raise the actors' x movement; with the hold alone, they pull it back toward none.
+#[test]
+fn following_a_slope_moves_the_actor_along_it_and_the_hold_pulls_it_back() {
+    let scenario = paper_scenario();
+    let batch = random_batch(64, &scenario, 5);
+    let mut learner = Maddpg::new(&MaddpgConfig::default(), &scenario, 2, Device::Cpu).unwrap();
+    let (a, u) = (scenario.bodyguards as i64, scenario.act_dim());
+    let mut toward_x = vec![0f32; u];
+    toward_x[1] = 1.0;
+    toward_x[2] = -1.0;
+    let slope =
+        Tensor::from_slice(&toward_x).view([1, 1, u as i64]).expand([64, a, u as i64], false).contiguous();
+    let x_movement = |learner: &Maddpg| {
+        let soft = learner.actor_logits(&batch.obs).narrow(2, 0, MOVE_CHOICES as i64).softmax(2, Kind::Float);
+        f64::try_from((soft.select(2, 1) - soft.select(2, 2)).mean(Kind::Float)).unwrap()
+    };
+    let before = x_movement(&learner);
+    for _ in 0..10 {
+        learner.follow_slopes(&batch.obs, &slope, 64 * a, 0.0, 3e-3);
+    }
+    let pushed = x_movement(&learner);
+    assert!(pushed > before + 0.1, "x movement {before} → {pushed}");
+    for _ in 0..100 {
+        learner.follow_slopes(&batch.obs, &slope.zeros_like(), 1, 1.0, 3e-3);
+    }
+    let held = x_movement(&learner);
+    assert!(held.abs() < 0.5 * pushed.abs(), "the hold left x movement at {held} (from {pushed})");
+}
+
 #[test]
 fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
     assert_cloning_gradient_is_autograds(CriticKind::Global, false, false, false);
