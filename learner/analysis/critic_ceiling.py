@@ -12,8 +12,10 @@ hypothesis 14, has the figures and the commands.
 Run with the Python that deploy/setup.sh installs libtorch with (it has torch):
     ~/.cache/bodyguard/torch-*/bin/python learner/analysis/critic_ceiling.py TRAIN TEST
 """
-import argparse, json, struct, sys
+import argparse, sys
 import torch
+
+from dumps import load
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('train', help='a critic-check --dump file to fit on')
@@ -25,21 +27,6 @@ parser.add_argument('--sets', default='global,local', help='deep-sets contexts t
 args = parser.parse_args()
 torch.set_num_threads(1)
 torch.manual_seed(0)
-
-
-def load(path):
-    """A safetensors file of f32 tensors, read without the safetensors package."""
-    raw = open(path, 'rb').read()
-    n = struct.unpack('<Q', raw[:8])[0]
-    header = json.loads(raw[8:8 + n])
-    out = {}
-    for name, t in header.items():
-        if name != '__metadata__':
-            a, b = t['data_offsets']
-            data = bytearray(raw[8 + n + a:8 + n + b])
-            out[name] = torch.frombuffer(data, dtype=torch.float32).view(t['shape'])
-    return out
-
 
 train, test = load(args.train), load(args.test)
 A, O = train['obs'].shape[1], train['obs'].shape[2]

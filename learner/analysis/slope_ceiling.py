@@ -14,10 +14,10 @@ Run with the Python that deploy/setup.sh installs libtorch with (it has torch):
     ~/.cache/bodyguard/torch-*/bin/python learner/analysis/slope_ceiling.py DIR/slopes.safetensors
 """
 import argparse
-import json
-import struct
 
 import torch
+
+from dumps import load
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dump', help='a slope-follow --dump file (slopes.safetensors)')
@@ -26,19 +26,6 @@ parser.add_argument('--hidden', type=int, default=256)
 args = parser.parse_args()
 torch.set_num_threads(1)
 torch.manual_seed(0)
-
-
-def load(path):
-    """A safetensors file of f32 tensors, read without the safetensors package."""
-    raw = open(path, 'rb').read()
-    n = struct.unpack('<Q', raw[:8])[0]
-    header = json.loads(raw[8:8 + n])
-    out = {}
-    for name, t in header.items():
-        if name != '__metadata__':
-            a, b = t['data_offsets']
-            out[name] = torch.frombuffer(bytearray(raw[8 + n + a:8 + n + b]), dtype=torch.float32).view(t['shape'])
-    return out
 
 
 def correlation(p, y):

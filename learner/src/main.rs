@@ -151,37 +151,8 @@ enum Command {
         /// Where the improved policy.bin (and with --dump, slopes.safetensors) go.
         #[arg(long)]
         out: PathBuf,
-        #[arg(long, default_value_t = 40)]
-        iterations: u64,
-        /// Episodes played side by side per iteration; every step of each is measured.
-        #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
-        worlds: u64,
-        /// The push, in units of the movement difference a1 − a2 (or a3 − a4).
-        #[arg(long, default_value_t = 0.1)]
-        epsilon: f32,
-        /// Weight of the pull toward the residual's zero correction.
-        #[arg(long, default_value_t = 0.0)]
-        hold: f64,
-        #[arg(long, default_value_t = 1e-3)]
-        lr: f64,
-        /// Adam steps per iteration, each on all of the iteration's states.
-        #[arg(long, default_value_t = 5)]
-        updates: u64,
-        /// Discount of the measured return (default: the run's γ).
-        #[arg(long)]
-        gamma: Option<f64>,
-        /// The reward whose slope is followed.
-        #[arg(long, value_enum, default_value = "paper")]
-        reward: slope_follow::SlopeReward,
-        #[arg(long, default_value_t = 7)]
-        seed: u64,
-        /// Score against the start on the evaluation's 1,000 episodes every this many iterations.
-        #[arg(long, default_value_t = 10)]
-        eval_every: u64,
-        /// Also write every measured state with a second slope measured in another future of
-        /// the world (for learner/analysis/slope_ceiling.py).
-        #[arg(long)]
-        dump: bool,
+        #[command(flatten)]
+        options: slope_follow::Options,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -418,36 +389,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 print!("{}", check.table());
             }
         }
-        Command::SlopeFollow {
-            run_dir,
-            out,
-            iterations,
-            worlds,
-            epsilon,
-            hold,
-            lr,
-            updates,
-            gamma,
-            reward,
-            seed,
-            eval_every,
-            dump,
-        } => {
-            let options = slope_follow::Options {
-                iterations,
-                worlds,
-                epsilon,
-                hold,
-                lr,
-                updates,
-                gamma,
-                reward,
-                seed,
-                eval_every,
-                dump,
-            };
-            slope_follow::train(&run_dir, &out, &options)?;
-        }
+        Command::SlopeFollow { run_dir, out, options } => slope_follow::train(&run_dir, &out, &options)?,
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             for file in report::report(&run_dir, episodes, seed)? {

@@ -38,25 +38,40 @@ pub enum SlopeReward {
     Paper,
 }
 
-#[derive(Debug, Clone)]
+/// What `slope-follow` does, beside the run it starts from.
+#[derive(Debug, Clone, clap::Args)]
 pub struct Options {
+    #[arg(long, default_value_t = 40)]
     pub iterations: u64,
-    /// Episodes played side by side per iteration (every step of each is measured).
+    /// Episodes played side by side per iteration; every step of each is measured.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u64).range(1..))]
     pub worlds: u64,
-    /// The push, as in `critic-slope`.
+    /// The push, in units of the movement difference a1 − a2 (or a3 − a4), as in `critic-slope`.
+    #[arg(long, default_value_t = 0.1)]
     pub epsilon: f32,
     /// Weight of the pull toward the residual's zero correction.
+    #[arg(long, default_value_t = 0.0)]
     pub hold: f64,
+    #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
-    /// Adam steps per iteration, each on the whole iteration's states.
+    /// Adam steps per iteration, each on all of the iteration's states.
+    #[arg(long, default_value_t = 5)]
     pub updates: u64,
-    /// The discount of the measured return (default: the run's).
+    /// Discount of the measured return (default: the run's γ).
+    #[arg(long)]
     pub gamma: Option<f64>,
+    /// The reward whose slope is followed.
+    #[arg(long, value_enum, default_value = "paper")]
     pub reward: SlopeReward,
+    #[arg(long, default_value_t = 7)]
     pub seed: u64,
-    /// Score the actor every this many iterations (0: only at the end).
+    /// Score against the start on the evaluation's 1,000 episodes every this many iterations
+    /// (0: only at the end).
+    #[arg(long, default_value_t = 10)]
     pub eval_every: u64,
-    /// Also write the measured states and slopes (`slopes.safetensors`).
+    /// Also write every measured state with a second slope measured in another future of the
+    /// world (`slopes.safetensors`, for learner/analysis/slope_ceiling.py).
+    #[arg(long)]
     pub dump: bool,
 }
 
@@ -74,6 +89,12 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
         opt.epsilon
     );
     anyhow::ensure!(opt.gamma.is_none_or(|g| g > 0.0 && g < 1.0), "--gamma must be in (0, 1)");
+    anyhow::ensure!(opt.lr > 0.0 && opt.lr.is_finite(), "--lr must be positive, not {}", opt.lr);
+    anyhow::ensure!(
+        opt.hold >= 0.0 && opt.hold.is_finite(),
+        "--hold must be zero or positive, not {}",
+        opt.hold
+    );
     // The work is the worlds' on this thread; libtorch's small batches only contend with it.
     tch::set_num_threads(1);
     let restored = crate::checkpoint::load(&run_dir.join("checkpoint"), Device::Cpu)?;
@@ -90,6 +111,7 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
     let start = score(&config, &learner.export(0))?;
     let clock = std::time::Instant::now();
     let mut dump = Dump::default();
+    let mut measured = 0u64;
     for iteration in 0..opt.iterations {
         let weights = learner.export(iteration);
         let scale = config.actor.exploration_noise;
@@ -139,14 +161,16 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
         for _ in 0..opt.updates {
             losses = learner.follow_slopes(&obs, &slopes, n, opt.hold, opt.lr);
         }
+        measured += n as u64;
         let elapsed = clock.elapsed().as_secs_f64();
         let eta = elapsed / (iteration + 1) as f64 * (opt.iterations - iteration - 1) as f64;
         eprintln!(
-            "slope-follow: iteration {}/{}, {n} states, surrogate {:.4}, hold {:.5}; {elapsed:.0} s, ETA {eta:.0} s",
+            "slope-follow: iteration {}/{}, {n} states, surrogate {:.4}, hold {:.5}; {:.0} states/s, ETA {eta:.0} s",
             iteration + 1,
             opt.iterations,
             losses.0,
-            losses.1
+            losses.1,
+            measured as f64 / elapsed.max(1e-9)
         );
         let last = iteration + 1 == opt.iterations;
         if last || (opt.eval_every > 0 && (iteration + 1) % opt.eval_every == 0) {
