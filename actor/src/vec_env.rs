@@ -135,12 +135,12 @@ impl VecEnv {
         }
     }
 
-    /// Turns on per-stage time accounting in every world (see `World::enable_stage_timing`).
     /// `World::reseed_future` for every world.
     pub fn reseed_futures(&mut self, seed: u64) {
         self.worlds.iter_mut().for_each(|w| w.reseed_future(seed));
     }
 
+    /// Turns on per-stage time accounting in every world (see `World::enable_stage_timing`).
     pub fn enable_stage_timing(&mut self) {
         self.worlds.iter_mut().for_each(World::enable_stage_timing);
     }

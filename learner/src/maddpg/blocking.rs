@@ -66,9 +66,9 @@ impl ThreatGeometry {
         let level = level.ones_like().where_self(&dist.le(self.contact_dist), &level);
         let threatened = level.gt(0.0);
 
-        // How far a disc at `g` is from the segment from bystander `p` to the VIP `v`: it cuts
-        // the segment within `guard_size`.
-        let gap = |g: &Tensor| -> Tensor {
+        // The squared distance from a disc at `g` to the segment from bystander `p` to the VIP
+        // `v`: it cuts the segment within `guard_size`.
+        let gap2 = |g: &Tensor| -> Tensor {
             // g: [B, A, G, 2] → [B, A, G, K]
             let (p, v) = (bystanders.unsqueeze(2), vip.unsqueeze(2)); // [B, A, 1, K|1, 2]
             let g = g.unsqueeze(3); // [B, A, G, 1, 2]
@@ -77,20 +77,20 @@ impl ThreatGeometry {
             let t = ((&g - &p) * &pv).sum_dim_intlist(&[4i64][..], true, Kind::Float) / len2.clamp_min(1e-30);
             let t = t.clamp(0.0, 1.0).where_self(&len2.gt(0.0), &len2.zeros_like());
             let closest = &p + &pv * t;
-            (g - closest).square().sum_dim_intlist(&[4i64][..], false, Kind::Float).sqrt()
+            (g - closest).square().sum_dim_intlist(&[4i64][..], false, Kind::Float)
         };
         let me_at = Tensor::zeros([b, a, 1, 2], (Kind::Float, obs.device()));
         if let Some(width) = smooth {
             // Each disc blocks by `σ((guard_size − gap)/width)`, the team by the chance that
             // any disc does, and the threat is the world's with that share let through.
             let guards = if self.others > 0 { Tensor::cat(&[me_at, others], 2) } else { me_at };
-            let cover = ((gap(&guards) * -1.0 + self.guard_size) / width).sigmoid(); // [B, A, G, K]
+            let cover = ((gap2(&guards).sqrt() * -1.0 + self.guard_size) / width).sigmoid(); // [B, A, G, K]
             let open = (-cover + 1.0).prod_dim_int(2, false, Kind::Float);
             let safety: Tensor = 1.0 - &level * open;
             let residual: Tensor = 1.0 - safety.prod_dim_int(2, false, Kind::Float);
             return (residual.shallow_clone(), residual);
         }
-        let cuts = |g: &Tensor| gap(g).le(self.guard_size);
+        let cuts = |g: &Tensor| gap2(g).le(self.guard_size * self.guard_size);
         let me = cuts(&me_at).squeeze_dim(2);
         let by_others = if self.others > 0 { cuts(&others).any_dim(2, false) } else { me.zeros_like() };
         let residual = |blocked: &Tensor| -> Tensor {
