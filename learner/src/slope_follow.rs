@@ -111,7 +111,7 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
     let start = score(&config, &learner.export(0))?;
     let clock = std::time::Instant::now();
     let mut dump = Dump::default();
-    let mut measured = 0u64;
+    let mut states_seen = 0u64;
     for iteration in 0..opt.iterations {
         let weights = learner.export(iteration);
         let scale = config.actor.exploration_noise;
@@ -142,7 +142,8 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
             for e in (0..envs.len()).filter(|&e| envs.is_active(e)) {
                 let team = e * agents * obs_dim..(e + 1) * agents * obs_dim;
                 obs.extend_from_slice(&envs.observations()[team]);
-                // ∂R/∂a along the movement pairs: a push of ε on a1 − a2 is +ε/2 on a1, −ε/2 on a2.
+                // ∂R/∂a as the gradient whose product with each push direction (±½ on a pair:
+                // `critic_slope`'s DIRECTIONS) is the slope measured along it.
                 let [x, y] = measured[e].map(|p| total(&p) as f32);
                 let mut row = vec![0.0f32; agents * act_dim];
                 row[agent * act_dim + 1..agent * act_dim + 5].copy_from_slice(&[x, -x, y, -y]);
@@ -161,7 +162,7 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
         for _ in 0..opt.updates {
             losses = learner.follow_slopes(&obs, &slopes, n, opt.hold, opt.lr);
         }
-        measured += n as u64;
+        states_seen += n as u64;
         let elapsed = clock.elapsed().as_secs_f64();
         let eta = elapsed / (iteration + 1) as f64 * (opt.iterations - iteration - 1) as f64;
         eprintln!(
@@ -170,7 +171,7 @@ pub fn train(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
             opt.iterations,
             losses.0,
             losses.1,
-            measured as f64 / elapsed.max(1e-9)
+            states_seen as f64 / elapsed.max(1e-9)
         );
         let last = iteration + 1 == opt.iterations;
         if last || (opt.eval_every > 0 && (iteration + 1) % opt.eval_every == 0) {
