@@ -168,8 +168,7 @@ pub fn check(run_dir: &Path, episodes: u64, seed: u64, epsilon: f32) -> anyhow::
         let agent = t % agents;
         let active: Vec<usize> = (0..envs.len()).filter(|&e| envs.is_active(e)).collect();
         let push = Push { envs: &envs, actions: &actions, agent, epsilon };
-        let pushed = |direction: usize, sign: f32| push.actions(&learner, direction, sign);
-        let critic = critic_slopes(&learner, &envs, &active, agent, pushed, epsilon);
+        let critic = push.critic_slopes(&learner, &active);
         // The third draw also plays another future of the world.
         let measured = (0..DRAWS as u64)
             .map(|draw| {
@@ -241,35 +240,30 @@ impl Push<'_> {
         }
         Ok(slopes)
     }
-}
 
-/// The critic's central difference of `Q_agent` along each direction, per active env.
-fn critic_slopes(
-    learner: &Maddpg,
-    envs: &VecEnv,
-    active: &[usize],
-    agent: usize,
-    pushed: impl Fn(usize, f32) -> Vec<f32>,
-    epsilon: f32,
-) -> Vec<[f64; 2]> {
-    let (a, o, u) = (learner.agents, learner.obs_dim(), learner.act_dim);
-    let rows = |values: &[f32], width: usize| -> Vec<f32> {
-        active.iter().flat_map(|&e| values[e * width..(e + 1) * width].iter().copied()).collect()
-    };
-    let n = active.len() as i64;
-    let obs = Tensor::from_slice(&rows(envs.observations(), a * o)).view([n, a as i64, o as i64]);
-    let q_of = |act: Vec<f32>| -> Vec<f32> {
-        let act = Tensor::from_slice(&rows(&act, a * u)).view([n, a as i64, u as i64]);
-        agent_q(learner, &obs, &act, agent)
-    };
-    let mut slopes = vec![[0.0f64; 2]; active.len()];
-    for direction in 0..2 {
-        let (up, down) = (q_of(pushed(direction, 1.0)), q_of(pushed(direction, -1.0)));
-        for (k, slope) in slopes.iter_mut().enumerate() {
-            slope[direction] = (up[k] - down[k]) as f64 / (2.0 * epsilon as f64);
+    /// The critic's central difference of the bodyguard's Q along each direction, teammates'
+    /// actions held, per env of `active`.
+    fn critic_slopes(&self, learner: &Maddpg, active: &[usize]) -> Vec<[f64; 2]> {
+        let (a, o, u) = (learner.agents, learner.obs_dim(), learner.act_dim);
+        let rows = |values: &[f32], width: usize| -> Vec<f32> {
+            active.iter().flat_map(|&e| values[e * width..(e + 1) * width].iter().copied()).collect()
+        };
+        let n = active.len() as i64;
+        let obs = Tensor::from_slice(&rows(self.envs.observations(), a * o)).view([n, a as i64, o as i64]);
+        let q_of = |act: Vec<f32>| -> Vec<f32> {
+            let act = Tensor::from_slice(&rows(&act, a * u)).view([n, a as i64, u as i64]);
+            agent_q(learner, &obs, &act, self.agent)
+        };
+        let mut slopes = vec![[0.0f64; 2]; active.len()];
+        for direction in 0..DIRECTIONS.len() {
+            let (up, down) =
+                (q_of(self.actions(learner, direction, 1.0)), q_of(self.actions(learner, direction, -1.0)));
+            for (k, slope) in slopes.iter_mut().enumerate() {
+                slope[direction] = (up[k] - down[k]) as f64 / (2.0 * self.epsilon as f64);
+            }
         }
+        slopes
     }
-    slopes
 }
 
 /// Plays a copy of `envs` from this step, with `first` as this step's actions and `policy`

@@ -26,7 +26,6 @@ use proto::config::Config;
 use proto::wire::PolicyWeights;
 use rand::SeedableRng as _;
 use std::path::Path;
-use std::sync::Arc;
 use tch::{Device, Tensor};
 
 /// Which reward the followed slope is of.
@@ -198,8 +197,7 @@ fn total(parts: &Parts) -> f64 {
 
 /// The evaluation's episodes played greedily by `weights`.
 fn score(config: &Config, weights: &PolicyWeights) -> anyhow::Result<Vec<EpisodeStats>> {
-    let scenario = Arc::new(config.scenario.clone());
-    let mut policy = MlpPolicy::new(weights, &scenario, &config.policy, Exploration::Greedy)?;
+    let mut policy = MlpPolicy::new(weights, &config.scenario, &config.policy, Exploration::Greedy)?;
     actor::eval::play_built(config, &mut policy, EVAL_EPISODES, EVAL_SEED)
 }
 
