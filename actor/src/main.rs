@@ -40,7 +40,7 @@ enum Command {
         /// The run's config.
         #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
-        /// none, random, circle, threat-vector, shield, or a weights file (e.g. runs/NAME/policy.bin).
+        /// none, random, circle, threat-vector, shield, planner[-guess][:H:F[:M]] (a measure, not a team), or a weights file (e.g. runs/NAME/policy.bin).
         #[arg(long)]
         policy: String,
         #[arg(long)]

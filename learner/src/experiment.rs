@@ -178,6 +178,8 @@ impl Arm {
 pub(crate) struct Scripted {
     pub(crate) table: Vec<(String, EvalSummary, Vec<EpisodeStats>)>,
     pub(crate) behaviours: Vec<(String, Behaviour)>,
+    /// `report::planners`' figures: the room above `shield`, not teams to beat.
+    pub(crate) planners: Vec<(String, EvalSummary, Vec<EpisodeStats>)>,
 }
 
 /// Runs the plan and writes the results file; returns its path.
@@ -201,7 +203,11 @@ pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
             arm.slope = Some(critic_slope::check(&arm.runs[0].dir, SLOPE_EPISODES, plan.eval_seed + 1, 0.1)?);
         }
     }
-    let mut scripted = Scripted { table: Vec::new(), behaviours: Vec::new() };
+    let mut scripted = Scripted { table: Vec::new(), behaviours: Vec::new(), planners: Vec::new() };
+    for (name, spec) in crate::report::planners() {
+        let episodes = play_episodes(&base, &spec, plan.eval_episodes, plan.eval_seed, false)?;
+        scripted.planners.push((name.into(), EvalSummary::of(name, plan.eval_seed, &episodes), episodes));
+    }
     for (name, spec) in baselines() {
         let episodes = play_episodes(&base, &spec, plan.eval_episodes, plan.eval_seed, false)?;
         scripted.table.push((name.into(), EvalSummary::of(name, plan.eval_seed, &episodes), episodes));

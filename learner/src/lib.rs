@@ -10,6 +10,7 @@ pub mod critic_slope;
 pub mod demonstrations;
 pub mod denormals;
 pub mod distributed;
+pub mod episode_search;
 pub mod experiment;
 pub mod in_process;
 pub mod ingest;

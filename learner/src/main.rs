@@ -6,8 +6,8 @@ use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
 use learner::{
-    bench, critic_check, critic_slope, distributed, experiment, in_process, network, report, slope_follow,
-    transport_bench, watch,
+    bench, critic_check, critic_slope, distributed, episode_search, experiment, in_process, network, report,
+    slope_follow, transport_bench, watch,
 };
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
@@ -153,6 +153,18 @@ enum Command {
         out: PathBuf,
         #[command(flatten)]
         options: slope_follow::Options,
+    },
+    /// Improve a trained run's team by random search over its weights, judged by whole
+    /// episodes' returns (docs/results/notes.md, hypothesis 20).
+    EpisodeSearch {
+        /// A run directory (its config.toml and policy.bin).
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// Where the found policy.bin goes.
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        options: episode_search::Options,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -390,6 +402,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             }
         }
         Command::SlopeFollow { run_dir, out, options } => slope_follow::train(&run_dir, &out, &options)?,
+        Command::EpisodeSearch { run_dir, out, options } => episode_search::search(&run_dir, &out, &options)?,
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             for file in report::report(&run_dir, episodes, seed)? {

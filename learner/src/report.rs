@@ -41,6 +41,18 @@ pub fn baselines() -> [(&'static str, PolicySpec); 5] {
     ]
 }
 
+/// The planners: `shield` improved by trying alternatives in copies of the world, knowing the
+/// bystanders' errands or guessing them. Not baselines (they play the simulator), but the
+/// measure of how much one step's decisions are still worth on `shield`
+/// (docs/results/notes.md, hypothesis 21).
+pub fn planners() -> [(&'static str, PolicySpec); 2] {
+    use actor::policy::planner::Planner;
+    [
+        ("planner", PolicySpec::Planner(Planner::default())),
+        ("planner-guess", PolicySpec::Planner(Planner { guess_errands: true, ..Planner::default() })),
+    ]
+}
+
 /// Scores `policy` and every baseline on episodes `0..episodes` of `seed`.
 pub fn evaluate_all(
     config: &Config,

@@ -201,10 +201,10 @@ fn score(config: &Config, weights: &PolicyWeights) -> anyhow::Result<Vec<Episode
     actor::eval::play_built(config, &mut policy, EVAL_EPISODES, EVAL_SEED)
 }
 
-/// Each figure now, and its paired difference from the start with its 95% interval.
-fn paired(now: &[EpisodeStats], start: &[EpisodeStats]) -> String {
+/// Each figure now, and its paired difference from `base` with its 95% interval.
+pub(crate) fn paired(now: &[EpisodeStats], base: &[EpisodeStats]) -> String {
     let figure = |name: &str, f: fn(&EpisodeStats) -> f64| {
-        let differences: Vec<f64> = now.iter().zip(start).map(|(a, b)| f(a) - f(b)).collect();
+        let differences: Vec<f64> = now.iter().zip(base).map(|(a, b)| f(a) - f(b)).collect();
         let (d, mean) =
             (MetricSummary::of(&differences), MetricSummary::of(&now.iter().map(f).collect::<Vec<_>>()));
         format!("{name} {:.3} ({:+.4} ± {:.4})", mean.mean, d.mean, d.ci95)

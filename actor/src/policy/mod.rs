@@ -2,6 +2,7 @@
 //! evaluation and benchmarks: the scripted baselines (`scripted`) and the learned MLP (`mlp`).
 
 pub mod mlp;
+pub mod planner;
 pub mod scripted;
 pub mod shield;
 
@@ -25,6 +26,9 @@ pub enum PolicySpec {
     Circle,
     ThreatVector,
     Shield,
+    /// `shield` improved by trying alternatives in copies of the world: a measurement of what
+    /// one step's decisions could still gain, not one of the baselines (it needs the simulator).
+    Planner(planner::Planner),
     /// Exported learned weights (`PolicyWeights`, e.g. a run's `policy.bin`).
     Weights(PathBuf),
 }
@@ -47,10 +51,11 @@ impl PolicySpec {
             "circle" => PolicySpec::Circle,
             "threat-vector" => PolicySpec::ThreatVector,
             "shield" => PolicySpec::Shield,
+            planner if planner.starts_with("planner") => PolicySpec::Planner(planner::Planner::parse(planner)?),
             path if std::path::Path::new(path).is_file() => PolicySpec::Weights(path.into()),
             other => {
                 return Err(format!(
-                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield or a weights file"
+                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield, planner, planner-guess or a weights file"
                 ))
             }
         })
@@ -63,6 +68,7 @@ impl PolicySpec {
             PolicySpec::Circle => "circle".into(),
             PolicySpec::ThreatVector => "threat-vector".into(),
             PolicySpec::Shield => "shield".into(),
+            PolicySpec::Planner(planner) => planner.name(),
             PolicySpec::Weights(path) => path.display().to_string(),
         }
     }
@@ -90,6 +96,7 @@ impl PolicySpec {
             PolicySpec::Circle => Box::new(scripted::Circle::default()),
             PolicySpec::ThreatVector => Box::new(scripted::ThreatVector::default()),
             PolicySpec::Shield => Box::new(shield::Shield::default()),
+            PolicySpec::Planner(planner) => Box::new(*planner),
             PolicySpec::Weights(path) => {
                 let weights = mlp::load_weights(path, config)?;
                 let exploration = if explore {

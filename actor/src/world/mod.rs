@@ -194,6 +194,36 @@ impl World {
         self.rng = Rng::seed_from_u64(mix(self.episode_seed, seed));
     }
 
+    /// Replaces every bystander's errand by what an onlooker would guess from where it is and
+    /// how it moves: a walking bystander heads for the store its velocity points at most
+    /// nearly, at the speed it walks; a standing one stays for half the longest dwell. For
+    /// planners that should not know the crowd's hidden intentions (`policy::planner`).
+    pub fn guess_errands(&mut self) {
+        let (s, inner) =
+            (Arc::clone(&self.scenario), self.scenario.mall_half_size - self.scenario.bystander.size);
+        for b in 0..self.errands.len() {
+            let (pos, vel) = (self.pos[1 + b], self.vel[1 + b]);
+            let speed = vel.norm();
+            if speed < 1e-3 {
+                self.errands[b].dwell_left =
+                    self.errands[b].dwell_left.max(1).max(s.bystander.dwell_max_steps / 2);
+                continue;
+            }
+            let heading = |store: usize| {
+                let to = self.store_target(store, inner) - pos;
+                to.dot(&vel) / (to.norm() * speed).max(1e-9)
+            };
+            let store =
+                (0..self.stores.len()).max_by(|&a, &b| heading(a).total_cmp(&heading(b))).unwrap_or(0);
+            self.errands[b] = Errand {
+                store,
+                target: self.store_target(store, inner),
+                speed: speed.clamp(s.bystander.min_speed, s.bystander.max_speed),
+                dwell_left: 0,
+            };
+        }
+    }
+
     /// Starts the episode of `episode_seed`: the same seed gives the same episode, bit for bit.
     pub fn reset(&mut self, episode_seed: u64) {
         self.episode_seed = episode_seed;

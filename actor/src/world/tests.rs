@@ -177,6 +177,36 @@ fn a_reseeded_copy_keeps_the_present_and_plays_another_future() {
     assert!(diverged, "another seed never changed the crowd's future");
 }
 
+/// An onlooker's guess of the errands keeps the state and sends each walking bystander to the
+/// store ahead of it, at the speed it walks; standing ones keep standing.
+#[test]
+fn guessed_errands_follow_each_bystanders_motion() {
+    let s = scenario();
+    let mut world = World::new(Arc::clone(&s), true, 12);
+    let mut rewards = vec![0.0; s.bodyguards];
+    let mut rng = Rng::seed_from_u64(3);
+    for _ in 0..6 {
+        world.step(&random_actions(&mut rng, s.bodyguards * s.act_dim()), &mut rewards);
+    }
+    let mut guessed = world.clone();
+    guessed.guess_errands();
+    assert_eq!((guessed.pos.clone(), guessed.vel.clone()), (world.pos.clone(), world.vel.clone()));
+    let mut walking = 0;
+    for (b, errand) in guessed.errands.iter().enumerate() {
+        let v = world.vel[1 + b];
+        if v.norm() < 1e-3 {
+            assert!(errand.dwell_left > 0, "bystander {b} stands and is sent walking");
+            continue;
+        }
+        walking += 1;
+        assert_eq!(errand.dwell_left, 0);
+        assert!((s.bystander.min_speed..=s.bystander.max_speed).contains(&errand.speed));
+        let to = errand.target - world.pos[1 + b];
+        assert!(to.dot(&v) > 0.0, "bystander {b} is sent behind itself");
+    }
+    assert!(walking > 0, "no bystander walks at step 6");
+}
+
 /// 10,000 steps of random bodyguards shoving through the crowd, with auto-resets: no
 /// bystander's centre ever leaves the mall and everyone keeps walking errands.
 #[test]

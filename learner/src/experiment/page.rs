@@ -244,6 +244,18 @@ pub(crate) fn write(
             check(diff.mean + diff.ci95 < 0.0)
         )?;
     }
+    if let Some((_, _, shield_eps)) = scripted_of("shield") {
+        for (name, _, planned) in &scripted.planners {
+            let gain: Vec<f64> =
+                planned.iter().zip(shield_eps).map(|(p, s)| p.return_mean - s.return_mean).collect();
+            let gain = MetricSummary::of(&gain);
+            writeln!(
+                out,
+                "| not a target, the room above `shield`: `{name}`'s return minus `shield`'s (see the table) | {:+.3} ± {:.3} (paired) | — |",
+                gain.mean, gain.ci95
+            )?;
+        }
+    }
 
     writeln!(out, "\n## Table\n")?;
     writeln!(out, "Per episode, mean ± 95% CI; a trained arm's row pools its seeds' evaluation episodes.\n")?;
@@ -255,6 +267,7 @@ pub(crate) fn write(
     let mut rows: Vec<(String, EvalSummary)> =
         arms.iter().filter(|a| a.role != Role::Ablation).map(|a| (a.name.clone(), a.pooled())).collect();
     rows.extend(scripted.table.iter().map(|(n, s, _)| (n.clone(), s.clone())));
+    rows.extend(scripted.planners.iter().map(|(n, s, _)| (format!("{n} (a measure: see below)"), s.clone())));
     for (name, s) in &rows {
         writeln!(
             out,
@@ -271,6 +284,15 @@ pub(crate) fn write(
     for a in arms.iter().filter(|a| a.role != Role::Ablation) {
         writeln!(out, "- `{}`: {}.", a.name, a.what)?;
     }
+    writeln!(
+        out,
+        "\nThe planners are `shield` with every step's movements chosen by playing alternatives in copies of the \
+         world for 8 steps (`actor/src/policy/planner.rs`). `planner` knows each bystander's errand, which the \
+         observation does not show; `planner-guess` guesses it from the bystander's motion, and plans with the \
+         crowd's steering as the scenario defines it. Both play the simulator, so no target compares with them: they \
+         measure how much one step's decisions are still worth on `shield`, the room a learned team has \
+         (docs/results/notes.md, hypothesis 21)."
+    )?;
 
     writeln!(out, "\nPer seed (evaluation episodes; training time in-process on this machine):\n")?;
     writeln!(out, "| arm | seed | residual threat | return | ring violations | training time |")?;
