@@ -120,7 +120,8 @@ pub fn search(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
         let elapsed = clock.elapsed().as_secs_f64();
         let eta = elapsed / (iteration + 1) as f64 * (opt.iterations - iteration - 1) as f64;
         let mean = returns.iter().sum::<f64>() / returns.len() as f64;
-        let episodes_played = (iteration + 1) * opt.directions * 2 * opt.episodes;
+        let sets = if opt.replicate { 2 } else { 1 };
+        let episodes_played = (iteration + 1) * opt.directions * 2 * opt.episodes * sets;
         let mut line = format!(
             "episode-search: iteration {}/{}, candidates' return {mean:.4} (spread {spread:.4}); {:.0} episodes/s, ETA {eta:.0} s",
             iteration + 1,

@@ -51,7 +51,7 @@ impl PolicySpec {
             "circle" => PolicySpec::Circle,
             "threat-vector" => PolicySpec::ThreatVector,
             "shield" => PolicySpec::Shield,
-            planner if planner.starts_with("planner") => PolicySpec::Planner(planner::Planner::parse(planner)?),
+            planner if planner::Planner::names(planner) => PolicySpec::Planner(planner::Planner::parse(planner)?),
             path if std::path::Path::new(path).is_file() => PolicySpec::Weights(path.into()),
             other => {
                 return Err(format!(

@@ -57,6 +57,11 @@ impl Default for Planner {
 }
 
 impl Planner {
+    /// Whether `name` names a planner (a weights file may be called `planner.bin`).
+    pub fn names(name: &str) -> bool {
+        matches!(name.split_once(':').map_or(name, |(kind, _)| kind), "planner" | "planner-guess")
+    }
+
     /// `planner` or `planner-guess`, optionally followed by `:HORIZON:FUTURES[:MARGIN]`, as a
     /// policy is named on the command line and in configs.
     pub fn parse(name: &str) -> Result<Planner, String> {
@@ -89,28 +94,15 @@ impl Planner {
     pub fn name(&self) -> String {
         let kind = if self.guess_errands { "planner-guess" } else { "planner" };
         let Planner { horizon, futures, margin, guess_errands } = *self;
-        match () {
-            _ if *self == (Planner { guess_errands, ..Planner::default() }) => kind.into(),
-            _ if margin == 0.0 => format!("{kind}:{horizon}:{futures}"),
-            _ => format!("{kind}:{horizon}:{futures}:{margin}"),
+        if *self == (Planner { guess_errands, ..Planner::default() }) {
+            kind.into()
+        } else if margin == 0.0 {
+            format!("{kind}:{horizon}:{futures}")
+        } else {
+            format!("{kind}:{horizon}:{futures}:{margin}")
         }
     }
-}
 
-impl Policy for Planner {
-    fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
-        let per_env = envs.guards() * envs.act_dim();
-        for (e, (world, out)) in envs.worlds().iter().zip(actions.chunks_exact_mut(per_env)).enumerate() {
-            let mut chosen = shield_movements(world);
-            if envs.is_active(e) {
-                self.improve(world, &mut chosen);
-            }
-            write_team(&chosen, envs.act_dim(), out);
-        }
-    }
-}
-
-impl Planner {
     /// Replaces each bodyguard's movement in turn by the best candidate, where one beats it
     /// by more than the margin.
     fn improve(&self, world: &World, chosen: &mut [[f32; 2]]) {
@@ -153,6 +145,19 @@ impl Planner {
             }
         }
         total / self.futures as f64
+    }
+}
+
+impl Policy for Planner {
+    fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
+        let per_env = envs.guards() * envs.act_dim();
+        for (e, (world, out)) in envs.worlds().iter().zip(actions.chunks_exact_mut(per_env)).enumerate() {
+            let mut chosen = shield_movements(world);
+            if envs.is_active(e) {
+                self.improve(world, &mut chosen);
+            }
+            write_team(&chosen, envs.act_dim(), out);
+        }
     }
 }
 

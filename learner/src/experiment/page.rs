@@ -446,18 +446,23 @@ pub(crate) fn write(
          ±0.1 in copies of the worlds, each copy played to the end; the world's central difference of that bodyguard's \
          return (as the arm trained on it) against the critic's. *Cosine*: between the two 2-d slopes, per state (1: the \
          critic points the best way; 0: nowhere in particular). *Draws*: the world's slope measured with two draws of \
-         the future exploration noise, how much of one measurement is signal.\n",
+         the future exploration noise, how much of one measurement is signal. *Another future*: the same slope measured \
+         in a copy reseeded into another future of the crowd (its later errands), how much of it the present state \
+         decides.\n",
         plan.eval_seed + 1
     )?;
-    writeln!(out, "| arm | states | correlation | cosine | own term: cosine | draws: correlation, cosine | slope std: critic, world |")?;
-    writeln!(out, "| --- | --- | --- | --- | --- | --- | --- |")?;
+    writeln!(
+        out,
+        "| arm | states | correlation | cosine | own term: cosine | draws: correlation, cosine | another future: correlation, cosine | slope std: critic, world |"
+    )?;
+    writeln!(out, "| --- | --- | --- | --- | --- | --- | --- | --- |")?;
     for a in arms {
         if let Some(s) = &a.slope {
             let term = |name: &str| s.fits.iter().find(|f| f.term == name);
             if let (Some(total), Some(own)) = (term("total"), term("own")) {
                 writeln!(
                     out,
-                    "| {} | {} | {:.3} | {:.3} ± {:.3} | {:.3} | {:.3}, {:.3} | {:.3}, {:.3} |",
+                    "| {} | {} | {:.3} | {:.3} ± {:.3} | {:.3} | {:.3}, {:.3} | {:.3}, {:.3} | {:.3}, {:.3} |",
                     a.name,
                     s.states,
                     total.correlation,
@@ -466,6 +471,8 @@ pub(crate) fn write(
                     own.cosine,
                     s.draw_correlation,
                     s.draw_cosine,
+                    s.future_correlation,
+                    s.future_cosine,
                     s.critic_std,
                     total.world_std
                 )?;
