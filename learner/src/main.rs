@@ -6,8 +6,8 @@ use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
 use learner::{
-    bench, critic_check, critic_slope, distributed, episode_search, experiment, in_process, network, report,
-    slope_follow, transport_bench, watch,
+    bench, critic_check, critic_slope, distributed, episode_search, experiment, in_process, network,
+    planner_dump, report, slope_follow, transport_bench, watch,
 };
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
@@ -165,6 +165,22 @@ enum Command {
         out: PathBuf,
         #[command(flatten)]
         options: episode_search::Options,
+    },
+    /// Write what the planner's every candidate would gain in the states shield visits, for
+    /// learner/analysis/planner_ceiling.py (docs/results/notes.md, hypothesis 22).
+    PlannerDump {
+        #[arg(long, default_value = "configs/mall.toml")]
+        config: PathBuf,
+        /// The planner asked: planner or planner-guess, with optional :HORIZON:FUTURES.
+        #[arg(long, default_value = "planner")]
+        planner: String,
+        #[arg(long, default_value_t = 500)]
+        episodes: u64,
+        #[arg(long, default_value_t = 3000)]
+        seed: u64,
+        /// Where planner.safetensors goes.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -403,6 +419,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         Command::SlopeFollow { run_dir, out, options } => slope_follow::train(&run_dir, &out, &options)?,
         Command::EpisodeSearch { run_dir, out, options } => episode_search::search(&run_dir, &out, &options)?,
+        Command::PlannerDump { config, planner, episodes, seed, out } => {
+            let config = proto::config::Config::load(&config)?;
+            let planner = match actor::policy::PolicySpec::parse(&planner).map_err(anyhow::Error::msg)? {
+                actor::policy::PolicySpec::Planner(planner) => planner,
+                _ => anyhow::bail!("--planner {planner:?}: expected planner or planner-guess"),
+            };
+            planner_dump::dump(&config, &planner, episodes, seed, &out)?;
+        }
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             for file in report::report(&run_dir, episodes, seed)? {

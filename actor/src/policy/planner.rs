@@ -24,7 +24,7 @@ use proto::config::MOVE_CHOICES;
 
 /// The movements tried besides shield's: standing still and the eight compass directions at
 /// full force (`|x| + |y| = 1`, as large as a soft one-hot movement says).
-const CANDIDATES: [[f32; 2]; 9] = [
+pub const CANDIDATES: [[f32; 2]; 9] = [
     [0.0, 0.0],
     [1.0, 0.0],
     [-1.0, 0.0],
@@ -107,17 +107,27 @@ impl Planner {
     /// by more than the margin.
     fn improve(&self, world: &World, chosen: &mut [[f32; 2]]) {
         for guard in 0..chosen.len() {
-            let mut best = (self.value(world, chosen) + f64::from(self.margin), chosen[guard]);
-            for candidate in CANDIDATES {
-                let mut trial = chosen.to_vec();
-                trial[guard] = candidate;
-                let value = self.value(world, &trial);
-                if value > best.0 {
-                    best = (value, candidate);
+            let gains = self.gains(world, chosen, guard);
+            let mut best = (f64::from(self.margin), None);
+            for (k, &gain) in gains.iter().enumerate() {
+                if gain > best.0 {
+                    best = (gain, Some(k));
                 }
             }
-            chosen[guard] = best.1;
+            if let Some(k) = best.1 {
+                chosen[guard] = CANDIDATES[k];
+            }
         }
+    }
+
+    /// What each of `CANDIDATES` in `guard`'s place would add to the value of `team`.
+    pub fn gains(&self, world: &World, team: &[[f32; 2]], guard: usize) -> [f64; CANDIDATES.len()] {
+        let base = self.value(world, team);
+        std::array::from_fn(|k| {
+            let mut trial = team.to_vec();
+            trial[guard] = CANDIDATES[k];
+            self.value(world, &trial) - base
+        })
     }
 
     /// The team's mean return over `horizon` steps from `first`, shield after it, averaged
@@ -163,7 +173,7 @@ impl Policy for Planner {
 
 /// Shield's movement for every bodyguard of `world`, as `(x, y)` in units of the largest.
 /// (A world's own `shield_plan` is of its last observation, which a stepped copy has not made.)
-fn shield_movements(world: &World) -> Vec<[f32; 2]> {
+pub fn shield_movements(world: &World) -> Vec<[f32; 2]> {
     let s = world.scenario();
     let mut plan = Plan::default();
     plan.make(&Scene::of(world), s, &Tuning::default());
@@ -230,6 +240,17 @@ mod tests {
             world.step(&actions, &mut rewards);
         }
         assert!(changed > 0, "the planner never left shield");
+    }
+
+    #[test]
+    fn a_candidate_equal_to_the_teams_own_movement_gains_nothing() {
+        let config = Config::parse("").unwrap();
+        let world = World::new(Arc::new(config.scenario.clone()), true, 8);
+        let planner = Planner { horizon: 5, futures: 2, ..Planner::default() };
+        let mut team = shield_movements(&world);
+        team[1] = CANDIDATES[3];
+        assert_eq!(planner.gains(&world, &team, 1)[3], 0.0);
+        assert!(planner.gains(&world, &team, 1).iter().any(|&g| g != 0.0), "no candidate changes anything");
     }
 
     #[test]

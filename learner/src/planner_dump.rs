@@ -1,0 +1,80 @@
+//! `learner planner-dump`: can the planner's decisions be told from the observation?
+//!
+//! The planner (`actor::policy::planner`) improves on `shield` by rare, large decisions, and
+//! an actor imitating it learns none of them (docs/results/notes.md, hypotheses 21 and 22).
+//! This plays `shield` and, at every step, asks the planner what each of its candidate
+//! movements would add in each bodyguard's place (teammates at shield's), and writes every
+//! bodyguard's observation with those gains for `learner/analysis/planner_ceiling.py`, which
+//! fits classifiers from the observation to the planner's choice on held-out episodes.
+
+use crate::critic_check::write_safetensors;
+use actor::policy::planner::{shield_movements, Planner, CANDIDATES};
+use actor::policy::PolicySpec;
+use actor::vec_env::VecEnv;
+use proto::config::Config;
+use std::path::Path;
+use std::sync::Arc;
+
+/// Plays `episodes` of `seed` with `shield` and writes `planner.safetensors` to `out`: `obs`
+/// (each bodyguard's observation) and `gain` (each candidate's gain in its place).
+pub fn dump(config: &Config, planner: &Planner, episodes: u64, seed: u64, out: &Path) -> anyhow::Result<()> {
+    anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
+    std::fs::create_dir_all(out)?;
+    // One world at a time, so that the file holds whole episodes in order and its last fifth
+    // is episodes the fit never saw.
+    let mut envs = VecEnv::new(Arc::new(config.scenario.clone()), 1, seed, true).with_episode_limit(episodes);
+    let mut shield = PolicySpec::Shield.build(config, 0)?;
+    let (guards, obs_dim) = (envs.guards(), envs.obs_dim());
+    let mut actions = vec![0.0f32; guards * envs.act_dim()];
+    let (mut obs, mut gains) = (Vec::new(), Vec::new());
+    let (clock, mut finished) = (std::time::Instant::now(), 0u64);
+    while envs.any_active() {
+        let world = &envs.worlds()[0];
+        let team = shield_movements(world);
+        for guard in 0..guards {
+            obs.extend_from_slice(&envs.observations()[guard * obs_dim..(guard + 1) * obs_dim]);
+            gains.extend(planner.gains(world, &team, guard).map(|g| g as f32));
+        }
+        shield.act(&envs, &mut actions);
+        envs.step(&actions);
+        if !envs.finished().is_empty() {
+            finished += 1;
+            if finished % 50 == 0 || finished == episodes {
+                let rate = finished as f64 / clock.elapsed().as_secs_f64().max(1e-9);
+                eprintln!(
+                    "planner-dump: {finished}/{episodes} episodes, {rate:.1} episodes/s, ETA {:.0} s",
+                    (episodes - finished) as f64 / rate
+                );
+            }
+        }
+    }
+    let m = gains.len() / CANDIDATES.len();
+    let columns = vec![("obs", obs, vec![m, obs_dim]), ("gain", gains, vec![m, CANDIDATES.len()])];
+    write_safetensors(&out.join("planner.safetensors"), &columns, "planner-dump")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use safetensors::SafeTensors;
+
+    /// Every bodyguard-step of the episodes is a row of its observation and the planner's
+    /// gains, finite and not all zero.
+    #[test]
+    fn every_bodyguard_step_is_written_with_its_gains() {
+        let config = Config::parse("").unwrap();
+        let out = std::env::temp_dir().join(format!("bodyguard-planner-dump-{}", std::process::id()));
+        let planner = Planner { horizon: 3, ..Planner::default() };
+        dump(&config, &planner, 2, 5, &out).unwrap();
+        let bytes = std::fs::read(out.join("planner.safetensors")).unwrap();
+        let file = SafeTensors::deserialize(&bytes).unwrap();
+        let (obs, gain) = (file.tensor("obs").unwrap(), file.tensor("gain").unwrap());
+        let steps = 2 * config.scenario.episode_steps as usize * config.scenario.bodyguards;
+        assert!(obs.shape()[0] <= steps && obs.shape()[0] > 0, "{:?}", obs.shape());
+        assert_eq!(obs.shape()[1], config.scenario.obs_dim());
+        assert_eq!(gain.shape(), [obs.shape()[0], CANDIDATES.len()]);
+        let gains: &[f32] = bytemuck::cast_slice(gain.data());
+        assert!(gains.iter().all(|g| g.is_finite()) && gains.iter().any(|&g| g != 0.0));
+        std::fs::remove_dir_all(out).unwrap();
+    }
+}
