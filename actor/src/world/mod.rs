@@ -205,8 +205,8 @@ impl World {
             let (pos, vel) = (self.pos[1 + b], self.vel[1 + b]);
             let speed = vel.norm();
             if speed < 1e-3 {
-                self.errands[b].dwell_left =
-                    self.errands[b].dwell_left.max(1).max(s.bystander.dwell_max_steps / 2);
+                // Not its own dwell: how long it has left is what an onlooker cannot see.
+                self.errands[b].dwell_left = (s.bystander.dwell_max_steps / 2).max(1);
                 continue;
             }
             let heading = |store: usize| {

@@ -178,7 +178,7 @@ fn a_reseeded_copy_keeps_the_present_and_plays_another_future() {
 }
 
 /// An onlooker's guess of the errands keeps the state and sends each walking bystander to the
-/// store ahead of it, at the speed it walks; standing ones keep standing.
+/// store ahead of it, at the speed it walks; standing ones stay half the longest dwell.
 #[test]
 fn guessed_errands_follow_each_bystanders_motion() {
     let s = scenario();
@@ -195,7 +195,8 @@ fn guessed_errands_follow_each_bystanders_motion() {
     for (b, errand) in guessed.errands.iter().enumerate() {
         let v = world.vel[1 + b];
         if v.norm() < 1e-3 {
-            assert!(errand.dwell_left > 0, "bystander {b} stands and is sent walking");
+            // Whatever its own dwell, the guess is the same: an onlooker cannot see it.
+            assert_eq!(errand.dwell_left, (s.bystander.dwell_max_steps / 2).max(1), "bystander {b}");
             continue;
         }
         walking += 1;

@@ -287,11 +287,12 @@ pub(crate) fn write(
     writeln!(
         out,
         "\nThe planners are `shield` with every step's movements chosen by playing alternatives in copies of the \
-         world for 8 steps (`actor/src/policy/planner.rs`). `planner` knows each bystander's errand, which the \
+         world for {} steps (`actor/src/policy/planner.rs`). `planner` knows each bystander's errand, which the \
          observation does not show; `planner-guess` guesses it from the bystander's motion, and plans with the \
          crowd's steering as the scenario defines it. Both play the simulator, so no target compares with them: they \
          measure how much one step's decisions are still worth on `shield`, the room a learned team has \
-         (docs/results/notes.md, hypothesis 21)."
+         (docs/results/notes.md, hypothesis 21).",
+        actor::policy::planner::Planner::default().horizon
     )?;
 
     writeln!(out, "\nPer seed (evaluation episodes; training time in-process on this machine):\n")?;
