@@ -15,7 +15,7 @@ Run with the Python that deploy/setup.sh installs libtorch with (it has torch):
 import argparse, sys
 import torch
 
-from dumps import load
+from dumps import load, mlp, standardise
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('train', help='a critic-check --dump file to fit on')
@@ -87,16 +87,6 @@ class DeepSets(torch.nn.Module):
         return self.rho(torch.cat([crowd, context], 1))
 
 
-def mlp(inputs):
-    return torch.nn.Sequential(torch.nn.Linear(inputs, 64), torch.nn.ReLU(), torch.nn.Linear(64, 64),
-                               torch.nn.ReLU(), torch.nn.Linear(64, 1))
-
-
-def standardise(x, like):
-    dims = tuple(range(like.dim() - 1))
-    return (x - like.mean(dims)) / (like.std(dims) + 1e-6)
-
-
 def fit(model, x, g, x_test, g_test):
     """Adam on the squared error; the held-out share explained after the last epoch, and at
     the best epoch (the test set chooses it, so that one is optimistic)."""
@@ -126,7 +116,7 @@ for which in args.targets.split(','):
     print(f"{which:6s} the run's TD critic{'':26s} {100 * explained(q, g_test):5.1f}%")
     for kind in filter(None, args.mlps.split(',')):
         x, x_test = flat_inputs(train, kind), flat_inputs(test, kind)
-        last, best = fit(mlp(x.shape[1]), standardise(x, x), g, standardise(x_test, x), g_test)
+        last, best = fit(mlp(x.shape[1], 64, 1), standardise(x, x), g, standardise(x_test, x), g_test)
         print(f"{which:6s} regression, {kind:6s} flat MLP 64 x 64{'':10s} {100 * last:5.1f}% (best epoch {100 * best:.1f}%)")
     for kind in filter(None, args.sets.split(',')):
         (rows, context), (rows_test, context_test) = set_inputs(train, kind), set_inputs(test, kind)

@@ -17,7 +17,7 @@ import argparse
 
 import torch
 
-from dumps import load
+from dumps import load, mlp, standardise
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dump', help='a planner-dump file (planner.safetensors)')
@@ -42,11 +42,8 @@ def auc(score, label):
 
 def fit(x, y, classes, train):
     """An MLP from x to y (class indices) fitted on `train`, its logits on every row."""
-    mean, std = x[train].mean(0), x[train].std(0) + 1e-6
-    x = (x - mean) / std
-    h = args.hidden
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], h), torch.nn.ReLU(), torch.nn.Linear(h, h),
-                              torch.nn.ReLU(), torch.nn.Linear(h, classes))
+    x = standardise(x, x[train])
+    net = mlp(x.shape[1], args.hidden, classes)
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
     rows = train.nonzero().flatten()
     for _ in range(args.epochs):

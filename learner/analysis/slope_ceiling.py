@@ -17,7 +17,7 @@ import argparse
 
 import torch
 
-from dumps import load
+from dumps import load, mlp, standardise
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dump', help='a slope-follow --dump file (slopes.safetensors)')
@@ -49,11 +49,8 @@ inputs = {
     "the team's, from its own (a global critic)": torch.cat([d['obs'].flatten(1), d['act'].flatten(1)], 1),
 }
 for name, x in inputs.items():
-    mean, std = x[:cut].mean(0), x[:cut].std(0) + 1e-6
-    x = (x - mean) / std
-    h = args.hidden
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], h), torch.nn.ReLU(), torch.nn.Linear(h, h),
-                              torch.nn.ReLU(), torch.nn.Linear(h, 2))
+    x = standardise(x, x[:cut])
+    net = mlp(x.shape[1], args.hidden, 2)
     optimiser = torch.optim.Adam(net.parameters(), lr=1e-3, weight_decay=1e-4)
     scores = []
     for epoch in range(args.epochs):
