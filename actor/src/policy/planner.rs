@@ -137,6 +137,8 @@ impl Planner {
         let (guards, act_dim) = (s.bodyguards, s.act_dim());
         let mut actions = vec![0.0f32; guards * act_dim];
         let mut rewards = vec![0.0f32; guards];
+        // One plan for every step of every copy: a rollout allocates nothing per step.
+        let mut plan = Plan::default();
         let mut total = 0.0;
         for future in 0..self.futures {
             let mut copy = world.clone();
@@ -151,7 +153,8 @@ impl Planner {
                 if report.ended() {
                     break;
                 }
-                write_team(&shield_movements(&copy), act_dim, &mut actions);
+                plan.make(&Scene::of(&copy), s, &Tuning::default());
+                plan.write_actions(s, &mut actions);
             }
         }
         total / self.futures as f64

@@ -106,7 +106,6 @@ impl Shield {
 impl Policy for Shield {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
         let Shield { tuning, plan } = self;
-        let act_dim = envs.act_dim();
         let default_tuning = *tuning == Tuning::default();
         for_each_world(envs, actions, |world, out| {
             let s = world.scenario();
@@ -118,12 +117,7 @@ impl Policy for Shield {
                     &*plan
                 }
             };
-            for (force, a) in plan.forces.iter().zip(out.chunks_exact_mut(act_dim)) {
-                let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
-                let [x, y] = movement_of(*force, s);
-                write_movement(x, y, movement);
-                silent(utterance);
-            }
+            plan.write_actions(s, out);
         });
     }
 }
@@ -168,6 +162,17 @@ pub struct Plan {
 }
 
 impl Plan {
+    /// Writes the team's actions (`guards × act_dim`): each bodyguard's force as its movement
+    /// (`movement_of`), and silence.
+    pub fn write_actions(&self, s: &Scenario, out: &mut [f32]) {
+        for (force, a) in self.forces.iter().zip(out.chunks_exact_mut(s.act_dim())) {
+            let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
+            let [x, y] = movement_of(*force, s);
+            write_movement(x, y, movement);
+            silent(utterance);
+        }
+    }
+
     /// Decides every bodyguard's slot, waypoint and force for `scene`.
     pub fn make(&mut self, scene: &Scene, s: &Scenario, tuning: &Tuning) {
         let n = scene.guards.len();
