@@ -17,7 +17,7 @@
 //! `shield`.
 
 use crate::critic_slope::{correlation, std};
-use crate::slope_follow::paired;
+use crate::slope_follow::{paired, score, EVAL_EPISODES, EVAL_SEED};
 use actor::policy::mlp::{load_weights, Exploration, MlpPolicy};
 use actor::policy::PolicySpec;
 use actor::rng::{mix, Rng};
@@ -73,9 +73,6 @@ pub struct Options {
     pub threads: u64,
 }
 
-/// The evaluation's episodes: seed 1000, as `actor eval` and the results page use them.
-const EVAL_SEED: u64 = 1000;
-const EVAL_EPISODES: u64 = 1000;
 /// Episodes the progress is scored on: neither the evaluation's nor any iteration's.
 const VALIDATION_SEED: u64 = 77_000;
 const VALIDATION_EPISODES: u64 = 1000;
@@ -144,8 +141,7 @@ pub fn search(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
     let found = theta.weights.clone();
     let bytes = proto::envelope::encode(&found, config.fingerprint());
     std::fs::write(out.join("policy.bin"), bytes)?;
-    let episodes = |weights: &PolicyWeights| player.episodes(weights, EVAL_EPISODES, EVAL_SEED);
-    let (now, before) = (episodes(&found)?, episodes(&start)?);
+    let (now, before) = (score(&config, &found)?, score(&config, &start)?);
     let shield = actor::eval::play_episodes(&config, &PolicySpec::Shield, EVAL_EPISODES, EVAL_SEED, false)?;
     eprintln!("episode-search: on the evaluation's episodes, against the start: {}", paired(&now, &before));
     eprintln!("episode-search: on the evaluation's episodes, against shield: {}", paired(&now, &shield));

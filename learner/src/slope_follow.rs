@@ -75,8 +75,8 @@ pub struct Options {
 }
 
 /// The evaluation's episodes: seed 1000, as `actor eval` and the results page use them.
-const EVAL_SEED: u64 = 1000;
-const EVAL_EPISODES: u64 = 1000;
+pub(crate) const EVAL_SEED: u64 = 1000;
+pub(crate) const EVAL_EPISODES: u64 = 1000;
 
 /// Follows the world's slopes from the run in `run_dir`; writes `policy.bin` (and with
 /// `dump`, `slopes.safetensors`) to `out`.
@@ -196,7 +196,7 @@ fn total(parts: &Parts) -> f64 {
 }
 
 /// The evaluation's episodes played greedily by `weights`.
-fn score(config: &Config, weights: &PolicyWeights) -> anyhow::Result<Vec<EpisodeStats>> {
+pub(crate) fn score(config: &Config, weights: &PolicyWeights) -> anyhow::Result<Vec<EpisodeStats>> {
     let mut policy = MlpPolicy::new(weights, &config.scenario, &config.policy, Exploration::Greedy)?;
     actor::eval::play_built(config, &mut policy, EVAL_EPISODES, EVAL_SEED)
 }
