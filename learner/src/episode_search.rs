@@ -74,7 +74,7 @@ pub struct Options {
 }
 
 /// Episodes the progress is scored on: neither the evaluation's nor any iteration's.
-const VALIDATION_SEED: u64 = 77_000;
+pub(crate) const VALIDATION_SEED: u64 = 77_000;
 const VALIDATION_EPISODES: u64 = 1000;
 
 /// Searches from the run in `run_dir` (its `config.toml` and `policy.bin`); writes the found

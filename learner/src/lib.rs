@@ -16,6 +16,7 @@ pub mod in_process;
 pub mod ingest;
 pub mod maddpg;
 pub mod network;
+pub mod planner_distil;
 pub mod planner_dump;
 pub mod replay;
 pub mod report;

@@ -7,7 +7,7 @@ use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
 use learner::{
     bench, critic_check, critic_slope, distributed, episode_search, experiment, in_process, network,
-    planner_dump, report, slope_follow, transport_bench, watch,
+    planner_distil, planner_dump, report, slope_follow, transport_bench, watch,
 };
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
@@ -181,6 +181,22 @@ enum Command {
         /// Where planner.safetensors goes.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Play a network fitted to the planner's decisions (learner/analysis/planner_distil.py)
+    /// against shield (docs/results/notes.md, hypothesis 23).
+    DistilEval {
+        #[arg(long, default_value = "configs/mall.toml")]
+        config: PathBuf,
+        /// The fitted network (safetensors).
+        #[arg(long)]
+        net: PathBuf,
+        /// Leave shield's movement where the network puts more than this on leaving it; with
+        /// several, each is played on validation episodes and the best there is evaluated.
+        #[arg(long, value_delimiter = ',', default_value = "0.5")]
+        threshold: Vec<f32>,
+        /// Episodes of the validation (seed 77,000) and of the evaluation (seed 1000); default 1,000.
+        #[arg(long)]
+        episodes: Option<u64>,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -426,6 +442,9 @@ fn run(args: Args) -> anyhow::Result<()> {
                 _ => anyhow::bail!("--planner {planner:?}: expected planner or planner-guess"),
             };
             planner_dump::dump(&config, &planner, episodes, seed, &out)?;
+        }
+        Command::DistilEval { config, net, threshold, episodes } => {
+            planner_distil::eval(&proto::config::Config::load(&config)?, &net, &threshold, episodes)?
         }
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");

@@ -183,7 +183,8 @@ pub fn shield_movements(world: &World) -> Vec<[f32; 2]> {
     plan.forces.iter().map(|&force| movement_of(force, s)).collect()
 }
 
-fn write_team(movements: &[[f32; 2]], act_dim: usize, out: &mut [f32]) {
+/// Writes each bodyguard's movement, `(x, y)` in units of the largest, and silence.
+pub fn write_team(movements: &[[f32; 2]], act_dim: usize, out: &mut [f32]) {
     for (&[x, y], a) in movements.iter().zip(out.chunks_exact_mut(act_dim)) {
         let (movement, utterance) = a.split_at_mut(MOVE_CHOICES);
         write_movement(x, y, movement);

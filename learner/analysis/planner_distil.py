@@ -1,0 +1,108 @@
+"""Distil the planner's decisions into a network that acts on a bodyguard's observation.
+
+`learner planner-dump` writes each bodyguard-step's observation and what each of the planner's
+candidate movements would gain in its place. This fits one classifier over ten choices,
+"keep shield's movement" and the nine candidates, the label being the candidate the planner
+takes (the best, where it beats shield by the margin) or shield's. States are fitted under the
+square's eight symmetries as well (planner_ceiling.py: fitting 24,000 episodes, the held-out
+accuracy of *which way* is 0.27 without them and 0.33 with them), and only a share of the states where the
+planner keeps shield's movement is fitted, its prior restored by a logit offset that the
+written network carries. The last fifth of each file (whole episodes) is held out.
+
+Writes NET.safetensors for `learner distil-eval --net NET.safetensors`, which plays the
+network in closed loop: the observation is standardised by `mean` and `std`, then
+`l0`, ReLU, `l1`, ReLU, `l2` give the logits (index 0: shield's movement, then
+planner.rs's CANDIDATES in order).
+
+    ~/.cache/bodyguard/torch-*/bin/python learner/analysis/planner_distil.py D/planner.safetensors [MORE] --out NET.safetensors
+"""
+import argparse
+import math
+
+import torch
+
+from dumps import CANDIDATES, SQUARE, candidate_image, load, mlp, save, transformed
+
+parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
+parser.add_argument('--out', required=True, help='where the network goes (safetensors)')
+parser.add_argument('--margin', type=float, default=0.05, help='the gain a candidate must beat shield by')
+parser.add_argument('--keep-share', type=float, default=0.15,
+                    help="the share of the states where the planner keeps shield's movement that is fitted")
+parser.add_argument('--epochs', type=int, default=4)
+parser.add_argument('--batch', type=int, default=1024)
+parser.add_argument('--hidden', type=int, default=256)
+parser.add_argument('--no-symmetries', action='store_true')
+parser.add_argument('--threads', type=int, default=1)
+args = parser.parse_args()
+torch.set_num_threads(args.threads)
+torch.manual_seed(0)
+
+
+def symmetric(obs, label):
+    """`obs` and `label` (0: shield's, 1 + k: candidate k) under each of the square's
+    symmetries, stacked."""
+    pairs = [(transformed(obs, g), torch.cat([torch.zeros(1, dtype=torch.long), 1 + candidate_image(g)])[label])
+             for g in SQUARE]
+    return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
+
+
+dumps = [load(path) for path in args.dumps]
+obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
+held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
+m = obs.shape[0]
+best_gain, best = gain.max(1)
+label = torch.where(best_gain > args.margin, best + 1, torch.zeros_like(best))
+keep = torch.rand(m) < args.keep_share
+fitted = ~held_out & ((label > 0) | keep)
+x, y = obs[fitted], label[fitted]
+if not args.no_symmetries:
+    x, y = symmetric(x, y)
+mean, std = x.mean(0), x.std(0) + 1e-6
+x = (x - mean) / std
+print(f"{m} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
+      f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
+
+net = mlp(x.shape[1], args.hidden, 1 + len(CANDIDATES))
+optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
+steps = args.epochs * math.ceil(len(x) / args.batch)
+schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+for epoch in range(args.epochs):
+    total = 0.0
+    for batch in torch.randperm(len(x)).split(args.batch):
+        loss = torch.nn.functional.cross_entropy(net(x[batch]), y[batch])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        total += loss.item() * len(batch)
+    print(f"epoch {epoch + 1}/{args.epochs}: loss {total / len(x):.4f}", flush=True)
+
+# The states where the planner keeps shield's movement were fitted at keep_share of their
+# number: adding log(1 / keep_share) to that logit restores their prior.
+with torch.no_grad():
+    net[-1].bias[0] += math.log(1 / args.keep_share)
+    logits = net((obs[held_out] - mean) / std)
+# Acting: leave shield's movement where the network puts at least `threshold` on leaving, for
+# the candidate it rates highest (an argmax over all ten would almost never leave).
+g = torch.cat([torch.zeros(int(held_out.sum()), 1), gain[held_out]], 1).double()
+truth = label[held_out]
+departs = truth > 0
+planner = torch.where(departs, g.max(1).values, torch.zeros(len(g), dtype=g.dtype))
+leave = 1 - logits.softmax(1)[:, 0]
+candidate = 1 + logits[:, 1:].argmax(1)
+print(f"held out: the planner leaves on {100 * departs.double().mean():.1f}% and gains {planner.mean():.4f} a "
+      f"decision; the network's candidate is the planner's on {100 * (candidate == truth)[departs].double().mean():.1f}% "
+      f"of those")
+for threshold in (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8):
+    choice = torch.where(leave > threshold, candidate, torch.zeros_like(candidate))
+    realised = g.gather(1, choice.unsqueeze(1)).squeeze(1)
+    print(f"    leaving where P(leave) > {threshold}: on {100 * (choice > 0).double().mean():.1f}%, "
+          f"gains {realised.mean():.4f} a decision")
+
+tensors = {'mean': mean, 'std': std}
+for i, layer in enumerate(l for l in net if isinstance(l, torch.nn.Linear)):
+    tensors[f'l{i}.weight'] = layer.weight.detach()
+    tensors[f'l{i}.bias'] = layer.bias.detach()
+save(args.out, tensors)
+print(f"wrote {args.out}")
