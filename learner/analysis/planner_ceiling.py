@@ -33,6 +33,8 @@ parser.add_argument('--which-only', action='store_true', help="fit 'which way' a
 parser.add_argument('--symmetries', action='store_true',
                     help="fit 'which way' on each state under the square's eight symmetries as well")
 args = parser.parse_args()
+if not 0 < args.fit_share <= 1:
+    parser.error('--fit-share must be in (0, 1]')
 torch.set_num_threads(1)
 torch.manual_seed(0)
 

@@ -34,9 +34,12 @@ parser.add_argument('--batch', type=int, default=1024)
 parser.add_argument('--hidden', type=int, default=256)
 parser.add_argument('--no-symmetries', action='store_true')
 parser.add_argument('--threads', type=int, default=1)
+parser.add_argument('--seed', type=int, default=0, help="the fit's random seed (the kept states, the order, the start)")
 args = parser.parse_args()
+if not 0 < args.keep_share <= 1:
+    parser.error('--keep-share must be in (0, 1]')
 torch.set_num_threads(args.threads)
-torch.manual_seed(0)
+torch.manual_seed(args.seed)
 
 
 def symmetric(obs, label):

@@ -75,7 +75,10 @@ impl Distilled {
         );
         let mut layers = Vec::new();
         let mut inputs = obs_dim;
-        while let Ok((weight, shape)) = read(&format!("l{}.weight", layers.len())) {
+        // Layers l0, l1, … for as long as the file has them; a layer that is there but wrong is
+        // an error, not the end of the network.
+        while file.tensor(&format!("l{}.weight", layers.len())).is_ok() {
+            let (weight, shape) = read(&format!("l{}.weight", layers.len()))?;
             let (bias, _) = read(&format!("l{}.bias", layers.len()))?;
             anyhow::ensure!(
                 shape == [bias.len(), inputs],
@@ -143,14 +146,17 @@ pub fn eval(config: &Config, net: &Path, thresholds: &[f32], episodes: Option<u6
     let episodes = episodes.unwrap_or(EVAL_EPISODES);
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let obs_dim = config.scenario.obs_dim();
+    // A bad file fails here, before any episode is played.
     Distilled::load(net, obs_dim, 0.0)?;
     let play = |threshold: f32, seed: u64, base: &[EpisodeStats], what: &str| -> anyhow::Result<f64> {
         let mut policy = Distilled::load(net, obs_dim, threshold)?;
+        let clock = std::time::Instant::now();
         let now = actor::eval::play_built(config, &mut policy, episodes, seed)?;
         println!(
-            "{what}, threshold {threshold}: leaves shield on {:.2}% of decisions; {} against shield",
+            "{what}, threshold {threshold}: leaves shield on {:.2}% of decisions; {} against shield ({:.0} episodes/s)",
             100.0 * policy.departures as f64 / policy.decisions.max(1) as f64,
-            paired(&now, base)
+            paired(&now, base),
+            episodes as f64 / clock.elapsed().as_secs_f64().max(1e-9)
         );
         Ok(now.iter().map(|e| e.return_mean).sum::<f64>() / now.len() as f64)
     };
