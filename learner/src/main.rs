@@ -194,9 +194,12 @@ enum Command {
         /// several, each is played on validation episodes and the best there is evaluated.
         #[arg(long, value_delimiter = ',', default_value = "0.5")]
         threshold: Vec<f32>,
-        /// Episodes of the validation (seed 77,000) and of the evaluation (seed 1000); default 1,000.
+        /// Episodes of the validation (seed 77,000) and of the evaluation; default 1,000.
         #[arg(long)]
         episodes: Option<u64>,
+        /// The evaluation's seed; default 1000, the results page's.
+        #[arg(long)]
+        eval_seed: Option<u64>,
     },
     /// A live table of a run's metrics, from any machine that reaches the learner.
     Watch {
@@ -443,9 +446,13 @@ fn run(args: Args) -> anyhow::Result<()> {
             };
             planner_dump::dump(&config, &planner, episodes, seed, &out)?;
         }
-        Command::DistilEval { config, net, threshold, episodes } => {
-            planner_distil::eval(&proto::config::Config::load(&config)?, &net, &threshold, episodes)?
-        }
+        Command::DistilEval { config, net, threshold, episodes, eval_seed } => planner_distil::eval(
+            &proto::config::Config::load(&config)?,
+            &net,
+            &threshold,
+            episodes,
+            eval_seed,
+        )?,
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             for file in report::report(&run_dir, episodes, seed)? {

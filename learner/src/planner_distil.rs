@@ -136,8 +136,15 @@ impl Policy for Distilled {
 }
 
 /// Plays the network at each threshold on validation episodes, and the threshold that scores
-/// best there on the evaluation's episodes; prints each against `shield`, paired by episode.
-pub fn eval(config: &Config, net: &Path, thresholds: &[f32], episodes: Option<u64>) -> anyhow::Result<()> {
+/// best there on the evaluation's episodes (seed 1000 unless `eval_seed` says otherwise);
+/// prints each against `shield`, paired by episode.
+pub fn eval(
+    config: &Config,
+    net: &Path,
+    thresholds: &[f32],
+    episodes: Option<u64>,
+    eval_seed: Option<u64>,
+) -> anyhow::Result<()> {
     anyhow::ensure!(!thresholds.is_empty(), "--threshold: give at least one");
     anyhow::ensure!(
         thresholds.iter().all(|t| (0.0..1.0).contains(t)),
@@ -170,7 +177,8 @@ pub fn eval(config: &Config, net: &Path, thresholds: &[f32], episodes: Option<u6
             best = (score, threshold);
         }
     }
-    play(best.1, EVAL_SEED, &shield_on(EVAL_SEED)?, "evaluation (seed 1000)")?;
+    let eval_seed = eval_seed.unwrap_or(EVAL_SEED);
+    play(best.1, eval_seed, &shield_on(eval_seed)?, &format!("evaluation (seed {eval_seed})"))?;
     Ok(())
 }
 
