@@ -231,7 +231,11 @@ fn roles(learner: &Maddpg) -> Vec<(&'static str, &Nets)> {
 }
 
 /// Tensor `key` as f32 values, checked to have `shape`.
-fn floats<'a>(file: &SafeTensors<'a>, key: &str, shape: &[usize]) -> anyhow::Result<Cow<'a, [f32]>> {
+pub(crate) fn floats<'a>(
+    file: &SafeTensors<'a>,
+    key: &str,
+    shape: &[usize],
+) -> anyhow::Result<Cow<'a, [f32]>> {
     let view = file.tensor(key).map_err(|_| anyhow!("lacks tensor {key:?}"))?;
     if view.dtype() != Dtype::F32 || view.shape() != shape {
         bail!("tensor {key:?} is {:?} {:?}, expected F32 {shape:?}", view.dtype(), view.shape());

@@ -8,6 +8,7 @@
 //! The network is read from the script's safetensors file and applied in plain Rust, one
 //! bodyguard at a time.
 
+use crate::checkpoint::floats;
 use crate::episode_search::VALIDATION_SEED;
 use crate::slope_follow::{paired, EVAL_EPISODES, EVAL_SEED};
 use actor::policy::planner::{shield_movements, write_team, CANDIDATES};
@@ -59,35 +60,27 @@ impl Distilled {
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let file = SafeTensors::deserialize(&bytes)
             .with_context(|| format!("{} is not safetensors", path.display()))?;
-        let read = |name: &str| -> anyhow::Result<(Vec<f32>, Vec<usize>)> {
-            let t = file.tensor(name).with_context(|| format!("{}: no tensor {name}", path.display()))?;
-            anyhow::ensure!(t.dtype() == safetensors::Dtype::F32, "{}: {name} is not f32", path.display());
-            let values =
-                t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            Ok((values, t.shape().to_vec()))
+        let other_size = || {
+            format!(
+                "{}: not fitted on this scenario's observations (the scenario's have {obs_dim} values)",
+                path.display()
+            )
         };
-        let (mean, std) = (read("mean")?.0, read("std")?.0);
-        anyhow::ensure!(
-            mean.len() == obs_dim && std.len() == obs_dim,
-            "{}: fitted on observations of {} values, the scenario's have {obs_dim}",
-            path.display(),
-            mean.len()
-        );
+        let mean = floats(&file, "mean", &[obs_dim]).with_context(other_size)?.into_owned();
+        let std = floats(&file, "std", &[obs_dim]).with_context(other_size)?.into_owned();
         let mut layers = Vec::new();
         let mut inputs = obs_dim;
         // Layers l0, l1, … for as long as the file has them; a layer that is there but wrong is
         // an error, not the end of the network.
-        while file.tensor(&format!("l{}.weight", layers.len())).is_ok() {
-            let (weight, shape) = read(&format!("l{}.weight", layers.len()))?;
-            let (bias, _) = read(&format!("l{}.bias", layers.len()))?;
-            anyhow::ensure!(
-                shape == [bias.len(), inputs],
-                "{}: layer {} is {shape:?}, expected [{}, {inputs}]",
-                path.display(),
-                layers.len(),
-                bias.len()
-            );
-            inputs = bias.len();
+        while let Ok(weight) = file.tensor(&format!("l{}.weight", layers.len())) {
+            let (name, outputs) =
+                (format!("l{}", layers.len()), weight.shape().first().copied().unwrap_or(0));
+            let layer = || format!("{}: layer {name}", path.display());
+            let bias = floats(&file, &format!("{name}.bias"), &[outputs]).with_context(layer)?.into_owned();
+            let weight = floats(&file, &format!("{name}.weight"), &[outputs, inputs])
+                .with_context(layer)?
+                .into_owned();
+            inputs = outputs;
             layers.push(Dense { weight, bias });
         }
         anyhow::ensure!(
@@ -153,10 +146,10 @@ pub fn eval(
     let episodes = episodes.unwrap_or(EVAL_EPISODES);
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let obs_dim = config.scenario.obs_dim();
-    // A bad file fails here, before any episode is played.
-    Distilled::load(net, obs_dim, 0.0)?;
-    let play = |threshold: f32, seed: u64, base: &[EpisodeStats], what: &str| -> anyhow::Result<f64> {
-        let mut policy = Distilled::load(net, obs_dim, threshold)?;
+    // Read once, before any episode is played; each play sets its threshold and counts afresh.
+    let mut policy = Distilled::load(net, obs_dim, 0.0)?;
+    let mut play = |threshold: f32, seed: u64, base: &[EpisodeStats], what: &str| -> anyhow::Result<f64> {
+        (policy.threshold, policy.decisions, policy.departures) = (threshold, 0, 0);
         let clock = std::time::Instant::now();
         let now = actor::eval::play_built(config, &mut policy, episodes, seed)?;
         println!(
