@@ -78,3 +78,14 @@ def candidate_image(g):
     """Where `g` takes each candidate: `image[k]` is the index of g · CANDIDATES[k]."""
     moved = CANDIDATES @ g.T
     return torch.tensor([int(((CANDIDATES - m).abs().sum(1) < 1e-6).nonzero()) for m in moved])
+
+
+def symmetric(obs, label, fixed=0):
+    """`obs` and `label` under each of the square's symmetries, stacked. Classes below `fixed`
+    stay as they are (e.g. "keep shield's movement"); class `fixed + k` is candidate k, which
+    each symmetry moves."""
+    pairs = []
+    for g in SQUARE:
+        image = torch.cat([torch.arange(fixed), fixed + candidate_image(g)])
+        pairs.append((transformed(obs, g), image[label]))
+    return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])

@@ -19,7 +19,7 @@ import argparse
 
 import torch
 
-from dumps import SQUARE, candidate_image, load, mlp, standardise, transformed
+from dumps import load, mlp, standardise, symmetric
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dump', help='a planner-dump file (planner.safetensors)')
@@ -62,12 +62,6 @@ def fit(x, y, classes, scored):
             optimiser.step()
     with torch.no_grad():
         return net(scored)
-
-
-def symmetric(obs, best):
-    """`obs` and `best` (candidate indices) under each of the square's symmetries, stacked."""
-    pairs = [(transformed(obs, g), candidate_image(g)[best]) for g in SQUARE]
-    return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
 
 
 d = load(args.dump)

@@ -21,7 +21,7 @@ import math
 
 import torch
 
-from dumps import CANDIDATES, SQUARE, candidate_image, load, mlp, save, transformed
+from dumps import CANDIDATES, load, mlp, save, symmetric
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
@@ -42,14 +42,6 @@ torch.set_num_threads(args.threads)
 torch.manual_seed(args.seed)
 
 
-def symmetric(obs, label):
-    """`obs` and `label` (0: shield's, 1 + k: candidate k) under each of the square's
-    symmetries, stacked."""
-    pairs = [(transformed(obs, g), torch.cat([torch.zeros(1, dtype=torch.long), 1 + candidate_image(g)])[label])
-             for g in SQUARE]
-    return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
-
-
 dumps = [load(path) for path in args.dumps]
 obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
 held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
@@ -60,7 +52,7 @@ keep = torch.rand(m) < args.keep_share
 fitted = ~held_out & ((label > 0) | keep)
 x, y = obs[fitted], label[fitted]
 if not args.no_symmetries:
-    x, y = symmetric(x, y)
+    x, y = symmetric(x, y, fixed=1)
 mean, std = x.mean(0), x.std(0) + 1e-6
 x = (x - mean) / std
 print(f"{m} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
