@@ -17,6 +17,7 @@
 use crate::maddpg::stack::Nets;
 use crate::maddpg::{Maddpg, MaddpgConfig};
 use crate::replay::ReplayBuffer;
+use actor::tensor_file::floats;
 use anyhow::{anyhow, bail, ensure, Context as _};
 use proto::config::Config;
 use safetensors::tensor::{Dtype, SafeTensors, View};
@@ -228,24 +229,6 @@ fn roles(learner: &Maddpg) -> Vec<(&'static str, &Nets)> {
     let mut roles = vec![("actor", &learner.actors), ("critic", &learner.critics)];
     roles.extend(learner.twin.as_ref().map(|t| ("twin_critic", t)));
     roles
-}
-
-/// Tensor `key` as f32 values, checked to have `shape`.
-pub(crate) fn floats<'a>(
-    file: &SafeTensors<'a>,
-    key: &str,
-    shape: &[usize],
-) -> anyhow::Result<Cow<'a, [f32]>> {
-    let view = file.tensor(key).map_err(|_| anyhow!("lacks tensor {key:?}"))?;
-    if view.dtype() != Dtype::F32 || view.shape() != shape {
-        bail!("tensor {key:?} is {:?} {:?}, expected F32 {shape:?}", view.dtype(), view.shape());
-    }
-    Ok(match bytemuck::try_cast_slice(view.data()) {
-        Ok(aligned) => Cow::Borrowed(aligned),
-        Err(_) => Cow::Owned(
-            view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
-        ),
-    })
 }
 
 /// Tensor `key` as `n` u64 values.

@@ -19,6 +19,7 @@ use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::policy::PolicySpec;
 use actor::rng::{mix, Rng};
 use actor::rollout::Rollout;
+use actor::tensor_file::write_columns;
 use actor::vec_env::VecEnv;
 use proto::config::Scenario;
 use rand::SeedableRng as _;
@@ -305,26 +306,7 @@ fn write_dump(path: &Path, d: &Dump) -> anyhow::Result<()> {
         ("episode", keep.iter().map(|&k| rows[k].0 as f32).collect(), vec![m]),
         ("step", keep.iter().map(|&k| rows[k].1 as f32).collect(), vec![m]),
     ];
-    write_safetensors(path, &columns, "critic-check")
-}
-
-/// Named f32 columns, each with its shape, as a safetensors file (for `learner/analysis`).
-pub(crate) fn write_safetensors(
-    path: &Path,
-    columns: &[(&str, Vec<f32>, Vec<usize>)],
-    command: &str,
-) -> anyhow::Result<()> {
-    use safetensors::tensor::{Dtype, TensorView};
-    let views = columns
-        .iter()
-        .map(|(name, values, shape)| {
-            TensorView::new(Dtype::F32, shape.clone(), bytemuck::cast_slice(values))
-                .map(|view| (name.to_string(), view))
-                .map_err(|e| anyhow::anyhow!("{command} dump: {e}"))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    safetensors::serialize_to_file(views, None, path)
-        .map_err(|e| anyhow::anyhow!("{command}: cannot write {}: {e}", path.display()))
+    write_columns(path, &columns, "critic-check")
 }
 
 /// A tensor's values in order.

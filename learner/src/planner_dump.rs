@@ -7,9 +7,9 @@
 //! bodyguard's observation with those gains for `learner/analysis/planner_ceiling.py`, which
 //! fits classifiers from the observation to the planner's choice on held-out episodes.
 
-use crate::critic_check::write_safetensors;
 use actor::policy::planner::{shield_movements, Planner, CANDIDATES};
 use actor::policy::PolicySpec;
+use actor::tensor_file::write_columns;
 use actor::vec_env::VecEnv;
 use proto::config::Config;
 use std::path::Path;
@@ -50,7 +50,7 @@ pub fn dump(config: &Config, planner: &Planner, episodes: u64, seed: u64, out: &
     }
     let m = gains.len() / CANDIDATES.len();
     let columns = vec![("obs", obs, vec![m, obs_dim]), ("gain", gains, vec![m, CANDIDATES.len()])];
-    write_safetensors(&out.join("planner.safetensors"), &columns, "planner-dump")
+    write_columns(&out.join("planner.safetensors"), &columns, "planner-dump")
 }
 
 #[cfg(test)]

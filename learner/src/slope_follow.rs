@@ -14,12 +14,13 @@
 //! measured in another future of the world, for `learner/analysis/slope_ceiling.py` (how much
 //! of the slope any smooth function of the state predicts: hypothesis 18).
 
-use crate::critic_check::{scoring_scenario, write_safetensors};
+use crate::critic_check::scoring_scenario;
 use crate::critic_slope::{Parts, Push};
 use actor::eval::MetricSummary;
 use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::policy::Policy as _;
 use actor::rng::{mix, Rng};
+use actor::tensor_file::write_columns;
 use actor::vec_env::VecEnv;
 use actor::world::EpisodeStats;
 use proto::config::Config;
@@ -256,6 +257,6 @@ impl Dump {
             ("slope", self.slope, vec![m, 2]),
             ("slope_other_future", self.other_future, vec![m, 2]),
         ];
-        write_safetensors(path, &columns, "slope-follow")
+        write_columns(path, &columns, "slope-follow")
     }
 }
