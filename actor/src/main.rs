@@ -40,7 +40,7 @@ enum Command {
         /// The run's config.
         #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
-        /// none, random, circle, threat-vector, shield, planner[-guess][:H:F[:M]] (a measure, not a team), or a weights file (e.g. runs/NAME/policy.bin).
+        /// none, random, circle, threat-vector, shield, planner[-guess][:H:F[:M]] (a measure, not a team), distilled:NET[@T] (a network fitted to the planner), or a weights file (e.g. runs/NAME/policy.bin).
         #[arg(long)]
         policy: String,
         #[arg(long)]
@@ -54,6 +54,10 @@ enum Command {
         /// (e.g. shield, the team a learner imitates) in the states the policy visits.
         #[arg(long)]
         teacher: Option<String>,
+        /// Also report each figure's difference from this policy's on the same episodes, paired
+        /// by episode (e.g. shield): far narrower intervals than two separate evaluations give.
+        #[arg(long)]
+        against: Option<String>,
     },
     /// Environment steps per second on one thread.
     Bench {
@@ -121,10 +125,12 @@ fn run(args: Args) -> anyhow::Result<()> {
             let envs = envs.unwrap_or(config.actor.envs);
             remote::run(&config, &remote::RunOptions { id, envs, seed, connect })?;
         }
-        Command::Eval { config, policy, episodes, seed, json, teacher } => {
+        Command::Eval { config, policy, episodes, seed, json, teacher, against } => {
             let config = cli::load_config(&config)?;
             let policy = PolicySpec::parse(&policy).map_err(anyhow::Error::msg)?;
-            let mut summary = eval::evaluate(&config, &policy, episodes, seed, true)?;
+            let against = against.map(|a| PolicySpec::parse(&a).map_err(anyhow::Error::msg)).transpose()?;
+            let mut summary =
+                eval::evaluate_against(&config, &policy, against.as_ref(), episodes, seed, true)?;
             if let Some(teacher) = teacher {
                 let teacher = PolicySpec::parse(&teacher).map_err(anyhow::Error::msg)?;
                 summary.teacher_gap = Some(eval::teacher_gap(&config, &policy, &teacher, episodes, seed)?);

@@ -1,6 +1,8 @@
 //! Bodyguard policies behind one interface, so that the same rollout loop serves training,
-//! evaluation and benchmarks: the scripted baselines (`scripted`) and the learned MLP (`mlp`).
+//! evaluation and benchmarks: the scripted baselines (`scripted`), the learned MLP (`mlp`), and
+//! the chooser distilled from the planner (`distilled`).
 
+pub mod distilled;
 pub mod mlp;
 pub mod planner;
 pub mod scripted;
@@ -31,6 +33,12 @@ pub enum PolicySpec {
     Planner(planner::Planner),
     /// Exported learned weights (`PolicyWeights`, e.g. a run's `policy.bin`).
     Weights(PathBuf),
+    /// `shield`, leaving its movement where a network distilled from the planner's decisions
+    /// puts more than `threshold` on leaving it (`distilled:NET[@THRESHOLD]`).
+    Distilled {
+        net: PathBuf,
+        threshold: f32,
+    },
 }
 
 impl PolicySpec {
@@ -42,9 +50,12 @@ impl PolicySpec {
         PolicySpec::Shield,
     ];
 
-    /// `none`, `random`, `circle`, `threat-vector`, `shield`, or the path of an existing
-    /// weights file.
+    /// `none`, `random`, `circle`, `threat-vector`, `shield`, `planner[…]`, `planner-guess[…]`,
+    /// `distilled:NET[@THRESHOLD]`, or the path of an existing weights file.
     pub fn parse(text: &str) -> Result<PolicySpec, String> {
+        if let Some(rest) = text.strip_prefix("distilled:") {
+            return parse_distilled(rest);
+        }
         Ok(match text {
             "none" => PolicySpec::None,
             "random" => PolicySpec::Random,
@@ -55,7 +66,7 @@ impl PolicySpec {
             path if std::path::Path::new(path).is_file() => PolicySpec::Weights(path.into()),
             other => {
                 return Err(format!(
-                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield, planner, planner-guess or a weights file"
+                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield, planner, planner-guess, distilled:NET or a weights file"
                 ))
             }
         })
@@ -70,6 +81,7 @@ impl PolicySpec {
             PolicySpec::Shield => "shield".into(),
             PolicySpec::Planner(planner) => planner.name(),
             PolicySpec::Weights(path) => path.display().to_string(),
+            PolicySpec::Distilled { net, threshold } => format!("distilled:{}@{threshold}", net.display()),
         }
     }
 
@@ -109,8 +121,33 @@ impl PolicySpec {
                 };
                 Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, &config.policy, exploration)?)
             }
+            PolicySpec::Distilled { net, threshold } => {
+                Box::new(distilled::Distilled::load(net, config.scenario.obs_dim(), *threshold)?)
+            }
         })
     }
+}
+
+/// `NET[@THRESHOLD]` of `distilled:NET[@THRESHOLD]`.
+fn parse_distilled(rest: &str) -> Result<PolicySpec, String> {
+    let (net, threshold) = match rest.rsplit_once('@') {
+        Some((net, threshold)) => {
+            let t: f32 = threshold
+                .parse()
+                .map_err(|_| format!("distilled:{rest}: the threshold {threshold:?} is not a number"))?;
+            (net, t)
+        }
+        None => (rest, distilled::DEFAULT_THRESHOLD),
+    };
+    if !(0.0..1.0).contains(&threshold) {
+        return Err(format!("distilled:{rest}: the threshold must be in [0, 1), not {threshold}"));
+    }
+    if !std::path::Path::new(net).is_file() {
+        return Err(format!(
+            "distilled:{rest}: no network file {net:?} (planner_distil.py --out writes one)"
+        ));
+    }
+    Ok(PolicySpec::Distilled { net: net.into(), threshold })
 }
 
 /// A standard Gumbel sample, `−ln(−ln u)` with `u` uniform in (0, 1).
