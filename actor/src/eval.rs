@@ -93,6 +93,37 @@ pub struct EvalSummary {
     /// are from the teacher's in the states the policy visits.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub teacher_gap: Option<MetricSummary>,
+    /// With a baseline (`actor eval --against`): the figures' differences from it, paired by
+    /// episode, which resolve gains far smaller than the intervals above.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub against: Option<PairedDifference>,
+}
+
+/// This policy's figures minus a baseline's on the same episodes: per episode, then mean ±
+/// 95% CI of the differences.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairedDifference {
+    pub policy: String,
+    #[serde(rename = "return")]
+    pub return_: MetricSummary,
+    pub residual_threat: MetricSummary,
+    pub ring_violations: MetricSummary,
+}
+
+impl PairedDifference {
+    /// `played` minus `baseline`, episode by episode (both in episode order, the same episodes).
+    pub fn of(baseline: &str, played: &[EpisodeStats], base: &[EpisodeStats]) -> PairedDifference {
+        assert_eq!(played.len(), base.len(), "paired figures need the same episodes");
+        let difference = |f: fn(&EpisodeStats) -> f64| {
+            MetricSummary::of(&played.iter().zip(base).map(|(a, b)| f(a) - f(b)).collect::<Vec<_>>())
+        };
+        PairedDifference {
+            policy: baseline.into(),
+            return_: difference(|e| e.return_mean),
+            residual_threat: difference(|e| e.residual_threat),
+            ring_violations: difference(|e| e.ring_violations as f64),
+        }
+    }
 }
 
 impl EvalSummary {
@@ -113,6 +144,7 @@ impl EvalSummary {
             threat_blocked: None,
             guard_distance: None,
             teacher_gap: None,
+            against: None,
         }
     }
 
@@ -157,6 +189,16 @@ impl EvalSummary {
         for (name, m) in self.rows() {
             out += &format!("{name:<20} {:>10.4} {:>10.4}\n", m.mean, m.ci95);
         }
+        if let Some(d) = &self.against {
+            out += &format!("minus {}, paired by episode:\n", d.policy);
+            for (name, m) in [
+                ("return", d.return_),
+                ("residual_threat", d.residual_threat),
+                ("ring_violations", d.ring_violations),
+            ] {
+                out += &format!("{name:<20} {:>+10.4} {:>10.4}\n", m.mean, m.ci95);
+            }
+        }
         out
     }
 }
@@ -170,8 +212,27 @@ pub fn evaluate(
     seed: u64,
     show_progress: bool,
 ) -> anyhow::Result<EvalSummary> {
+    evaluate_against(config, policy, None, episodes, seed, show_progress)
+}
+
+/// `evaluate`, and with a `baseline` its figures' paired differences from the baseline's on
+/// the same episodes.
+pub fn evaluate_against(
+    config: &Config,
+    policy: &PolicySpec,
+    baseline: Option<&PolicySpec>,
+    episodes: u64,
+    seed: u64,
+    show_progress: bool,
+) -> anyhow::Result<EvalSummary> {
     let played = play_episodes_measured(config, policy, episodes, seed, show_progress)?;
-    Ok(EvalSummary::measured(&policy.name(), seed, &played))
+    let mut summary = EvalSummary::measured(&policy.name(), seed, &played);
+    if let Some(baseline) = baseline {
+        let base = play_episodes(config, baseline, episodes, seed, show_progress)?;
+        let stats: Vec<EpisodeStats> = played.iter().map(|(s, _)| *s).collect();
+        summary.against = Some(PairedDifference::of(&baseline.name(), &stats, &base));
+    }
+    Ok(summary)
 }
 
 /// How far `policy` is from `teacher` on its own episodes `0..episodes` of `seed`: per
@@ -367,6 +428,22 @@ mod tests {
         let twenty = play_episodes(&config, &PolicySpec::Circle, 20, 3, false).unwrap();
         assert_eq!(five[..], twenty[..5]);
         assert_ne!(twenty[0], twenty[1]);
+    }
+
+    #[test]
+    fn a_paired_difference_is_per_episode_and_zero_against_itself() {
+        let config = Config::parse("").unwrap();
+        let own =
+            evaluate_against(&config, &PolicySpec::Shield, Some(&PolicySpec::Shield), 12, 5, false).unwrap();
+        let d = own.against.as_ref().unwrap();
+        assert_eq!((d.policy.as_str(), d.return_.mean, d.return_.ci95), ("shield", 0.0, 0.0));
+        let circle = evaluate(&config, &PolicySpec::Circle, 12, 5, false).unwrap();
+        let shield =
+            evaluate_against(&config, &PolicySpec::Shield, Some(&PolicySpec::Circle), 12, 5, false).unwrap();
+        let d = shield.against.as_ref().unwrap();
+        assert!((d.return_.mean - (shield.return_.mean - circle.return_.mean)).abs() < 1e-9);
+        assert!(d.return_.ci95 > 0.0);
+        assert!(shield.table().contains("minus circle, paired by episode"));
     }
 
     #[test]
