@@ -97,6 +97,24 @@ fn over_seeds(arm: &Arm, f: fn(&EpisodeStats) -> f64) -> MetricSummary {
     MetricSummary::of_few(&seed_means(arm, f))
 }
 
+/// Arm `m`'s residual threat against `d`'s over training seeds, as the targets table shows it,
+/// and whether their t-intervals are apart with `m` below.
+fn over_seeds_against(m: &Arm, d: &Arm) -> (String, bool) {
+    let (ms, ds) = (over_seeds(m, residual), over_seeds(d, residual));
+    let by_seed: Vec<f64> =
+        seed_means(m, residual).iter().zip(seed_means(d, residual)).map(|(m, d)| m - d).collect();
+    let shown = format!(
+        "{} vs {} over {} seeds (paired by seed {}; lower on {} of {})",
+        cell(&ms),
+        cell(&ds),
+        by_seed.len(),
+        signed_cell(&MetricSummary::of_few(&by_seed)),
+        by_seed.iter().filter(|d| **d < 0.0).count(),
+        by_seed.len(),
+    );
+    (shown, ms.mean + ms.ci95 < ds.mean - ds.ci95)
+}
+
 fn runs_of(arm: &Arm) -> Vec<&[EpisodeStats]> {
     arm.runs.iter().map(|r| r.episodes.as_slice()).collect()
 }
@@ -192,20 +210,16 @@ pub(crate) fn write(
         versus.ci95,
         check(separate)
     )?;
-    let (ms, ds) = (over_seeds(maddpg, residual), over_seeds(ddpg, residual));
-    let by_seed: Vec<f64> =
-        seed_means(maddpg, residual).iter().zip(seed_means(ddpg, residual)).map(|(m, d)| m - d).collect();
-    writeln!(
-        out,
-        "| the same over training seeds, t-intervals apart | {} vs {} over {} seeds (paired by seed {}; lower on {} of {}) | {} |",
-        cell(&ms),
-        cell(&ds),
-        by_seed.len(),
-        signed_cell(&MetricSummary::of_few(&by_seed)),
-        by_seed.iter().filter(|d| **d < 0.0).count(),
-        by_seed.len(),
-        check(ms.mean + ms.ci95 < ds.mean - ds.ci95)
-    )?;
+    let (measured, apart) = over_seeds_against(maddpg, ddpg);
+    writeln!(out, "| the same over training seeds, t-intervals apart | {measured} | {} |", check(apart))?;
+    let arm = |name: &str| arms.iter().find(|a| a.name == name);
+    if let (Some(m), Some(d)) = (arm("maddpg-reference"), arm("ddpg-reference")) {
+        writeln!(
+            out,
+            "| not a target, the paper's own setting: the reference MADDPG's residual threat below the reference DDPG's, over training seeds | {} | — |",
+            over_seeds_against(m, d).0
+        )?;
+    }
     if let Some(b) = &maddpg.behaviour {
         writeln!(
             out,
