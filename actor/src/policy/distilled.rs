@@ -253,6 +253,10 @@ pub(crate) mod tests {
         let spec = PolicySpec::parse(&format!("distilled:{shown}@0.5")).unwrap();
         assert_eq!(spec, PolicySpec::Distilled { net: path.clone(), threshold: 0.5 });
         assert!(spec.build(&config, 0).is_ok());
+        let at_sign = constant_network("at@sign", config.scenario.obs_dim(), vec![0.0; 1 + CANDIDATES.len()]);
+        let spec = PolicySpec::parse(&format!("distilled:{}", at_sign.display())).unwrap();
+        assert_eq!(spec, PolicySpec::Distilled { net: at_sign.clone(), threshold: DEFAULT_THRESHOLD });
+        std::fs::remove_file(at_sign).unwrap();
         for (bad, says) in [
             (format!("distilled:{shown}@1.5"), "in [0, 1)"),
             (format!("distilled:{shown}@high"), "not a number"),

@@ -130,7 +130,8 @@ impl PolicySpec {
 
 /// `NET[@THRESHOLD]` of `distilled:NET[@THRESHOLD]`.
 fn parse_distilled(rest: &str) -> Result<PolicySpec, String> {
-    let (net, threshold) = match rest.rsplit_once('@') {
+    // A file whose own name holds an '@' is the network, at the default threshold.
+    let (net, threshold) = match rest.rsplit_once('@').filter(|_| !std::path::Path::new(rest).is_file()) {
         Some((net, threshold)) => {
             let t: f32 = threshold
                 .parse()

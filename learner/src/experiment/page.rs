@@ -521,3 +521,46 @@ fn relative(path: &Path, from: &Path) -> String {
     let base = from.parent().unwrap_or(Path::new("."));
     path.strip_prefix(base).unwrap_or(path).display().to_string()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::Run;
+
+    /// An arm whose seed `s` scores `residuals[s]` on each of its two evaluation episodes.
+    fn arm_with(name: &str, residuals: &[f64]) -> Arm {
+        let runs = residuals
+            .iter()
+            .enumerate()
+            .map(|(s, &r)| Run {
+                seed: s as u64 + 1,
+                dir: PathBuf::new(),
+                episodes: vec![EpisodeStats { residual_threat: r, ..EpisodeStats::default() }; 2],
+                log: Vec::new(),
+                seconds: 0.0,
+            })
+            .collect();
+        Arm {
+            name: name.into(),
+            role: Role::Reference,
+            what: String::new(),
+            config: Config::parse("").unwrap(),
+            colour: RGBColor(0, 0, 0),
+            runs,
+            behaviour: None,
+            critic: None,
+            slope: None,
+        }
+    }
+
+    #[test]
+    fn seeds_are_compared_by_their_means_and_apart_only_when_the_intervals_are() {
+        let (low, high) = (arm_with("m", &[1.0, 1.1, 0.9]), arm_with("d", &[2.0, 2.1, 1.9]));
+        let (shown, apart) = over_seeds_against(&low, &high);
+        assert!(apart, "{shown}");
+        assert!(shown.starts_with("1.000 ± 0.248 vs 2.000 ± 0.248 over 3 seeds"), "{shown}");
+        assert!(shown.contains("paired by seed -1.000 ± 0.000; lower on 3 of 3"), "{shown}");
+        let (_, apart) = over_seeds_against(&low, &arm_with("d", &[1.2, 0.8, 1.3]));
+        assert!(!apart);
+    }
+}
