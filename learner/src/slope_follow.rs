@@ -16,7 +16,7 @@
 
 use crate::critic_check::scoring_scenario;
 use crate::critic_slope::{Parts, Push};
-use actor::eval::MetricSummary;
+use actor::eval::{EvalSummary, PairedDifference};
 use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::policy::Policy as _;
 use actor::rng::{mix, Rng};
@@ -202,19 +202,16 @@ pub(crate) fn score(config: &Config, weights: &PolicyWeights) -> anyhow::Result<
     actor::eval::play_built(config, &mut policy, EVAL_EPISODES, EVAL_SEED)
 }
 
-/// Each figure now, and its paired difference from `base` with its 95% interval.
+/// Each figure now, and its paired difference from `base` with its 95% interval
+/// (`actor eval --against`'s differences, on one line).
 pub(crate) fn paired(now: &[EpisodeStats], base: &[EpisodeStats]) -> String {
-    let figure = |name: &str, f: fn(&EpisodeStats) -> f64| {
-        let differences: Vec<f64> = now.iter().zip(base).map(|(a, b)| f(a) - f(b)).collect();
-        let (d, mean) =
-            (MetricSummary::of(&differences), MetricSummary::of(&now.iter().map(f).collect::<Vec<_>>()));
-        format!("{name} {:.3} ({:+.4} ± {:.4})", mean.mean, d.mean, d.ci95)
-    };
+    let (mean, d) = (EvalSummary::of("now", 0, now), PairedDifference::of("base", now, base));
     [
-        figure("return", |e| e.return_mean),
-        figure("residual threat", |e| e.residual_threat),
-        figure("ring violations", |e| e.ring_violations as f64),
+        ("return", mean.return_, d.return_),
+        ("residual threat", mean.residual_threat, d.residual_threat),
+        ("ring violations", mean.ring_violations, d.ring_violations),
     ]
+    .map(|(name, mean, d)| format!("{name} {:.3} ({:+.4} ± {:.4})", mean.mean, d.mean, d.ci95))
     .join(", ")
 }
 
