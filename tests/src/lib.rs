@@ -695,6 +695,18 @@ impl Watcher {
 // ---------------------------------------------------------------------------------------------
 // Speaking the protocol, as a peer of the test
 
+/// Puts `payload` on `key` so that no queue on the way drops it: a test that counts what the
+/// other side rejected must know that everything it sent arrived. (Zenoh's default for a put
+/// is `CongestionControl::Drop`, which a busy CI machine does exercise: a forged credit sent
+/// right after forged weights was once lost on its way to one actor.)
+pub fn deliver(session: &zenoh::Session, key: impl Into<String>, payload: Vec<u8>) {
+    session
+        .put(key.into(), payload)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .expect("a Zenoh put");
+}
+
 /// The ids in the liveliness tokens of every learner of `run` that `session` can see.
 pub fn learner_ids(session: &zenoh::Session, run: &str) -> Vec<u64> {
     let keys = proto::keys::Keys::new(run);

@@ -12,7 +12,6 @@ use proto::keys::Keys;
 use proto::wire::{Credit, Hello, WeightsRequest, WeightsUpdate};
 use std::collections::BTreeMap;
 use std::time::Instant;
-use zenoh::Wait as _;
 
 /// Copies of each forgery.
 const COPIES: u64 = 3;
@@ -60,9 +59,9 @@ fn forged_weights_and_credit_change_nothing_and_actors_follow_their_learner() {
     let mut count = |reason: &str, n: u64| *expected.entry(reason.to_string()).or_insert(0) += n;
     for _ in 0..COPIES {
         let stray = WeightsUpdate { incarnation: foreign, weights: far_ahead.clone() };
-        peer.put(keys.weights(), encode(&stray, fp)).wait().unwrap();
+        deliver(&peer, keys.weights(), encode(&stray, fp));
         let impossible = WeightsUpdate { incarnation: welcome.incarnation, weights: far_ahead.clone() };
-        peer.put(keys.weights(), encode(&impossible, fp)).wait().unwrap();
+        deliver(&peer, keys.weights(), encode(&impossible, fp));
         for id in &ids {
             let stop = |incarnation, session| Credit {
                 incarnation,
@@ -77,7 +76,7 @@ fn forged_weights_and_credit_change_nothing_and_actors_follow_their_learner() {
                 stop(welcome.incarnation, welcome.session),
                 stop(welcome.incarnation, welcome.session.wrapping_mul(0x9e37_79b9_7f4a_7c15)),
             ] {
-                peer.put(keys.credit(id), encode(&credit, fp)).wait().unwrap();
+                deliver(&peer, keys.credit(id), encode(&credit, fp));
             }
         }
     }

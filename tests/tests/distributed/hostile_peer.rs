@@ -134,15 +134,15 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
         tx.push(("dimensions", encode(&nan, fp)));
     }
     for (reason, bytes) in &tx {
-        peer.put(keys.transitions("intruder"), bytes.clone()).wait().unwrap();
+        deliver(&peer, keys.transitions("intruder"), bytes.clone());
         count(&mut expected, reason);
     }
     for _ in 0..EACH {
         // A batch that fits, but on another actor's key; and on its own key, but bound to no
         // learner the peer could know of.
-        peer.put(keys.transitions("impostor"), valid.clone()).wait().unwrap();
+        deliver(&peer, keys.transitions("impostor"), valid.clone());
         count(&mut expected, "wrong_actor");
-        peer.put(keys.transitions("intruder"), valid.clone()).wait().unwrap();
+        deliver(&peer, keys.transitions("intruder"), valid.clone());
         count(&mut expected, "foreign_incarnation");
     }
 
@@ -164,21 +164,21 @@ fn garbage_on_every_topic_is_dropped_counted_logged_once_and_never_stored() {
     // What each actor should count: the weights garbage reaches both, the credit garbage each.
     let mut actor_expected: BTreeMap<String, u64> = BTreeMap::new();
     for (reason, bytes) in garbage(&valid_weights, encode(&weights, fp ^ 1), encode(&batch, fp)) {
-        peer.put(keys.weights(), bytes).wait().unwrap();
+        deliver(&peer, keys.weights(), bytes);
         count(&mut actor_expected, reason);
     }
     // Well-formed weights and credit, but of no learner the peer could know of.
-    peer.put(keys.weights(), valid_weights.clone()).wait().unwrap();
+    deliver(&peer, keys.weights(), valid_weights.clone());
     count(&mut actor_expected, "foreign_incarnation");
     for id in &ids {
         let credit = forged_credit(id);
         let valid_credit = encode(&credit, fp);
-        peer.put(keys.credit(id), valid_credit.clone()).wait().unwrap();
+        deliver(&peer, keys.credit(id), valid_credit.clone());
         if id == &ids[0] {
             count(&mut actor_expected, "foreign_incarnation");
         }
         for (reason, bytes) in garbage(&valid_credit, encode(&credit, fp ^ 1), encode(&batch, fp)) {
-            peer.put(keys.credit(id), bytes).wait().unwrap();
+            deliver(&peer, keys.credit(id), bytes);
             if id == &ids[0] {
                 count(&mut actor_expected, reason);
             }

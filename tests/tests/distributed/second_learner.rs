@@ -77,11 +77,11 @@ fn a_second_learner_of_the_run_is_refused_and_the_first_ones_actors_stay() {
             weights_version: 0,
             finished: true,
         };
-        peer.put(keys.credit(id), encode(&credit, fp)).wait().unwrap();
+        deliver(&peer, keys.credit(id), encode(&credit, fp));
     }
     // (Another incarnation is dropped before its weights are even looked at.)
     let weights = PolicyWeights { version: 1 << 62, agents: vec![] };
-    peer.put(keys.weights(), encode(&WeightsUpdate { incarnation: 7, weights }, fp)).wait().unwrap();
+    deliver(&peer, keys.weights(), encode(&WeightsUpdate { incarnation: 7, weights }, fp));
     std::thread::sleep(Duration::from_millis(500));
     drop(stray);
     watcher.wait_learner_after(Instant::now(), "the stray to be gone", SHORT, |m| m.other_learners == 0);
