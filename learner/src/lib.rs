@@ -6,6 +6,7 @@ pub mod alloc;
 pub mod bench;
 pub mod checkpoint;
 pub mod critic_check;
+pub mod critic_choose;
 pub mod critic_slope;
 pub mod demonstrations;
 pub mod denormals;

@@ -6,8 +6,8 @@ use clap::{Parser, Subcommand};
 use learner::settings::LearnerSettings;
 use learner::trainer::Trainer;
 use learner::{
-    bench, critic_check, critic_slope, distributed, episode_search, experiment, in_process, network,
-    planner_distil, planner_dump, report, slope_follow, transport_bench, watch,
+    bench, critic_check, critic_choose, critic_slope, distributed, episode_search, experiment, in_process,
+    network, planner_distil, planner_dump, report, slope_follow, transport_bench, watch,
 };
 use proto::session::ConnectArgs;
 use std::path::PathBuf;
@@ -194,6 +194,24 @@ enum Command {
         /// several, each is played on validation episodes and the best there is evaluated.
         #[arg(long, value_delimiter = ',', default_value = "0.5")]
         threshold: Vec<f32>,
+        /// Episodes of the validation (seed 77,000) and of the evaluation; default 1,000.
+        #[arg(long)]
+        episodes: Option<u64>,
+        /// The evaluation's seed; default 1000, the results page's.
+        #[arg(long)]
+        eval_seed: Option<u64>,
+    },
+    /// Play a trained run with its critics choosing each bodyguard's movement among the
+    /// planner's candidates, against the run's own team and shield (docs/results/notes.md,
+    /// hypothesis 26).
+    CriticChoose {
+        /// A run directory (its checkpoint and policy.bin).
+        #[arg(long)]
+        run_dir: PathBuf,
+        /// How much more Q (the mean over bodyguards) a candidate must be worth; with several,
+        /// each is played on validation episodes and the best there is evaluated.
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        margin: Vec<f32>,
         /// Episodes of the validation (seed 77,000) and of the evaluation; default 1,000.
         #[arg(long)]
         episodes: Option<u64>,
@@ -453,6 +471,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             episodes,
             eval_seed,
         )?,
+        Command::CriticChoose { run_dir, margin, episodes, eval_seed } => {
+            critic_choose::eval(&run_dir, &margin, episodes, eval_seed)?
+        }
         Command::Report { run_dir, episodes, seed } => {
             anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
             for file in report::report(&run_dir, episodes, seed)? {

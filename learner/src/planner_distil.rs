@@ -35,7 +35,7 @@ pub fn eval(
     let obs_dim = config.scenario.obs_dim();
     // Read once, before any episode is played; each play sets its threshold and counts afresh.
     let mut policy = Distilled::load(net, obs_dim, 0.0)?;
-    let mut play = |threshold: f32, seed: u64, base: &[EpisodeStats], what: &str| -> anyhow::Result<f64> {
+    let play = |threshold: f32, seed: u64, base: &Vec<EpisodeStats>, what: &str| -> anyhow::Result<f64> {
         (policy.threshold, policy.decisions, policy.departures) = (threshold, 0, 0);
         let clock = std::time::Instant::now();
         let now = actor::eval::play_built(config, &mut policy, episodes, seed)?;
@@ -49,15 +49,27 @@ pub fn eval(
     };
     let shield_on =
         |seed| actor::eval::play_built(config, PolicySpec::Shield.build(config, 0)?.as_mut(), episodes, seed);
-    let validation = shield_on(VALIDATION_SEED)?;
-    let mut best = (f64::NEG_INFINITY, thresholds[0]);
-    for &threshold in thresholds {
-        let score = play(threshold, VALIDATION_SEED, &validation, "validation (seed 77,000)")?;
+    validate_then_evaluate(thresholds, eval_seed.unwrap_or(EVAL_SEED), shield_on, play)
+}
+
+/// Plays each of `settings` on validation episodes (seed 77,000) against `baseline`'s play of
+/// them, and the setting with the best mean return there on `eval_seed`'s episodes: `play`
+/// prints and returns the mean return of one setting on one seed's episodes, given the
+/// baseline of that seed and a label of which episodes they are.
+pub(crate) fn validate_then_evaluate<B>(
+    settings: &[f32],
+    eval_seed: u64,
+    baseline: impl Fn(u64) -> anyhow::Result<B>,
+    mut play: impl FnMut(f32, u64, &B, &str) -> anyhow::Result<f64>,
+) -> anyhow::Result<()> {
+    let validation = baseline(VALIDATION_SEED)?;
+    let mut best = (f64::NEG_INFINITY, settings[0]);
+    for &setting in settings {
+        let score = play(setting, VALIDATION_SEED, &validation, "validation (seed 77,000)")?;
         if score > best.0 {
-            best = (score, threshold);
+            best = (score, setting);
         }
     }
-    let eval_seed = eval_seed.unwrap_or(EVAL_SEED);
-    play(best.1, eval_seed, &shield_on(eval_seed)?, &format!("evaluation (seed {eval_seed})"))?;
+    play(best.1, eval_seed, &baseline(eval_seed)?, &format!("evaluation (seed {eval_seed})"))?;
     Ok(())
 }

@@ -18,7 +18,7 @@ pub fn movement_for_force(force: Vec2, sensitivity: f32, out: &mut [f32]) {
 }
 
 /// The movement action for a force already divided by the sensitivity, `|fx| + |fy| ≤ 1`.
-pub(super) fn write_movement(fx: f32, fy: f32, out: &mut [f32]) {
+pub fn write_movement(fx: f32, fy: f32, out: &mut [f32]) {
     out[..MOVE_CHOICES].copy_from_slice(&[
         1.0 - fx.abs() - fy.abs(),
         fx.max(0.0),
