@@ -96,7 +96,9 @@ impl Policy for CriticChooser {
                 }
             }
             let act = Tensor::from_slice(&trial).view([rows, a as i64, u as i64]);
-            let q = self.learner.q_values(&obs, &act).mean_dim(&[1i64, 2][..], false, Kind::Float);
+            // Each bodyguard's Q is the sum of its heads (`reward_heads`); the team's, their mean.
+            let q = self.learner.q_values(&obs, &act).sum_dim_intlist(&[2i64][..], false, Kind::Float);
+            let q = q.mean_dim(&[1i64][..], false, Kind::Float);
             let q = Vec::<f32>::try_from(q).expect("a float tensor");
             for (row, &e) in active.iter().enumerate() {
                 let values = &q[row * options..(row + 1) * options];
