@@ -21,8 +21,8 @@ const SILENT_AT_MOST: f64 = 3.0;
 fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
     let run = "t-cut-link";
     let Some(hosts) = Hosts::new("cut_link", &["learner", "a", "b"]) else { return };
-    // Enough to outlast the cut and the rejoin (about 60 s on the two-core development machine,
-    // where this config trains about 650 episodes a second).
+    // Enough to outlast the cut and the rejoin: 60 s where this config trains 650 episodes a
+    // second, 160 s on a two-core machine where it trains 250.
     let setup = Setup::new("cut-link", &small_config(run, EPISODES));
     let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
     let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
@@ -68,7 +68,11 @@ fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
         m.elapsed_s > restored_at && m.actors_alive == 2
     });
 
-    let status = learner.wait_exit(RUN);
+    // The rest of the run takes what this machine's rate so far says, not a fixed time: the
+    // same 40,000 episodes have taken 60 s on one two-core machine and 160 s on another.
+    let rate = back.episodes as f64 / back.elapsed_s.max(1e-3);
+    let left = EPISODES.saturating_sub(back.episodes) as f64 / rate.max(1.0);
+    let status = learner.wait_exit(RUN.max(Duration::from_secs_f64(2.0 * left) + SHORT));
     assert!(status.success(), "learner: {status}\n{}", learner.tail(30));
     for a in &mut actors {
         let status = a.wait_exit(SHORT);
