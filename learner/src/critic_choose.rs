@@ -18,9 +18,8 @@
 //! in training. The margin is chosen on validation episodes (seed 77,000) and scored on the
 //! evaluation's, paired by episode against the run's own team and against `shield`.
 
+use crate::closed_loop::{paired, validate_then_evaluate, EVAL_EPISODES, EVAL_SEED};
 use crate::maddpg::Maddpg;
-use crate::planner_distil::validate_then_evaluate;
-use crate::slope_follow::{paired, EVAL_EPISODES, EVAL_SEED};
 use actor::eval::play_built;
 use actor::policy::planner::CANDIDATES;
 use actor::policy::scripted::write_movement;

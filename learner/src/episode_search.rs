@@ -16,8 +16,9 @@
 //! evaluation's 1,000 episodes (seed 1000), paired against where it started and against
 //! `shield`.
 
+use crate::closed_loop::{paired, EVAL_EPISODES, EVAL_SEED, VALIDATION_SEED};
 use crate::critic_slope::{correlation, std};
-use crate::slope_follow::{paired, score, EVAL_EPISODES, EVAL_SEED};
+use crate::slope_follow::score;
 use actor::policy::mlp::{load_weights, Exploration, MlpPolicy};
 use actor::policy::PolicySpec;
 use actor::rng::{mix, Rng};
@@ -73,8 +74,7 @@ pub struct Options {
     pub threads: u64,
 }
 
-/// Episodes the progress is scored on: neither the evaluation's nor any iteration's.
-pub(crate) const VALIDATION_SEED: u64 = 77_000;
+/// Episodes the progress is scored on (`closed_loop::VALIDATION_SEED`'s).
 const VALIDATION_EPISODES: u64 = 1000;
 
 /// Searches from the run in `run_dir` (its `config.toml` and `policy.bin`); writes the found

@@ -5,6 +5,7 @@
 pub mod alloc;
 pub mod bench;
 pub mod checkpoint;
+pub mod closed_loop;
 pub mod critic_check;
 pub mod critic_choose;
 pub mod critic_slope;

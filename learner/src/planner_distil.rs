@@ -7,8 +7,7 @@
 //! chooses its threshold on validation episodes and scores it against `shield`, paired by
 //! episode, on more episodes than `actor eval`'s 1,000 can resolve a gain this small with.
 
-use crate::episode_search::VALIDATION_SEED;
-use crate::slope_follow::{paired, EVAL_EPISODES, EVAL_SEED};
+use crate::closed_loop::{paired, validate_then_evaluate, EVAL_EPISODES, EVAL_SEED};
 use actor::policy::distilled::Distilled;
 use actor::policy::PolicySpec;
 use actor::world::EpisodeStats;
@@ -50,26 +49,4 @@ pub fn eval(
     let shield_on =
         |seed| actor::eval::play_built(config, PolicySpec::Shield.build(config, 0)?.as_mut(), episodes, seed);
     validate_then_evaluate(thresholds, eval_seed.unwrap_or(EVAL_SEED), shield_on, play)
-}
-
-/// Plays each of `settings` on validation episodes (seed 77,000) against `baseline`'s play of
-/// them, and the setting with the best mean return there on `eval_seed`'s episodes: `play`
-/// prints and returns the mean return of one setting on one seed's episodes, given the
-/// baseline of that seed and a label of which episodes they are.
-pub(crate) fn validate_then_evaluate<B>(
-    settings: &[f32],
-    eval_seed: u64,
-    baseline: impl Fn(u64) -> anyhow::Result<B>,
-    mut play: impl FnMut(f32, u64, &B, &str) -> anyhow::Result<f64>,
-) -> anyhow::Result<()> {
-    let validation = baseline(VALIDATION_SEED)?;
-    let mut best = (f64::NEG_INFINITY, settings[0]);
-    for &setting in settings {
-        let score = play(setting, VALIDATION_SEED, &validation, "validation (seed 77,000)")?;
-        if score > best.0 {
-            best = (score, setting);
-        }
-    }
-    play(best.1, eval_seed, &baseline(eval_seed)?, &format!("evaluation (seed {eval_seed})"))?;
-    Ok(())
 }

@@ -14,9 +14,9 @@
 //! measured in another future of the world, for `learner/analysis/slope_ceiling.py` (how much
 //! of the slope any smooth function of the state predicts: hypothesis 18).
 
+use crate::closed_loop::{paired, EVAL_EPISODES, EVAL_SEED};
 use crate::critic_check::scoring_scenario;
 use crate::critic_slope::{Parts, Push};
-use actor::eval::{EvalSummary, PairedDifference};
 use actor::policy::mlp::{Exploration, MlpPolicy};
 use actor::policy::Policy as _;
 use actor::rng::{mix, Rng};
@@ -74,10 +74,6 @@ pub struct Options {
     #[arg(long)]
     pub dump: bool,
 }
-
-/// The evaluation's episodes: seed 1000, as `actor eval` and the results page use them.
-pub(crate) const EVAL_SEED: u64 = 1000;
-pub(crate) const EVAL_EPISODES: u64 = 1000;
 
 /// Follows the world's slopes from the run in `run_dir`; writes `policy.bin` (and with
 /// `dump`, `slopes.safetensors`) to `out`.
@@ -200,19 +196,6 @@ fn total(parts: &Parts) -> f64 {
 pub(crate) fn score(config: &Config, weights: &PolicyWeights) -> anyhow::Result<Vec<EpisodeStats>> {
     let mut policy = MlpPolicy::new(weights, &config.scenario, &config.policy, Exploration::Greedy)?;
     actor::eval::play_built(config, &mut policy, EVAL_EPISODES, EVAL_SEED)
-}
-
-/// Each figure now, and its paired difference from `base` with its 95% interval
-/// (`actor eval --against`'s differences, on one line).
-pub(crate) fn paired(now: &[EpisodeStats], base: &[EpisodeStats]) -> String {
-    let (mean, d) = (EvalSummary::of("now", 0, now), PairedDifference::of("base", now, base));
-    [
-        ("return", mean.return_, d.return_),
-        ("residual threat", mean.residual_threat, d.residual_threat),
-        ("ring violations", mean.ring_violations, d.ring_violations),
-    ]
-    .map(|(name, mean, d)| format!("{name} {:.3} ({:+.4} ± {:.4})", mean.mean, d.mean, d.ci95))
-    .join(", ")
 }
 
 /// The measured states, for `learner/analysis/slope_ceiling.py`: the team's observations and
