@@ -5,9 +5,12 @@
 //!
 //! The arms: the best learner (`--config`, `configs/mall.toml`) as MADDPG and as DDPG (the
 //! same learner with a local critic: the paper's comparison on equal terms), the reference
-//! MADDPG and DDPG (`--reference`), the authors' reward weighting (`--authors`), and one
-//! ablation per lever: the best MADDPG with that lever set back to the reference's value, and
-//! with each lever that is not in it added.
+//! MADDPG and DDPG (`--reference`), the authors' reward weighting as MADDPG and DDPG
+//! (`--authors`), and one ablation per lever: the best MADDPG with that lever set back to the
+//! reference's value, and with each lever that is not in it added.
+//!
+//! With `--resume`, a run an earlier experiment finished on the same config is kept, not
+//! trained again (`experiment-run.toml` in its directory says which config and how long).
 
 use crate::critic_check::{self, CriticCheck};
 use crate::critic_slope::{self, CriticSlope};
@@ -15,7 +18,7 @@ use crate::maddpg::MaddpgConfig;
 use crate::report::baselines;
 use crate::run_log::{self, LogRow};
 use crate::settings::LearnerSettings;
-use crate::trainer::Trainer;
+use crate::trainer::{RunDir, Trainer};
 use actor::behaviour::{self, Behaviour};
 use actor::eval::{play_episodes, EvalSummary};
 use actor::policy::PolicySpec;
@@ -53,6 +56,9 @@ pub struct Plan {
     /// Runs trained at once, each on its own thread (libtorch's threads are per process: give
     /// each run one, `--threads 1`, and as many jobs as cores).
     pub jobs: usize,
+    /// Keep the runs an earlier experiment finished in `runs_dir` on the same config, and
+    /// train only the others (an interrupted regeneration goes on where it stopped).
+    pub resume: bool,
 }
 
 /// Episodes `critic-slope` plays side by side for each best and reference arm (every step of
@@ -159,6 +165,8 @@ pub(crate) struct Arm {
 
 pub(crate) struct Run {
     pub(crate) seed: u64,
+    /// Kept from an earlier experiment (`Plan::resume`), not trained by this one.
+    pub(crate) kept: bool,
     pub(crate) dir: PathBuf,
     /// Evaluation episodes in episode order (paired across arms: episode k is one world).
     pub(crate) episodes: Vec<EpisodeStats>,
@@ -268,19 +276,18 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
     if let Some(path) = &plan.authors_path {
         let authors = Config::load(path)?;
         let hp = MaddpgConfig::from_config(&authors)?;
-        let what = format!(
-            "`{}` (trained on threat ×{}, ring ×{}), global critic",
-            path.display(),
-            hp.train_threat_weight,
-            hp.train_ring_weight
-        );
-        arms.push(arm(
-            "maddpg-authors",
-            Role::Authors,
-            &what,
-            with_critic(&authors, "global"),
-            RGBColor(148, 103, 189),
-        ));
+        for (name, critic, colour) in [
+            ("maddpg-authors", "global", RGBColor(148, 103, 189)),
+            ("ddpg-authors", "local", RGBColor(227, 119, 194)),
+        ] {
+            let what = format!(
+                "`{}` (trained on threat ×{}, ring ×{}), {critic} critic",
+                path.display(),
+                hp.train_threat_weight,
+                hp.train_ring_weight
+            );
+            arms.push(arm(name, Role::Authors, &what, with_critic(&authors, critic), colour));
+        }
     }
     if plan.ablations {
         for (lever, keys) in LEVERS {
@@ -339,12 +346,18 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
                         let arm = &shared[a];
                         let run = train_and_evaluate(plan, arm, seed, plan.jobs <= 1)?;
                         let summary = EvalSummary::of(&arm.name, plan.eval_seed, &run.episodes);
+                        let kept = if run.kept { " (kept from an earlier experiment)" } else { "" };
                         let mut finished = finished.lock().expect("finished");
                         finished.push((a, run));
                         let (done, elapsed) = (finished.len(), started.elapsed().as_secs_f64());
-                        let eta = elapsed / done as f64 * (total - done) as f64;
+                        // Kept runs take no time: the rate is the trained runs'.
+                        let trained = finished.iter().filter(|(_, r)| !r.kept).count();
+                        let eta = match trained {
+                            0 => String::from("?"),
+                            n => format!("{:.0} s", elapsed / n as f64 * (total - done) as f64),
+                        };
                         eprintln!(
-                            "experiment: {done}/{total} runs done ({elapsed:.0} s, ETA {eta:.0} s): {} seed {seed}: residual threat {:.3}, return {:.3}",
+                            "experiment: {done}/{total} runs done ({elapsed:.0} s, ETA {eta}): {} seed {seed}{kept}: residual threat {:.3}, return {:.3}",
                             arm.name, summary.residual_threat.mean, summary.return_.mean
                         );
                     }
@@ -364,7 +377,12 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Trains `arm` for `seed` and plays its policy on the evaluation episodes.
+/// What a finished run leaves in its directory: the config it trained on (the arm's, with its
+/// seed and episodes) and its training time. Written last, so a run stopped part way has none.
+const FINISHED: &str = "experiment-run.toml";
+
+/// Trains `arm` for `seed` (or, with `plan.resume`, keeps the run an earlier experiment
+/// finished on the same config) and plays its policy on the evaluation episodes.
 fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) -> anyhow::Result<Run> {
     let mut config = arm.config.clone();
     config.run.seed = seed;
@@ -372,21 +390,53 @@ fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) ->
         config.run.episodes = n;
     }
     let slug: String = arm.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
-    let dir = plan.runs_dir.join(format!("{slug}-seed{seed}"));
-    if dir.exists() {
-        std::fs::remove_dir_all(&dir)?;
-    }
-    let started = std::time::Instant::now();
-    let settings = LearnerSettings::from_config(&config)?;
-    let mut trainer = Trainer::new(config.clone(), settings, &dir)?;
-    crate::in_process::train(&mut trainer, show_progress, &AtomicBool::new(false))?;
-    trainer.checkpoint()?;
-    let policy = trainer.write_policy(false)?;
-    let seconds = started.elapsed().as_secs_f64();
+    let run_dir = RunDir(plan.runs_dir.join(format!("{slug}-seed{seed}")));
+    let kept = plan.resume.then(|| finished_seconds(&run_dir, &config)).flatten();
+    let (seconds, policy) = match kept {
+        Some(seconds) => (seconds, run_dir.policy()),
+        None => {
+            if run_dir.0.exists() {
+                std::fs::remove_dir_all(&run_dir.0)?;
+            }
+            let started = std::time::Instant::now();
+            let settings = LearnerSettings::from_config(&config)?;
+            let mut trainer = Trainer::new(config.clone(), settings, &run_dir.0)?;
+            crate::in_process::train(&mut trainer, show_progress, &AtomicBool::new(false))?;
+            trainer.checkpoint()?;
+            let policy = trainer.write_policy(false)?;
+            let seconds = started.elapsed().as_secs_f64();
+            write_finished(&run_dir, &config, seconds)?;
+            (seconds, policy)
+        }
+    };
     let episodes =
         play_episodes(&config, &PolicySpec::Weights(policy), plan.eval_episodes, plan.eval_seed, false)?;
-    let log = run_log::read(&trainer.run_dir.metrics())?;
-    Ok(Run { seed, dir, episodes, log, seconds })
+    let log = run_log::read(&run_dir.metrics())?;
+    Ok(Run { seed, kept: kept.is_some(), dir: run_dir.0, episodes, log, seconds })
+}
+
+/// `FINISHED`'s contents.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Finished {
+    seconds: f64,
+    config: Config,
+}
+
+fn write_finished(run_dir: &RunDir, config: &Config, seconds: f64) -> anyhow::Result<()> {
+    let text = toml::to_string(&Finished { seconds, config: config.clone() })?;
+    let (path, partial) = (run_dir.0.join(FINISHED), run_dir.0.join(format!("{FINISHED}.partial")));
+    std::fs::write(&partial, text)?;
+    std::fs::rename(&partial, &path)?;
+    Ok(())
+}
+
+/// The training time of the run in `run_dir` if it finished on exactly `config`; `None` if it
+/// did not finish, or trained on anything else.
+fn finished_seconds(run_dir: &RunDir, config: &Config) -> Option<f64> {
+    let text = std::fs::read_to_string(run_dir.0.join(FINISHED)).ok()?;
+    let finished: Finished = toml::from_str(&text).ok()?;
+    let files = [run_dir.policy(), run_dir.metrics(), run_dir.checkpoint()];
+    (finished.config == *config && files.iter().all(|f| f.exists())).then_some(finished.seconds)
 }
 
 /// The first evaluation-style seed from `from` on whose episode 0 a bystander comes close to the
@@ -441,5 +491,59 @@ mod tests {
         let plain = plain.expect("configs/mall.toml observes shield's advice");
         assert!(!plain.scenario.observation.shield_advice && !plain.policy.residual);
         assert_eq!(plain.scenario.obs_dim(), base.scenario.obs_dim() - 2);
+    }
+
+    /// With `resume`, a run that finished on the arm's config is kept as it is (its policy, its
+    /// training time); one on another config, or one stopped part way, is trained again.
+    #[test]
+    fn resume_keeps_only_runs_finished_on_the_same_config() {
+        let dir = std::env::temp_dir().join(format!("bodyguard-experiment-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config = Config::parse("[run]\nepisodes = 2\n[scenario]\nepisode_steps = 5\n").unwrap();
+        let arm = Arm {
+            name: "maddpg".into(),
+            role: Role::Best,
+            what: String::new(),
+            config: config.clone(),
+            colour: RGBColor(0, 0, 0),
+            runs: Vec::new(),
+            behaviour: None,
+            critic: None,
+            slope: None,
+        };
+        let plan = Plan {
+            config_path: PathBuf::new(),
+            reference_path: None,
+            authors_path: None,
+            ablations: false,
+            seeds: vec![1],
+            episodes: None,
+            eval_episodes: 2,
+            eval_seed: 1000,
+            runs_dir: dir.clone(),
+            results: dir.join("RESULTS.md"),
+            command: String::new(),
+            jobs: 1,
+            resume: true,
+        };
+        let first = train_and_evaluate(&plan, &arm, 1, false).unwrap();
+        assert!(!first.kept);
+        let policy = std::fs::read(first.dir.join("policy.bin")).unwrap();
+        let again = train_and_evaluate(&plan, &arm, 1, false).unwrap();
+        assert!(again.kept);
+        assert_eq!(again.seconds, first.seconds);
+        assert_eq!(std::fs::read(again.dir.join("policy.bin")).unwrap(), policy);
+        assert_eq!(again.episodes.len(), 2);
+
+        let longer = Plan { episodes: Some(3), ..plan.clone() };
+        assert!(!train_and_evaluate(&longer, &arm, 1, false).unwrap().kept, "another config is retrained");
+        std::fs::remove_file(first.dir.join(FINISHED)).unwrap();
+        assert!(!train_and_evaluate(&longer, &arm, 1, false).unwrap().kept, "an unfinished run is retrained");
+        let fresh = Plan { resume: false, ..longer };
+        assert!(
+            !train_and_evaluate(&fresh, &arm, 1, false).unwrap().kept,
+            "without resume, every run is trained"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -106,6 +106,11 @@ enum Command {
         /// Runs trained at once (with `--threads 1`, one per core is fastest).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
         jobs: u64,
+        /// Keep every run an earlier experiment finished in --runs-dir on the same config (its
+        /// seed and episodes included) and train only the rest. Nothing records the code that
+        /// trained a kept run: resume with the build that started the experiment.
+        #[arg(long)]
+        resume: bool,
     },
     /// The trained critic against Monte-Carlo returns on held-out episodes, per reward term.
     CriticCheck {
@@ -412,11 +417,15 @@ fn run(args: Args) -> anyhow::Result<()> {
             results,
             threads,
             jobs,
+            resume,
         } => {
             anyhow::ensure!(seeds > 0 && eval_episodes > 0, "--seeds and --eval-episodes must be at least 1");
             let settings = LearnerSettings { threads: threads.unwrap_or(0), ..LearnerSettings::default() };
             tch::set_num_threads(settings.thread_count() as i32);
+            // The page quotes the command that regenerates it; --resume only says how this
+            // regeneration went.
             let command = std::env::args()
+                .filter(|a| a != "--resume")
                 .map(|a| if a.contains(' ') { format!("{a:?}") } else { a })
                 .collect::<Vec<_>>()
                 .join(" ");
@@ -434,6 +443,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 results,
                 command,
                 jobs: jobs as usize,
+                resume,
             };
             let written = experiment::run(&plan)?;
             eprintln!("wrote {}", written.display());

@@ -213,12 +213,17 @@ pub(crate) fn write(
     let (measured, apart) = over_seeds_against(maddpg, ddpg);
     writeln!(out, "| the same over training seeds, t-intervals apart | {measured} | {} |", check(apart))?;
     let arm = |name: &str| arms.iter().find(|a| a.name == name);
-    if let (Some(m), Some(d)) = (arm("maddpg-reference"), arm("ddpg-reference")) {
-        writeln!(
-            out,
-            "| not a target, the paper's own setting: the reference MADDPG's residual threat below the reference DDPG's, over training seeds | {} | — |",
-            over_seeds_against(m, d).0
-        )?;
+    for (global, local, setting) in [
+        ("maddpg-reference", "ddpg-reference", "the paper's own setting: the reference MADDPG's"),
+        ("maddpg-authors", "ddpg-authors", "the authors' weighting: MADDPG's"),
+    ] {
+        if let (Some(m), Some(d)) = (arm(global), arm(local)) {
+            writeln!(
+                out,
+                "| not a target, {setting} residual threat below DDPG's, over training seeds | {} | — |",
+                over_seeds_against(m, d).0
+            )?;
+        }
     }
     if let Some(b) = &maddpg.behaviour {
         writeln!(
@@ -534,6 +539,7 @@ mod tests {
             .enumerate()
             .map(|(s, &r)| Run {
                 seed: s as u64 + 1,
+                kept: false,
                 dir: PathBuf::new(),
                 episodes: vec![EpisodeStats { residual_threat: r, ..EpisodeStats::default() }; 2],
                 log: Vec::new(),
