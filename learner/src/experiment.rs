@@ -10,7 +10,8 @@
 //! reference's value, and with each lever that is not in it added.
 //!
 //! With `--resume`, a run an earlier experiment finished on the same config is kept, not
-//! trained again (`experiment-run.toml` in its directory says which config and how long).
+//! trained again (`experiment-run.toml` in its directory says it finished and how long it
+//! took; its checkpoint says on which config).
 
 use crate::critic_check::{self, CriticCheck};
 use crate::critic_slope::{self, CriticSlope};
@@ -377,8 +378,8 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// What a finished run leaves in its directory: the config it trained on (the arm's, with its
-/// seed and episodes) and its training time. Written last, so a run stopped part way has none.
+/// What a finished run leaves in its directory: its training time. Written last, so a run
+/// stopped part way has none; the config it trained on is the checkpoint's.
 const FINISHED: &str = "experiment-run.toml";
 
 /// Trains `arm` for `seed` (or, with `plan.resume`, keeps the run an earlier experiment
@@ -405,7 +406,7 @@ fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) ->
             trainer.checkpoint()?;
             let policy = trainer.write_policy(false)?;
             let seconds = started.elapsed().as_secs_f64();
-            write_finished(&run_dir, &config, seconds)?;
+            write_finished(&run_dir, seconds)?;
             (seconds, policy)
         }
     };
@@ -419,24 +420,21 @@ fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) ->
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Finished {
     seconds: f64,
-    config: Config,
 }
 
-fn write_finished(run_dir: &RunDir, config: &Config, seconds: f64) -> anyhow::Result<()> {
-    let text = toml::to_string(&Finished { seconds, config: config.clone() })?;
-    let (path, partial) = (run_dir.0.join(FINISHED), run_dir.0.join(format!("{FINISHED}.partial")));
-    std::fs::write(&partial, text)?;
-    std::fs::rename(&partial, &path)?;
-    Ok(())
+fn write_finished(run_dir: &RunDir, seconds: f64) -> anyhow::Result<()> {
+    let text = toml::to_string(&Finished { seconds })?;
+    crate::validation::write_whole(&run_dir.0.join(FINISHED), text.as_bytes())
 }
 
-/// The training time of the run in `run_dir` if it finished on exactly `config`; `None` if it
-/// did not finish, or trained on anything else.
+/// The training time of the run in `run_dir` if it finished, and its checkpoint holds exactly
+/// `config`; `None` if it did not finish, or trained on anything else.
 fn finished_seconds(run_dir: &RunDir, config: &Config) -> Option<f64> {
     let text = std::fs::read_to_string(run_dir.0.join(FINISHED)).ok()?;
     let finished: Finished = toml::from_str(&text).ok()?;
-    let files = [run_dir.policy(), run_dir.metrics(), run_dir.checkpoint()];
-    (finished.config == *config && files.iter().all(|f| f.exists())).then_some(finished.seconds)
+    let trained_on = crate::checkpoint::peek_config(&run_dir.checkpoint()).ok()?;
+    let files = [run_dir.policy(), run_dir.metrics()];
+    (trained_on == *config && files.iter().all(|f| f.exists())).then_some(finished.seconds)
 }
 
 /// The first evaluation-style seed from `from` on whose episode 0 a bystander comes close to the
