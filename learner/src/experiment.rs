@@ -248,21 +248,12 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
         critic: None,
         slope: None,
     };
+    // Named by the config, not as "the best learner": the page is also made for other configs
+    // (a scenario of another size, a learner under test), and its arms must say what they are.
+    let best = |critic: &str| format!("`{}`, {critic} critic", plan.config_path.display());
     let mut arms = vec![
-        arm(
-            "maddpg",
-            Role::Best,
-            "the best learner, global critic",
-            with_critic(base, "global"),
-            RGBColor(31, 119, 180),
-        ),
-        arm(
-            "ddpg",
-            Role::Best,
-            "the best learner, local critic",
-            with_critic(base, "local"),
-            RGBColor(214, 39, 40),
-        ),
+        arm("maddpg", Role::Best, &best("global"), with_critic(base, "global"), RGBColor(31, 119, 180)),
+        arm("ddpg", Role::Best, &best("local"), with_critic(base, "local"), RGBColor(214, 39, 40)),
     ];
     if let Some(path) = &plan.reference_path {
         let reference = Config::load(path)?;
@@ -334,6 +325,14 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
     let jobs: Vec<(usize, u64)> =
         (0..arms.len()).flat_map(|a| plan.seeds.iter().map(move |&s| (a, s))).collect();
     let total = jobs.len();
+    // Known before the first run, so that the ETA counts only what is left to train.
+    let to_train = jobs
+        .iter()
+        .filter(|&&(a, seed)| {
+            let (config, run_dir) = run_of(plan, &arms[a], seed);
+            !plan.resume || finished_seconds(&run_dir, &config).is_none()
+        })
+        .count();
     let queue = Mutex::new(jobs.into_iter());
     let finished: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());
     let started = std::time::Instant::now();
@@ -351,11 +350,11 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
                         let mut finished = finished.lock().expect("finished");
                         finished.push((a, run));
                         let (done, elapsed) = (finished.len(), started.elapsed().as_secs_f64());
-                        // Kept runs take no time: the rate is the trained runs'.
+                        // Kept runs take no time: the rate and what is left are the trained runs'.
                         let trained = finished.iter().filter(|(_, r)| !r.kept).count();
                         let eta = match trained {
-                            0 => String::from("?"),
-                            n => format!("{:.0} s", elapsed / n as f64 * (total - done) as f64),
+                            0 if to_train > 0 => String::from("?"),
+                            n => format!("{:.0} s", elapsed / n.max(1) as f64 * to_train.saturating_sub(n) as f64),
                         };
                         eprintln!(
                             "experiment: {done}/{total} runs done ({elapsed:.0} s, ETA {eta}): {} seed {seed}{kept}: residual threat {:.3}, return {:.3}",
@@ -385,13 +384,7 @@ const FINISHED: &str = "experiment-run.toml";
 /// Trains `arm` for `seed` (or, with `plan.resume`, keeps the run an earlier experiment
 /// finished on the same config) and plays its policy on the evaluation episodes.
 fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) -> anyhow::Result<Run> {
-    let mut config = arm.config.clone();
-    config.run.seed = seed;
-    if let Some(n) = plan.episodes {
-        config.run.episodes = n;
-    }
-    let slug: String = arm.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
-    let run_dir = RunDir(plan.runs_dir.join(format!("{slug}-seed{seed}")));
+    let (config, run_dir) = run_of(plan, arm, seed);
     let kept = plan.resume.then(|| finished_seconds(&run_dir, &config)).flatten();
     let (seconds, policy) = match kept {
         Some(seconds) => (seconds, run_dir.policy()),
@@ -414,6 +407,17 @@ fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) ->
         play_episodes(&config, &PolicySpec::Weights(policy), plan.eval_episodes, plan.eval_seed, false)?;
     let log = run_log::read(&run_dir.metrics())?;
     Ok(Run { seed, kept: kept.is_some(), dir: run_dir.0, episodes, log, seconds })
+}
+
+/// The config `arm` trains on for `seed`, and the directory its run goes in.
+fn run_of(plan: &Plan, arm: &Arm, seed: u64) -> (Config, RunDir) {
+    let mut config = arm.config.clone();
+    config.run.seed = seed;
+    if let Some(n) = plan.episodes {
+        config.run.episodes = n;
+    }
+    let slug: String = arm.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
+    (config, RunDir(plan.runs_dir.join(format!("{slug}-seed{seed}"))))
 }
 
 /// `FINISHED`'s contents.
