@@ -326,13 +326,15 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
         (0..arms.len()).flat_map(|a| plan.seeds.iter().map(move |&s| (a, s))).collect();
     let total = jobs.len();
     // Known before the first run, so that the ETA counts only what is left to train.
-    let to_train = jobs
-        .iter()
-        .filter(|&&(a, seed)| {
+    let to_train = if plan.resume {
+        let kept = |&&(a, seed): &&(usize, u64)| {
             let (config, run_dir) = run_of(plan, &arms[a], seed);
-            !plan.resume || finished_seconds(&run_dir, &config).is_none()
-        })
-        .count();
+            finished_seconds(&run_dir, &config).is_some()
+        };
+        total - jobs.iter().filter(kept).count()
+    } else {
+        total
+    };
     let queue = Mutex::new(jobs.into_iter());
     let finished: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());
     let started = std::time::Instant::now();
