@@ -322,19 +322,14 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
 /// Every arm's runs, `plan.jobs` at a time, each arm's in seed order.
 fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
     use std::sync::Mutex;
-    let jobs: Vec<(usize, u64)> =
-        (0..arms.len()).flat_map(|a| plan.seeds.iter().map(move |&s| (a, s))).collect();
+    // Whether each run is kept is decided here, once, so that the ETA counts only what is left
+    // to train and each run acts on the same decision.
+    let jobs: Vec<(usize, u64, Option<f64>)> = (0..arms.len())
+        .flat_map(|a| plan.seeds.iter().map(move |&s| (a, s)))
+        .map(|(a, seed)| (a, seed, kept_run(plan, &arms[a], seed)))
+        .collect();
     let total = jobs.len();
-    // Known before the first run, so that the ETA counts only what is left to train.
-    let to_train = if plan.resume {
-        let kept = |&&(a, seed): &&(usize, u64)| {
-            let (config, run_dir) = run_of(plan, &arms[a], seed);
-            finished_seconds(&run_dir, &config).is_some()
-        };
-        total - jobs.iter().filter(kept).count()
-    } else {
-        total
-    };
+    let to_train = jobs.iter().filter(|(_, _, kept)| kept.is_none()).count();
     let queue = Mutex::new(jobs.into_iter());
     let finished: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());
     let started = std::time::Instant::now();
@@ -344,9 +339,9 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
             .map(|_| {
                 scope.spawn(|| -> anyhow::Result<()> {
                     loop {
-                        let Some((a, seed)) = queue.lock().expect("queue").next() else { return Ok(()) };
+                        let Some((a, seed, kept)) = queue.lock().expect("queue").next() else { return Ok(()) };
                         let arm = &shared[a];
-                        let run = train_and_evaluate(plan, arm, seed, plan.jobs <= 1)?;
+                        let run = train_and_evaluate(plan, arm, seed, kept, plan.jobs <= 1)?;
                         let summary = EvalSummary::of(&arm.name, plan.eval_seed, &run.episodes);
                         let kept = if run.kept { " (kept from an earlier experiment)" } else { "" };
                         let mut finished = finished.lock().expect("finished");
@@ -354,9 +349,10 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
                         let (done, elapsed) = (finished.len(), started.elapsed().as_secs_f64());
                         // Kept runs take no time: the rate and what is left are the trained runs'.
                         let trained = finished.iter().filter(|(_, r)| !r.kept).count();
-                        let eta = match trained {
-                            0 if to_train > 0 => String::from("?"),
-                            n => format!("{:.0} s", elapsed / n.max(1) as f64 * to_train.saturating_sub(n) as f64),
+                        let eta = match (trained, to_train - trained) {
+                            (_, 0) => String::from("0 s"),
+                            (0, _) => String::from("?"),
+                            (n, left) => format!("{:.0} s", elapsed / n as f64 * left as f64),
                         };
                         eprintln!(
                             "experiment: {done}/{total} runs done ({elapsed:.0} s, ETA {eta}): {} seed {seed}{kept}: residual threat {:.3}, return {:.3}",
@@ -383,11 +379,17 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
 /// stopped part way has none; the config it trained on is the checkpoint's.
 const FINISHED: &str = "experiment-run.toml";
 
-/// Trains `arm` for `seed` (or, with `plan.resume`, keeps the run an earlier experiment
-/// finished on the same config) and plays its policy on the evaluation episodes.
-fn train_and_evaluate(plan: &Plan, arm: &Arm, seed: u64, show_progress: bool) -> anyhow::Result<Run> {
+/// Trains `arm` for `seed`, or keeps the run an earlier experiment finished on the same config
+/// (`kept`: its training time, from `kept_run`), and plays its policy on the evaluation
+/// episodes.
+fn train_and_evaluate(
+    plan: &Plan,
+    arm: &Arm,
+    seed: u64,
+    kept: Option<f64>,
+    show_progress: bool,
+) -> anyhow::Result<Run> {
     let (config, run_dir) = run_of(plan, arm, seed);
-    let kept = plan.resume.then(|| finished_seconds(&run_dir, &config)).flatten();
     let (seconds, policy) = match kept {
         Some(seconds) => (seconds, run_dir.policy()),
         None => {
@@ -420,6 +422,13 @@ fn run_of(plan: &Plan, arm: &Arm, seed: u64) -> (Config, RunDir) {
     }
     let slug: String = arm.name.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).collect();
     (config, RunDir(plan.runs_dir.join(format!("{slug}-seed{seed}"))))
+}
+
+/// With `plan.resume`, the training time of the run an earlier experiment finished for `arm` and
+/// `seed` on the same config; `None` where the run is to be trained.
+fn kept_run(plan: &Plan, arm: &Arm, seed: u64) -> Option<f64> {
+    let (config, run_dir) = run_of(plan, arm, seed);
+    plan.resume.then(|| finished_seconds(&run_dir, &config)).flatten()
 }
 
 /// `FINISHED`'s contents.
@@ -530,22 +539,28 @@ mod tests {
             jobs: 1,
             resume: true,
         };
-        let first = train_and_evaluate(&plan, &arm, 1, false).unwrap();
+        let first = train_and_evaluate(&plan, &arm, 1, kept_run(&plan, &arm, 1), false).unwrap();
         assert!(!first.kept);
         let policy = std::fs::read(first.dir.join("policy.bin")).unwrap();
-        let again = train_and_evaluate(&plan, &arm, 1, false).unwrap();
+        let again = train_and_evaluate(&plan, &arm, 1, kept_run(&plan, &arm, 1), false).unwrap();
         assert!(again.kept);
         assert_eq!(again.seconds, first.seconds);
         assert_eq!(std::fs::read(again.dir.join("policy.bin")).unwrap(), policy);
         assert_eq!(again.episodes.len(), 2);
 
         let longer = Plan { episodes: Some(3), ..plan.clone() };
-        assert!(!train_and_evaluate(&longer, &arm, 1, false).unwrap().kept, "another config is retrained");
+        assert!(
+            !train_and_evaluate(&longer, &arm, 1, kept_run(&longer, &arm, 1), false).unwrap().kept,
+            "another config is retrained"
+        );
         std::fs::remove_file(first.dir.join(FINISHED)).unwrap();
-        assert!(!train_and_evaluate(&longer, &arm, 1, false).unwrap().kept, "an unfinished run is retrained");
+        assert!(
+            !train_and_evaluate(&longer, &arm, 1, kept_run(&longer, &arm, 1), false).unwrap().kept,
+            "an unfinished run is retrained"
+        );
         let fresh = Plan { resume: false, ..longer };
         assert!(
-            !train_and_evaluate(&fresh, &arm, 1, false).unwrap().kept,
+            !train_and_evaluate(&fresh, &arm, 1, kept_run(&fresh, &arm, 1), false).unwrap().kept,
             "without resume, every run is trained"
         );
         std::fs::remove_dir_all(&dir).unwrap();
