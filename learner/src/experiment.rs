@@ -15,6 +15,7 @@
 
 use crate::critic_check::{self, CriticCheck};
 use crate::critic_slope::{self, CriticSlope};
+use crate::in_process::Report;
 use crate::maddpg::MaddpgConfig;
 use crate::report::baselines;
 use crate::run_log::{self, LogRow};
@@ -23,11 +24,12 @@ use crate::trainer::{RunDir, Trainer};
 use actor::behaviour::{self, Behaviour};
 use actor::eval::{play_episodes, EvalSummary};
 use actor::policy::PolicySpec;
+use actor::progress::Progress;
 use actor::world::EpisodeStats;
 use plotters::style::RGBColor;
 use proto::config::Config;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 mod page;
 
@@ -151,7 +153,7 @@ pub(crate) enum Role {
 pub(crate) struct Arm {
     pub(crate) name: String,
     pub(crate) role: Role,
-    /// One line: what differs from the best MADDPG.
+    /// One line: what differs from `maddpg`, the `--config` learner with the global critic.
     pub(crate) what: String,
     pub(crate) config: Config,
     pub(crate) colour: RGBColor,
@@ -330,6 +332,16 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
         .collect();
     let total = jobs.len();
     let to_train = jobs.iter().filter(|(_, _, kept)| kept.is_none()).count();
+    // One run at a time shows its own progress; several at once add their episodes to one
+    // count, which `report_training` shows.
+    let episodes_to_train: u64 = jobs
+        .iter()
+        .filter(|(_, _, kept)| kept.is_none())
+        .map(|&(a, seed, _)| run_of(plan, &arms[a], seed).0.run.episodes)
+        .sum();
+    let trained_episodes = AtomicU64::new(0);
+    let report = if plan.jobs <= 1 { Report::Own } else { Report::Into(&trained_episodes) };
+    let workers_done = AtomicBool::new(false);
     let queue = Mutex::new(jobs.into_iter());
     let finished: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());
     let started = std::time::Instant::now();
@@ -341,7 +353,7 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
                     loop {
                         let Some((a, seed, kept)) = queue.lock().expect("queue").next() else { return Ok(()) };
                         let arm = &shared[a];
-                        let run = train_and_evaluate(plan, arm, seed, kept, plan.jobs <= 1)?;
+                        let run = train_and_evaluate(plan, arm, seed, kept, report)?;
                         let summary = EvalSummary::of(&arm.name, plan.eval_seed, &run.episodes);
                         let kept = if run.kept { " (kept from an earlier experiment)" } else { "" };
                         let mut finished = finished.lock().expect("finished");
@@ -362,10 +374,13 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
                 })
             })
             .collect();
-        for worker in workers {
-            worker.join().expect("an experiment worker panicked")?;
+        if matches!(report, Report::Into(_)) && episodes_to_train > 0 {
+            scope.spawn(|| report_training(&trained_episodes, episodes_to_train, &workers_done));
         }
-        Ok(())
+        let results: Vec<_> = workers.into_iter().map(|w| w.join()).collect();
+        // Before any error or panic leaves: the scope waits for the reporter, which waits for this.
+        workers_done.store(true, Ordering::Relaxed);
+        results.into_iter().map(|r| r.expect("an experiment worker panicked")).collect()
     })?;
     let mut finished = finished.into_inner().expect("finished");
     finished.sort_by_key(|(a, run)| (*a, run.seed));
@@ -373,6 +388,16 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
         arms[a].runs.push(run);
     }
     Ok(())
+}
+
+/// Shows the episodes trained so far by all of the experiment's runs, until `done`.
+fn report_training(trained: &AtomicU64, total: u64, done: &AtomicBool) {
+    let mut progress = Progress::new("experiment: training", total, "episodes");
+    while !done.load(Ordering::Relaxed) {
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        progress.set(trained.load(Ordering::Relaxed), String::new);
+    }
+    progress.finish(trained.load(Ordering::Relaxed), "");
 }
 
 /// What a finished run leaves in its directory: its training time. Written last, so a run
@@ -387,7 +412,7 @@ fn train_and_evaluate(
     arm: &Arm,
     seed: u64,
     kept: Option<f64>,
-    show_progress: bool,
+    report: Report,
 ) -> anyhow::Result<Run> {
     let (config, run_dir) = run_of(plan, arm, seed);
     let (seconds, policy) = match kept {
@@ -399,7 +424,7 @@ fn train_and_evaluate(
             let started = std::time::Instant::now();
             let settings = LearnerSettings::from_config(&config)?;
             let mut trainer = Trainer::new(config.clone(), settings, &run_dir.0)?;
-            crate::in_process::train(&mut trainer, show_progress, &AtomicBool::new(false))?;
+            crate::in_process::train(&mut trainer, report, &AtomicBool::new(false))?;
             trainer.checkpoint()?;
             let policy = trainer.write_policy(false)?;
             let seconds = started.elapsed().as_secs_f64();
@@ -539,10 +564,10 @@ mod tests {
             jobs: 1,
             resume: true,
         };
-        let first = train_and_evaluate(&plan, &arm, 1, kept_run(&plan, &arm, 1), false).unwrap();
+        let first = train_and_evaluate(&plan, &arm, 1, kept_run(&plan, &arm, 1), Report::Quiet).unwrap();
         assert!(!first.kept);
         let policy = std::fs::read(first.dir.join("policy.bin")).unwrap();
-        let again = train_and_evaluate(&plan, &arm, 1, kept_run(&plan, &arm, 1), false).unwrap();
+        let again = train_and_evaluate(&plan, &arm, 1, kept_run(&plan, &arm, 1), Report::Quiet).unwrap();
         assert!(again.kept);
         assert_eq!(again.seconds, first.seconds);
         assert_eq!(std::fs::read(again.dir.join("policy.bin")).unwrap(), policy);
@@ -550,17 +575,17 @@ mod tests {
 
         let longer = Plan { episodes: Some(3), ..plan.clone() };
         assert!(
-            !train_and_evaluate(&longer, &arm, 1, kept_run(&longer, &arm, 1), false).unwrap().kept,
+            !train_and_evaluate(&longer, &arm, 1, kept_run(&longer, &arm, 1), Report::Quiet).unwrap().kept,
             "another config is retrained"
         );
         std::fs::remove_file(first.dir.join(FINISHED)).unwrap();
         assert!(
-            !train_and_evaluate(&longer, &arm, 1, kept_run(&longer, &arm, 1), false).unwrap().kept,
+            !train_and_evaluate(&longer, &arm, 1, kept_run(&longer, &arm, 1), Report::Quiet).unwrap().kept,
             "an unfinished run is retrained"
         );
         let fresh = Plan { resume: false, ..longer };
         assert!(
-            !train_and_evaluate(&fresh, &arm, 1, kept_run(&fresh, &arm, 1), false).unwrap().kept,
+            !train_and_evaluate(&fresh, &arm, 1, kept_run(&fresh, &arm, 1), Report::Quiet).unwrap().kept,
             "without resume, every run is trained"
         );
         std::fs::remove_dir_all(&dir).unwrap();

@@ -12,11 +12,27 @@ use actor::rng::{mix, Rng};
 use actor::rollout::Rollout;
 use actor::vec_env::VecEnv;
 use rand::SeedableRng;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 
+/// How a training run shows its progress.
+#[derive(Clone, Copy)]
+pub enum Report<'a> {
+    /// Not at all (tests, and runs inside another command's own report).
+    Quiet,
+    /// Its own bar on a terminal, or a periodic line with rate and ETA.
+    Own,
+    /// Adds the episodes it finishes to a count that its caller reports: `learner experiment`
+    /// trains several runs at once, and one line over all of them reads better than several
+    /// bars fighting over the terminal.
+    Into(&'a AtomicU64),
+}
+
 /// Trains until the configured number of episodes has finished, or `stop` is raised.
-pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> anyhow::Result<()> {
+pub fn train(trainer: &mut Trainer, report: Report, stop: &AtomicBool) -> anyhow::Result<()> {
+    // Episodes of a resumed run were reported by the run that played them; the demonstrations
+    // of a fresh one are episodes of its budget, so they count.
+    let mut reported = trainer.episodes();
     trainer.play_demonstrations()?;
     let config = trainer.config.clone();
     let scenario = Arc::new(config.scenario.clone());
@@ -30,7 +46,7 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
     let mut builder = BatchBuilder::new("in-process", &rollout);
     let mut labeller = Labeller::from_config(&config, rollout.envs(), mix(seed, 0x1a_be1))?;
     let target = config.run.episodes;
-    let mut progress = show_progress
+    let mut progress = matches!(report, Report::Own)
         .then(|| Progress::new("train (in-process)", target, "episodes").resumed_at(trainer.episodes()));
     let mut seq = 0u64;
     while !trainer.done() && !stop.load(Ordering::SeqCst) {
@@ -48,6 +64,13 @@ pub fn train(trainer: &mut Trainer, show_progress: bool, stop: &AtomicBool) -> a
         if let Some(p) = progress.as_mut() {
             p.set(trainer.episodes(), || status(trainer));
         }
+        if let Report::Into(count) = report {
+            // The last step can finish more episodes than the budget has left (every env ends
+            // its episode on the same step); the count is of the budget.
+            let now = trainer.episodes().min(target);
+            count.fetch_add(now.saturating_sub(reported), Ordering::Relaxed);
+            reported = reported.max(now);
+        }
     }
     if let Some(p) = progress.as_mut() {
         p.finish(trainer.episodes(), &status(trainer));
@@ -60,4 +83,29 @@ pub fn status(trainer: &Trainer) -> String {
     let (critic, actor) = trainer.losses();
     let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
     format!("rounds {} critic {} actor {}", trainer.rounds(), loss(critic), loss(actor))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::settings::LearnerSettings;
+    use proto::config::Config;
+
+    /// A run reporting into a shared count adds exactly its budget, demonstrations included,
+    /// although its last step finishes more episodes than the budget has left.
+    #[test]
+    fn a_run_reports_its_budget_of_episodes_into_a_shared_count() {
+        let toml = "[run]\nepisodes = 10\n[actor]\nenvs = 4\n[learner]\ndemonstration_episodes = 4\n\
+            [maddpg]\nwarmup_transitions = 100\nbatch_size = 32\nenv_steps_per_round = 10\n";
+        let config = Config::parse(toml).unwrap();
+        let settings = LearnerSettings::from_config(&config).unwrap();
+        let dir = std::env::temp_dir().join(format!("bodyguard-in-process-report-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut trainer = Trainer::new(config, settings, &dir).unwrap();
+        let count = AtomicU64::new(5);
+        train(&mut trainer, Report::Into(&count), &AtomicBool::new(false)).unwrap();
+        assert!(trainer.episodes() > 10, "4 envs end 12 episodes: {}", trainer.episodes());
+        assert_eq!(count.load(Ordering::Relaxed), 5 + 10);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -384,7 +384,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             let started = std::time::Instant::now();
             match network {
                 None => {
-                    in_process::train(&mut trainer, true, &stop)?;
+                    in_process::train(&mut trainer, in_process::Report::Own, &stop)?;
                     trainer.checkpoint()?;
                     trainer.write_policy(stop.load(Ordering::SeqCst))?;
                 }

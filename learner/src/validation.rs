@@ -210,7 +210,8 @@ mod tests {
         let settings = LearnerSettings::from_config(&config).unwrap();
         let dir = scratch("run");
         let mut trainer = Trainer::new(config, settings, &dir).unwrap();
-        crate::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
+        crate::in_process::train(&mut trainer, crate::in_process::Report::Quiet, &AtomicBool::new(false))
+            .unwrap();
         let delivered = trainer.write_policy(false).unwrap();
         let run = RunDir(dir.clone());
         assert_eq!(std::fs::read(&delivered).unwrap(), std::fs::read(run.validated_policy()).unwrap());

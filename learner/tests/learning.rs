@@ -47,7 +47,8 @@ fn trained_bodyguard_beats_the_random_policy() {
     let dir = std::env::temp_dir().join(format!("bodyguard-learning-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let mut trainer = Trainer::new(config.clone(), settings, &dir).unwrap();
-    learner::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
+    learner::in_process::train(&mut trainer, learner::in_process::Report::Quiet, &AtomicBool::new(false))
+        .unwrap();
     let policy = trainer.write_policy(false).unwrap();
 
     let episodes = 2000;
@@ -69,7 +70,8 @@ fn in_process_training_is_deterministic_for_a_seed() {
         let _ = std::fs::remove_dir_all(&dir);
         let settings = LearnerSettings { threads: 2, ..LearnerSettings::from_config(&config).unwrap() };
         let mut trainer = Trainer::new(config.clone(), settings, &dir).unwrap();
-        learner::in_process::train(&mut trainer, false, &AtomicBool::new(false)).unwrap();
+        learner::in_process::train(&mut trainer, learner::in_process::Report::Quiet, &AtomicBool::new(false))
+            .unwrap();
         assert!(trainer.rounds() > 100, "long enough to train: {} rounds", trainer.rounds());
         let bytes = std::fs::read(trainer.write_policy(false).unwrap()).unwrap();
         std::fs::remove_dir_all(&dir).ok();

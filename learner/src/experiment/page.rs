@@ -355,7 +355,7 @@ pub(crate) fn write(
     writeln!(out, "\n## Ablations\n")?;
     writeln!(
         out,
-        "Each row is the best MADDPG with one lever changed (turned off, or added), on the same training seeds; Δ is the row minus `maddpg`, \
+        "Each row is `maddpg` with one lever changed (turned off, or added), on the same training seeds; Δ is the row minus `maddpg`, \
          per evaluation episode paired by seed and episode (mean ± 95% CI): a lever earns its place when turning it off \
          raises the residual threat or lowers the return.\n"
     )?;
