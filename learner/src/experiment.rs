@@ -380,7 +380,7 @@ fn train_every_arm(plan: &Plan, arms: &mut [Arm]) -> anyhow::Result<()> {
         let results: Vec<_> = workers.into_iter().map(|w| w.join()).collect();
         // Before any error or panic leaves: the scope waits for the reporter, which waits for this.
         workers_done.store(true, Ordering::Relaxed);
-        results.into_iter().map(|r| r.expect("an experiment worker panicked")).collect()
+        results.into_iter().try_for_each(|r| r.expect("an experiment worker panicked"))
     })?;
     let mut finished = finished.into_inner().expect("finished");
     finished.sort_by_key(|(a, run)| (*a, run.seed));

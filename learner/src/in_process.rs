@@ -64,18 +64,23 @@ pub fn train(trainer: &mut Trainer, report: Report, stop: &AtomicBool) -> anyhow
         if let Some(p) = progress.as_mut() {
             p.set(trainer.episodes(), || status(trainer));
         }
-        if let Report::Into(count) = report {
-            // The last step can finish more episodes than the budget has left (every env ends
-            // its episode on the same step); the count is of the budget.
-            let now = trainer.episodes().min(target);
-            count.fetch_add(now.saturating_sub(reported), Ordering::Relaxed);
-            reported = reported.max(now);
-        }
+        add_episodes(report, trainer, &mut reported);
     }
     if let Some(p) = progress.as_mut() {
         p.finish(trainer.episodes(), &status(trainer));
     }
     Ok(())
+}
+
+/// With `Report::Into`, adds the episodes finished since `reported` to the shared count.
+fn add_episodes(report: Report, trainer: &Trainer, reported: &mut u64) {
+    if let Report::Into(count) = report {
+        // The last step can finish more episodes than the budget has left (several envs can end
+        // an episode on the same step); the count is of the budget.
+        let now = trainer.episodes().min(trainer.config.run.episodes);
+        count.fetch_add(now.saturating_sub(*reported), Ordering::Relaxed);
+        *reported = (*reported).max(now);
+    }
 }
 
 /// The progress line's tail: rounds and the latest losses.
@@ -91,21 +96,30 @@ mod tests {
     use crate::settings::LearnerSettings;
     use proto::config::Config;
 
-    /// A run reporting into a shared count adds exactly its budget, demonstrations included,
-    /// although its last step finishes more episodes than the budget has left.
-    #[test]
-    fn a_run_reports_its_budget_of_episodes_into_a_shared_count() {
-        let toml = "[run]\nepisodes = 10\n[actor]\nenvs = 4\n[learner]\ndemonstration_episodes = 4\n\
-            [maddpg]\nwarmup_transitions = 100\nbatch_size = 32\nenv_steps_per_round = 10\n";
-        let config = Config::parse(toml).unwrap();
+    /// Trains `episodes` with `demonstrations` first, in 4 envs, adding to a count at 5.
+    fn reported(episodes: u64, demonstrations: u64) -> (u64, u64) {
+        let toml = format!(
+            "[run]\nepisodes = {episodes}\n[actor]\nenvs = 4\n[learner]\ndemonstration_episodes = {demonstrations}\n\
+             [maddpg]\nwarmup_transitions = 100\nbatch_size = 32\nenv_steps_per_round = 10\n"
+        );
+        let config = Config::parse(&toml).unwrap();
         let settings = LearnerSettings::from_config(&config).unwrap();
-        let dir = std::env::temp_dir().join(format!("bodyguard-in-process-report-{}", std::process::id()));
+        let dir = std::env::temp_dir()
+            .join(format!("bodyguard-in-process-report-{episodes}-{demonstrations}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut trainer = Trainer::new(config, settings, &dir).unwrap();
         let count = AtomicU64::new(5);
         train(&mut trainer, Report::Into(&count), &AtomicBool::new(false)).unwrap();
-        assert!(trainer.episodes() > 10, "4 envs end 12 episodes: {}", trainer.episodes());
-        assert_eq!(count.load(Ordering::Relaxed), 5 + 10);
         let _ = std::fs::remove_dir_all(&dir);
+        (trainer.episodes(), count.load(Ordering::Relaxed))
+    }
+
+    /// A run reporting into a shared count adds exactly its budget, demonstrations included,
+    /// although its last step finishes more episodes than the budget has left.
+    #[test]
+    fn a_run_reports_its_budget_of_episodes_into_a_shared_count() {
+        let (played, count) = reported(10, 4);
+        assert!(played > 10, "4 envs end more than the budget: {played}");
+        assert_eq!(count, 5 + 10);
     }
 }
