@@ -18,7 +18,7 @@ use std::sync::Arc;
 /// How a training run shows its progress.
 #[derive(Clone, Copy)]
 pub enum Report<'a> {
-    /// Not at all (tests, and runs inside another command's own report).
+    /// Not at all (tests).
     Quiet,
     /// Its own bar on a terminal, or a periodic line with rate and ETA.
     Own,
@@ -96,30 +96,22 @@ mod tests {
     use crate::settings::LearnerSettings;
     use proto::config::Config;
 
-    /// Trains `episodes` with `demonstrations` first, in 4 envs, adding to a count at 5.
-    fn reported(episodes: u64, demonstrations: u64) -> (u64, u64) {
-        let toml = format!(
-            "[run]\nepisodes = {episodes}\n[actor]\nenvs = 4\n[learner]\ndemonstration_episodes = {demonstrations}\n\
-             [maddpg]\nwarmup_transitions = 100\nbatch_size = 32\nenv_steps_per_round = 10\n"
-        );
-        let config = Config::parse(&toml).unwrap();
+    /// A run reporting into a shared count adds exactly its budget, demonstrations included,
+    /// although its last step finishes more episodes than the budget has left.
+    #[test]
+    fn a_run_reports_its_budget_of_episodes_into_a_shared_count() {
+        let toml = "[run]\nepisodes = 10\n[actor]\nenvs = 4\n[learner]\ndemonstration_episodes = 4\n\
+            [maddpg]\nwarmup_transitions = 100\nbatch_size = 32\nenv_steps_per_round = 10\n";
+        let config = Config::parse(toml).unwrap();
         let settings = LearnerSettings::from_config(&config).unwrap();
-        let dir = std::env::temp_dir()
-            .join(format!("bodyguard-in-process-report-{episodes}-{demonstrations}-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("bodyguard-in-process-report-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let mut trainer = Trainer::new(config, settings, &dir).unwrap();
         let count = AtomicU64::new(5);
         train(&mut trainer, Report::Into(&count), &AtomicBool::new(false)).unwrap();
         let _ = std::fs::remove_dir_all(&dir);
-        (trainer.episodes(), count.load(Ordering::Relaxed))
-    }
-
-    /// A run reporting into a shared count adds exactly its budget, demonstrations included,
-    /// although its last step finishes more episodes than the budget has left.
-    #[test]
-    fn a_run_reports_its_budget_of_episodes_into_a_shared_count() {
-        let (played, count) = reported(10, 4);
+        let played = trainer.episodes();
         assert!(played > 10, "4 envs end more than the budget: {played}");
-        assert_eq!(count, 5 + 10);
+        assert_eq!(count.load(Ordering::Relaxed), 5 + 10);
     }
 }
