@@ -136,6 +136,8 @@ fn additions() -> Vec<(&'static str, &'static str, toml::Value)> {
         ("learning-rate decay", "lr_decay_rounds", toml::Value::Integer(2240)),
         ("twin critics", "twin_critics", toml::Value::Boolean(true)),
         ("blocking credit", "train_blocking_weight", toml::Value::Float(1.0)),
+        // Schaul et al.'s α, with `prioritised_replay_beta`'s default (their β's start, 0.4).
+        ("prioritised replay", "prioritised_replay_alpha", toml::Value::Float(0.6)),
         ("cloning symmetries", "cloning_symmetries", toml::Value::Boolean(true)),
     ]
 }

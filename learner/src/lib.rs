@@ -20,6 +20,7 @@ pub mod maddpg;
 pub mod network;
 pub mod planner_distil;
 pub mod planner_dump;
+pub mod priority;
 pub mod replay;
 pub mod report;
 pub mod roster;

@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use std::time::{Duration, Instant};
 use tch::{Device, Kind, Tensor};
 
+use crate::priority::Priorities;
 use crate::replay::{Batch, ReplayBuffer};
 use blocking::ThreatGeometry;
 use crowd::CrowdView;
@@ -172,6 +173,17 @@ pub struct MaddpgConfig {
     /// off-policy error. Each step's reward is split and reweighted as the one step's is.
     /// (default: 1, the reference's one-step target)
     pub n_step: usize,
+    /// Prioritised replay's α (Schaul et al. 2016, proportional): minibatches draw each
+    /// transition in proportion to `(|TD error| + ε)^α`, its error at its last draw (the mean
+    /// over the agents' critics), new ones at the largest priority so far; 0 draws uniformly,
+    /// as the reference does. The threat term is rare and small, so a uniform minibatch holds
+    /// few of the steps where the critic is most wrong about it. Not with the deep-sets critic;
+    /// a resumed run restarts every priority at the largest (`priority.rs`). (default: 0)
+    pub prioritised_replay_alpha: f64,
+    /// Prioritised replay's β: the critic loss weighs each sample by `(len · P(i))^−β`, the
+    /// largest in the minibatch 1, undoing the draw's bias in full at 1. (default: 0.4,
+    /// Schaul et al.'s start)
+    pub prioritised_replay_beta: f64,
     /// Weight of each bodyguard's own share of the protection in the reward it trains on: how
     /// much higher the residual threat would be without its disc (`blocking.rs`, a difference
     /// reward), added to its own term. The team threat is mostly what bystanders do on their
@@ -266,6 +278,8 @@ impl Default for MaddpgConfig {
             train_ring_weight: 1.0,
             twin_critics: false,
             n_step: 1,
+            prioritised_replay_alpha: 0.0,
+            prioritised_replay_beta: 0.4,
             train_blocking_weight: 0.0,
             train_smoothing: 0.0,
             lr_decay_rounds: 0,
@@ -338,6 +352,16 @@ impl MaddpgConfig {
             self.critic_architecture == CriticArchitecture::Mlp
                 || !(self.twin_critics || self.cloning_q_filter),
             "maddpg.critic_architecture = \"deep-sets\" has no twin critics and no Q-filter yet"
+        );
+        for (key, v) in [
+            ("prioritised_replay_alpha", self.prioritised_replay_alpha),
+            ("prioritised_replay_beta", self.prioritised_replay_beta),
+        ] {
+            ensure!((0.0..=1.0).contains(&v), "maddpg.{key} must be in [0, 1], got {v}");
+        }
+        ensure!(
+            self.critic_architecture == CriticArchitecture::Mlp || self.prioritised_replay_alpha == 0.0,
+            "maddpg.critic_architecture = \"deep-sets\" has no prioritised replay yet"
         );
         ensure!(
             self.critic_action == CriticAction::Whole || !self.cloning_q_filter,
@@ -440,6 +464,8 @@ pub struct Maddpg {
     pub(crate) rounds: u64,
     /// Batch slices of the stack (see `Stacking`); `None` picks them from the thread count.
     pub(crate) slices: Option<i64>,
+    /// With `prioritised_replay_alpha`: made at the first round, for the replay it is given.
+    priorities: Option<Priorities>,
     pub timings: Timings,
 }
 
@@ -494,6 +520,7 @@ impl Maddpg {
             twin,
             rounds: 0,
             slices: None,
+            priorities: None,
             timings: Timings::default(),
         })
     }
@@ -537,12 +564,15 @@ impl Maddpg {
         demonstrations: Option<&ReplayBuffer>,
     ) -> anyhow::Result<RoundStats> {
         let start = Instant::now();
-        let batch = replay.sample_n_step(
-            self.hp.batch_size,
-            self.hp.n_step,
-            &mut self.stream("learner/replay"),
-            self.device,
-        )?;
+        let (n, size, device, mut rng) =
+            (self.hp.n_step, self.hp.batch_size, self.device, self.stream("learner/replay"));
+        let (batch, draw) = match self.prioritised(replay)? {
+            Some(priorities) => {
+                let draw = priorities.draw(size, replay.len(), &mut rng)?;
+                (replay.batch_at(draw.rows.clone(), n, device)?, Some(draw))
+            }
+            None => (replay.sample_n_step(size, n, &mut rng, device)?, None),
+        };
         let demo = match demonstrations.filter(|d| !d.is_empty() && self.cloning_weight() > 0.0) {
             Some(d) => Some(d.sample(
                 self.hp.cloning_batch_size,
@@ -552,9 +582,28 @@ impl Maddpg {
             None => None,
         };
         let sample = start.elapsed();
-        let stats = self.update(&batch, demo.as_ref());
+        let weights = draw.as_ref().map(|d| Tensor::from_slice(&d.weights).to_device(self.device));
+        let (stats, td_abs) = self.update_weighted(&batch, demo.as_ref(), weights.as_ref());
+        if let (Some(priorities), Some(draw)) = (self.priorities.as_mut(), draw) {
+            priorities.update(&draw.rows, &Vec::<f32>::try_from(td_abs.to_device(Device::Cpu))?);
+        }
         self.timings.sample = sample;
         Ok(stats)
+    }
+
+    /// The priorities over `replay`'s slots, brought up to what it holds, with
+    /// `prioritised_replay_alpha`; `None` samples uniformly.
+    fn prioritised(&mut self, replay: &ReplayBuffer) -> anyhow::Result<Option<&Priorities>> {
+        if self.hp.prioritised_replay_alpha == 0.0 {
+            return Ok(None);
+        }
+        if self.priorities.as_ref().is_none_or(|p| p.capacity() != replay.capacity()) {
+            let (alpha, beta) = (self.hp.prioritised_replay_alpha, self.hp.prioritised_replay_beta);
+            self.priorities = Some(Priorities::new(replay.capacity(), alpha, beta)?);
+        }
+        let priorities = self.priorities.as_mut().expect("made above");
+        priorities.follow(replay);
+        Ok(Some(priorities))
     }
 
     /// `cloning_pretrain_rounds` steps of the actors on cloning alone, each on a fresh
@@ -584,6 +633,17 @@ impl Maddpg {
 
     /// Updates every agent on `batch` (and cloning on `demo`), with the round's Gumbel noise.
     pub fn update(&mut self, batch: &Batch, demo: Option<&Batch>) -> RoundStats {
+        self.update_weighted(batch, demo, None).0
+    }
+
+    /// `update`, each sample's critic loss weighted by `weights` (`[B]`; none: all 1). Also
+    /// returns each sample's |TD error| (`[B]`, the mean over agents), what priorities need.
+    fn update_weighted(
+        &mut self,
+        batch: &Batch,
+        demo: Option<&Batch>,
+        weights: Option<&Tensor>,
+    ) -> (RoundStats, Tensor) {
         let start = Instant::now();
         let n = 2 * self.agents * self.act_dim * batch.obs.size()[0] as usize;
         let mut rng = self.stream("learner/gumbel");
@@ -592,20 +652,21 @@ impl Maddpg {
         let uniforms: Vec<f32> =
             (0..n).map(|_| ((rng.next_u64() >> 41) as f32 + 0.5) * (1.0 / (1u64 << 23) as f32)).collect();
         let noise = start.elapsed();
-        let stats = tch::no_grad(|| self.update_with_noise(batch, demo, &uniforms));
+        let stats = tch::no_grad(|| self.update_with_noise(batch, demo, weights, &uniforms));
         self.timings.noise = noise;
         stats
     }
 
     /// The round proper. `uniforms` holds `2 × agents × act_dim × batch` values in (0, 1) for
     /// the Gumbel noise `−ln(−ln u)`, `[agent][action][sample]`: first the target actions', then
-    /// the actors' own.
+    /// the actors' own. `weights` and the result's second part are `update_weighted`'s.
     pub(crate) fn update_with_noise(
         &mut self,
         batch: &Batch,
         demo: Option<&Batch>,
+        weights: Option<&Tensor>,
         uniforms: &[f32],
-    ) -> RoundStats {
+    ) -> (RoundStats, Tensor) {
         let hp = self.hp.clone();
         let lr = self.learning_rate();
         for nets in
@@ -665,18 +726,29 @@ impl Maddpg {
         let y = reward + discount * next_q;
         timings.critic_target = lap();
 
-        // Critic: minimise mean((Q_i(o, a_1..a_N) − y_i)²), a_j the batch's actions.
+        // Critic: minimise mean(w·(Q_i(o, a_1..a_N) − y_i)²), a_j the batch's actions, w the
+        // prioritised draw's importance weights (1 for a uniform one).
+        let scale = 2.0 / b as f64;
+        let scale = match weights {
+            Some(w) => st.per_agent(&w.view([b, 1, 1]).expand([b, a, 1], false)) * scale,
+            None => Tensor::from(scale).to_device(self.device),
+        };
         let critic_inputs =
             || vec![view.input(&st, Some(&batch.obs), &obs), view.input(&st, Some(&team_act), &act)];
         let (q, grads) = match &self.crowd {
             Some(crowd) => crowd.fit(&self.critics.views, (&batch.obs, &team_act), &y),
             None => {
                 let pass = forward(&self.critics.views, critic_inputs(), &st);
-                let d_q = (&pass.out - &y) * (2.0 / b as f64);
+                let d_q = (&pass.out - &y) * &scale;
                 (pass.out.shallow_clone(), backward(&self.critics.views, &pass, d_q, &st, true, None).0)
             }
         };
         let td = &q - &y;
+        let td_abs = st.sample_major(&td.sum_dim_intlist(&[1i64][..], true, Kind::Float)).abs().mean_dim(
+            &[1i64, 2][..],
+            false,
+            Kind::Float,
+        );
         // Summed over heads: the loss of each head, and Q itself, is the sum of its terms'.
         let heads = q.size()[1] as f64;
         let critic_loss = st.agent_mean(&td.square()) * heads;
@@ -685,8 +757,7 @@ impl Maddpg {
         self.critics.apply(&grads, hp.grad_clip);
         if let Some(twin) = &mut self.twin {
             let pass = forward(&twin.views, critic_inputs(), &st);
-            let (grads, _) =
-                backward(&twin.views, &pass, (&pass.out - &y) * (2.0 / b as f64), &st, true, None);
+            let (grads, _) = backward(&twin.views, &pass, (&pass.out - &y) * &scale, &st, true, None);
             twin.apply(&grads, hp.grad_clip);
         }
         timings.critic_step = lap();
@@ -743,11 +814,12 @@ impl Maddpg {
         let stats = Tensor::stack(&[critic_loss, actor_loss, q_mean], 0).to_device(Device::Cpu);
         let stats = Vec::<f32>::try_from(stats.flatten(0, -1)).expect("f32 stats");
         let n = self.agents;
-        RoundStats {
+        let stats = RoundStats {
             critic_loss: stats[..n].to_vec(),
             actor_loss: stats[n..2 * n].to_vec(),
             q_mean: stats[2 * n..].to_vec(),
-        }
+        };
+        (stats, td_abs)
     }
 
     /// One actor step along slopes of the return measured in the world (`slope_follow`):

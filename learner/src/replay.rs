@@ -216,8 +216,18 @@ impl ReplayBuffer {
     ) -> anyhow::Result<Batch> {
         ensure!(self.len > 0, "cannot sample from an empty replay buffer");
         ensure!(batch_size > 0, "cannot sample a batch of 0");
+        let rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..self.len)).collect();
+        self.batch_at(rows, n, device)
+    }
+
+    /// The transitions in slots `rows` (each below `len`), with the `n − 1` steps after each
+    /// as `sample_n_step` gives them: how a sampler other than the uniform one (`priority`)
+    /// reads its draw.
+    pub fn batch_at(&self, mut rows: Vec<usize>, n: usize, device: Device) -> anyhow::Result<Batch> {
+        ensure!(!rows.is_empty(), "cannot sample a batch of 0");
         ensure!(n > 0, "an n-step sample needs n ≥ 1");
-        let mut rows: Vec<usize> = (0..batch_size).map(|_| rng.random_range(0..self.len)).collect();
+        ensure!(rows.iter().all(|&r| r < self.len), "a sampled slot is beyond the {} held", self.len);
+        let batch_size = rows.len();
         let (b, a) = (batch_size as i64, self.agents as i64);
         let (o, u) = (self.obs_dim as i64, self.act_dim as i64);
         let step = |rows: &[usize], obs: Tensor| Batch {

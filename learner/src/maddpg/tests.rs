@@ -233,7 +233,7 @@ fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool, c
     for round in 0..4 {
         let batch = random_batch(b, &scenario, 100 + round);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 200 + round);
-        tch::no_grad(|| learner.update_with_noise(&batch, None, &noise));
+        let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
         naive_round(&mut agents, &batch, &noise, &hp, advice_at);
     }
     let initial = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
@@ -533,7 +533,7 @@ fn shared_matches_naive(critic: CriticKind, slices: i64) {
     for round in 0..4 {
         let batch = random_batch(b, &scenario, 300 + round);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 400 + round);
-        tch::no_grad(|| learner.update_with_noise(&batch, None, &noise));
+        let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
         naive_shared_round(&mut naive, &batch, &noise, &hp, &scenario.reward);
     }
     for i in 0..scenario.bodyguards as i64 {
@@ -917,4 +917,57 @@ fn sample_major_is_the_inverse_of_per_agent() {
             Vec::<f32>::try_from(team.flatten(0, -1)).unwrap()
         );
     }
+}
+
+/// Prioritised replay's importance weights scale each sample's critic loss: all 1 is the
+/// uniform update to the bit, all 0 leaves the critic where it was (Adam steps by m/√v = 0).
+#[test]
+fn importance_weights_scale_each_samples_critic_loss() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig::default();
+    let b = 32;
+    let batch = random_batch(b, &scenario, 3);
+    let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 4);
+    let critic_after = |weights: Option<Tensor>| {
+        let mut learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
+        let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, weights.as_ref(), &noise));
+        unstack(&learner, 0).critic
+    };
+    let before = unstack(&Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap(), 0).critic;
+    let ones = Tensor::ones([b as i64], (Kind::Float, Device::Cpu));
+    assert_eq!(max_difference(&critic_after(Some(ones.shallow_clone())), &critic_after(None)), 0.0);
+    assert_eq!(max_difference(&critic_after(Some(ones.zeros_like())), &before), 0.0);
+    assert!(max_difference(&critic_after(None), &before) > 0.0);
+}
+
+/// With `prioritised_replay_alpha`, rounds come to draw the one transition whose reward the
+/// critic cannot yet explain far more often than the uniform 1 in 256.
+#[test]
+fn prioritised_rounds_draw_the_transition_the_critic_is_most_wrong_about() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { batch_size: 64, prioritised_replay_alpha: 1.0, ..MaddpgConfig::default() };
+    let mut learner = Maddpg::new(&hp, &scenario, 2, Device::Cpu).unwrap();
+    let (a, o, u) = (scenario.bodyguards, scenario.obs_dim(), scenario.act_dim());
+    let mut replay = ReplayBuffer::new(256, a, o, u).unwrap();
+    let mut rng = Xoshiro256PlusPlus::seed_from_u64(9);
+    let mut act = vec![0.0; a * u];
+    for i in 0..a {
+        act[i * u] = 1.0;
+        act[i * u + MOVE_CHOICES] = 1.0;
+    }
+    let outlier = 100;
+    for slot in 0..256 {
+        let obs: Vec<f32> = (0..a * o).map(|_| rng.random_range(-0.1..0.1)).collect();
+        let reward = if slot == outlier { -50.0 } else { 0.0 };
+        replay.insert(&obs, &act, &vec![reward; a], &obs, false).unwrap();
+    }
+    for _ in 0..20 {
+        learner.round(&replay).unwrap();
+    }
+    let priorities = learner.priorities.as_ref().expect("made by the first round");
+    let draw = priorities.draw(10_000, replay.len(), &mut rng).unwrap();
+    let share = draw.rows.iter().filter(|&&r| r == outlier).count() as f64 / 10_000.0;
+    assert!(share > 0.05, "the outlier is drawn {share} of the time");
+    let outlier_weight = draw.weights[draw.rows.iter().position(|&r| r == outlier).unwrap()];
+    assert!(outlier_weight < 1.0, "the most drawn sample must weigh least, got {outlier_weight}");
 }
