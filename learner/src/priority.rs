@@ -6,6 +6,8 @@
 //! checkpoint writes), and this follows it by its insert counter, giving every transition
 //! inserted since the last draw the largest priority seen (so each is drawn soon at least
 //! once). Priorities are not checkpointed: a resumed run starts them all at that largest one.
+//! The tree takes 16 bytes per slot of the capacity rounded up to a power of two (16 MiB for
+//! the default million).
 
 use anyhow::ensure;
 use rand::Rng as _;
