@@ -64,23 +64,18 @@ pub fn train(trainer: &mut Trainer, report: Report, stop: &AtomicBool) -> anyhow
         if let Some(p) = progress.as_mut() {
             p.set(trainer.episodes(), || status(trainer));
         }
-        add_episodes(report, trainer, &mut reported);
+        if let Report::Into(count) = report {
+            // The last step can finish more episodes than the budget has left (several envs
+            // can end an episode on the same step); the count is of the budget.
+            let now = trainer.episodes().min(target);
+            count.fetch_add(now.saturating_sub(reported), Ordering::Relaxed);
+            reported = reported.max(now);
+        }
     }
     if let Some(p) = progress.as_mut() {
         p.finish(trainer.episodes(), &status(trainer));
     }
     Ok(())
-}
-
-/// With `Report::Into`, adds the episodes finished since `reported` to the shared count.
-fn add_episodes(report: Report, trainer: &Trainer, reported: &mut u64) {
-    if let Report::Into(count) = report {
-        // The last step can finish more episodes than the budget has left (several envs can end
-        // an episode on the same step); the count is of the budget.
-        let now = trainer.episodes().min(trainer.config.run.episodes);
-        count.fetch_add(now.saturating_sub(*reported), Ordering::Relaxed);
-        *reported = (*reported).max(now);
-    }
 }
 
 /// The progress line's tail: rounds and the latest losses.
