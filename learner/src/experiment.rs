@@ -142,6 +142,17 @@ fn additions() -> Vec<(&'static str, &'static str, toml::Value)> {
     ]
 }
 
+/// A switch of the config, for the additions that are not `[maddpg]` keys.
+type Switch = fn(&mut Config) -> &mut bool;
+
+/// The additions that are the actors', not the learner's: what they see and how they read it.
+const SEEN_ADDITIONS: [(&str, &str, Switch); 2] = [
+    ("the goal frame", "[policy] goal_frame", |c| &mut c.policy.goal_frame),
+    ("closing speeds", "[scenario.observation] closing_speeds", |c| {
+        &mut c.scenario.observation.closing_speeds
+    }),
+];
+
 /// What an arm is, for the page's sections.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Role {
@@ -312,6 +323,19 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
                 config,
                 RGBColor(127, 127, 127),
             ));
+        }
+        for (lever, key, flag) in SEEN_ADDITIONS {
+            let mut config = with_critic(base, "global");
+            if !std::mem::replace(flag(&mut config), true) {
+                let what = format!("`{key} = true` added");
+                arms.push(arm(
+                    &format!("maddpg with {lever}"),
+                    Role::Ablation,
+                    &what,
+                    config,
+                    RGBColor(127, 127, 127),
+                ));
+            }
         }
     }
     // Every arm must be trainable before the first of an hour's runs starts, not at its own.

@@ -32,8 +32,8 @@ use crate::priority::Priorities;
 use crate::replay::{Batch, ReplayBuffer};
 use blocking::ThreatGeometry;
 use crowd::CrowdView;
-use stack::{backward, forward, Input, Layout, Nets, Stacking};
-use symmetry::Symmetries;
+use stack::{backward, forward, Input, Layout, Nets, Pass, Stacking};
+use symmetry::{Symmetries, TurnedFrame};
 
 mod blocking;
 mod crowd;
@@ -99,6 +99,10 @@ pub struct MaddpgConfig {
     /// Not a `[maddpg]` key either: it is `[policy] residual`, which actors share. (default: false)
     #[serde(skip)]
     pub residual: bool,
+    /// Actors in the goal frame (`actor::policy::frame`). Not a `[maddpg]` key: it is `[policy]
+    /// goal_frame`, which actors share. (default: false)
+    #[serde(skip)]
+    pub goal_frame: bool,
     /// Critic hidden widths. (default: [64, 64])
     pub critic_hidden: Vec<usize>,
     /// "mlp" (the reference's) or "deep-sets": the crowd read as a set, each bystander through
@@ -257,6 +261,7 @@ impl Default for MaddpgConfig {
             critic: CriticKind::Global,
             actor_hidden: vec![64, 64],
             residual: false,
+            goal_frame: false,
             critic_hidden: vec![64, 64],
             critic_architecture: CriticArchitecture::Mlp,
             critic_action: CriticAction::Whole,
@@ -305,6 +310,7 @@ impl MaddpgConfig {
             .map_err(|e: toml::de::Error| anyhow!("[maddpg]: {}", e.message().trim().replace('\n', " ")))?;
         hp.actor_hidden = config.policy.hidden.clone();
         hp.residual = config.policy.residual;
+        hp.goal_frame = config.policy.goal_frame;
         hp.validate()?;
         Ok(hp)
     }
@@ -434,6 +440,14 @@ pub struct Timings {
     pub target_update: Duration,
 }
 
+/// An actor stack's forward pass and its logits in the world's frame (`Maddpg::actor_forward`).
+struct ActorPass {
+    pass: Pass,
+    logits: Tensor,
+    /// With `goal_frame`: each sample's symmetry, `[S·A, B/S]`.
+    turns: Option<Tensor>,
+}
+
 /// Every agent's actor and critic, their targets and optimisers. The round's random draws
 /// (minibatch indices, Gumbel noise) come from streams seeded by `(seed, round)`, so the round
 /// counter is the whole random state a checkpoint needs.
@@ -454,6 +468,8 @@ pub struct Maddpg {
     symmetries: Option<Symmetries>,
     /// With `residual`: the observation column of the advice the actors' movement adds to.
     advice_at: Option<i64>,
+    /// With `goal_frame`.
+    goal_frame: Option<TurnedFrame>,
     /// With `critic_architecture = "deep-sets"`: what its critics read.
     crowd: Option<CrowdView>,
     pub(crate) device: Device,
@@ -513,6 +529,7 @@ impl Maddpg {
             cloning_projection: cloning_projection(act_dim, hp.cloning_movement_weight, device),
             symmetries: hp.cloning_symmetries.then(|| Symmetries::new(scenario, device)),
             advice_at,
+            goal_frame: hp.goal_frame.then(|| TurnedFrame::new(scenario, device)),
             crowd,
             device,
             actors,
@@ -705,8 +722,7 @@ impl Maddpg {
         // target actions a'_j = gumbel_softmax(target_actor_j(o'_j)) (n-step: the discounted
         // rewards of the steps taken, and γ^k from the last one's o').
         let next_obs = st.per_agent(&last.next_obs);
-        let next_logits =
-            forward(&self.actors.target_views, vec![Input::Own(next_obs.shallow_clone())], &st).out;
+        let next_logits = self.actor_forward(&self.actors.target_views, &next_obs, &st).logits;
         let next_center = (hp.critic_action == CriticAction::Deviation)
             .then(|| self.plus_advice(self.softmax_groups(&next_logits, 1.0), &next_obs));
         let next_soft = self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0)));
@@ -765,8 +781,8 @@ impl Maddpg {
         // Actor: a_i = gumbel_softmax(actor_i(o_i)) (plus the advice, residual; a constant, so
         // the backward below is the same), the other agents' actions from the batch;
         // minimise −mean(Q_i(o, a_1..a_i..a_N)) + logits_l2·mean(logits_i²), on the updated critic.
-        let actor_pass = forward(&self.actors.views, vec![Input::Own(obs.shallow_clone())], &st);
-        let logits = &actor_pass.out;
+        let actor_pass = self.actor_forward(&self.actors.views, &obs, &st);
+        let logits = &actor_pass.logits;
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
         let own = self.critic_reads(soft_own.shallow_clone(), &obs, center.as_ref());
         let team = (&batch.obs, &team_act);
@@ -785,7 +801,7 @@ impl Maddpg {
         let actor_loss = -st.agent_mean(&q_own) * heads + hp.logits_l2 * st.agent_mean(&logits.square());
         let d_logits =
             self.gumbel_softmax_backward(&soft_own, &d_own) + logits * (2.0 * hp.logits_l2 / (b * u) as f64);
-        let (mut grads, _) = backward(&self.actors.views, &actor_pass, d_logits, &st, true, None);
+        let mut grads = self.actor_backward(&actor_pass, d_logits, &st);
         let mut cloning_loss = Tensor::zeros([a], (Kind::Float, self.device));
         if let Some(demo) = demo.filter(|_| self.cloning_weight() > 0.0) {
             let demo_st = Stacking::new(a, demo.obs.size()[0], self.device);
@@ -839,8 +855,8 @@ impl Maddpg {
         let st = Stacking::unsliced(a, n);
         let obs = st.per_agent(&obs.to_device(self.device));
         let slope = st.per_agent(&slope.to_device(self.device)) / measured.max(1) as f64;
-        let pass = forward(&self.actors.views, vec![Input::Own(obs)], &st);
-        let soft = self.softmax_groups(&pass.out, 1.0);
+        let pass = self.actor_forward(&self.actors.views, &obs, &st);
+        let soft = self.softmax_groups(&pass.logits, 1.0);
         let surrogate = -(&soft * &slope).sum(Kind::Float).double_value(&[]);
         let stay = soft.zeros_like();
         let _ = stay.narrow(1, MOVE_CHOICES as i64, 1).fill_(1.0);
@@ -849,7 +865,7 @@ impl Maddpg {
         let hold_loss = error.square().sum(Kind::Float).double_value(&[]) * hold / samples;
         let d_soft = -slope + self.cloning_projection.transpose(0, 1).matmul(&error) * (2.0 * hold / samples);
         let d_logits = self.softmax_backward(&soft, &d_soft, 1.0);
-        let (grads, _) = backward(&self.actors.views, &pass, d_logits, &st, true, None);
+        let grads = self.actor_backward(&pass, d_logits, &st);
         self.actors.adam.lr = lr;
         self.actors.apply(&grads, self.hp.grad_clip);
         (surrogate, hold_loss)
@@ -886,8 +902,8 @@ impl Maddpg {
             Some(advice) => &demonstrated - advice,
             None => demonstrated.shallow_clone(),
         };
-        let pass = forward(&self.actors.views, vec![Input::Own(obs.shallow_clone())], st);
-        let soft = self.softmax_groups(&pass.out, 1.0);
+        let pass = self.actor_forward(&self.actors.views, &obs, st);
+        let soft = self.softmax_groups(&pass.logits, 1.0);
         let projection = &self.cloning_projection;
         let mut error = projection.matmul(&(&soft - target));
         if q_filter {
@@ -906,7 +922,7 @@ impl Maddpg {
         let loss = st.agent_mean(&error.square().sum_dim_intlist(&[1i64][..], true, Kind::Float)) * weight;
         let d_soft = projection.transpose(0, 1).matmul(&error) * (2.0 * weight / b as f64);
         let d_logits = self.softmax_backward(&soft, &d_soft, 1.0);
-        (backward(&self.actors.views, &pass, d_logits, st, true, None).0, loss)
+        (self.actor_backward(&pass, d_logits, st), loss)
     }
 
     /// The critics' inputs for `Q_i(o, a_1..own_i..a_N)`: the team's observations and actions
@@ -990,7 +1006,7 @@ impl Maddpg {
     /// agent's `obs` (stack layout), which the critics' action inputs are taken relative to.
     fn center(&self, obs: &Tensor, st: &Stacking) -> Option<Tensor> {
         (self.hp.critic_action == CriticAction::Deviation).then(|| {
-            let logits = forward(&self.actors.target_views, vec![Input::Own(obs.shallow_clone())], st).out;
+            let logits = self.actor_forward(&self.actors.target_views, obs, st).logits;
             self.plus_advice(self.softmax_groups(&logits, 1.0), obs)
         })
     }
@@ -1159,11 +1175,33 @@ impl Maddpg {
         Tensor::cat(&groups, 1) / temperature
     }
 
+    /// An actor stack's pass on `obs` (`[S·A, obs_dim, B/S]`, the online or the target
+    /// actors' `views`), with its logits in the world's frame: with `goal_frame`, the network
+    /// reads the turned observation and its logits are turned back.
+    fn actor_forward(&self, views: &[Tensor], obs: &Tensor, st: &Stacking) -> ActorPass {
+        let Some(frame) = &self.goal_frame else {
+            let pass = forward(views, vec![Input::Own(obs.shallow_clone())], st);
+            return ActorPass { logits: pass.out.shallow_clone(), pass, turns: None };
+        };
+        let turns = frame.symmetry(obs);
+        let pass = forward(views, vec![Input::Own(frame.turn(&turns, obs))], st);
+        ActorPass { logits: frame.logits_to_world(&turns, &pass.out), pass, turns: Some(turns) }
+    }
+
+    /// The online actors' parameter gradients from the gradient of `pass`'s world logits.
+    fn actor_backward(&self, pass: &ActorPass, d_logits: Tensor, st: &Stacking) -> Vec<Tensor> {
+        let d_out = match (&self.goal_frame, &pass.turns) {
+            (Some(frame), Some(turns)) => frame.gradient_to_frame(turns, &d_logits),
+            _ => d_logits,
+        };
+        backward(&self.actors.views, &pass.pass, d_out, st, true, None).0
+    }
+
     /// Every actor's logits for `obs` (`[B, A, obs_dim]`), `[B, A, act_dim]`, without noise.
     pub fn actor_logits(&self, obs: &Tensor) -> Tensor {
         let st = Stacking::unsliced(self.agents as i64, obs.size()[0]);
         let obs = st.per_agent(&obs.to_device(self.device));
-        tch::no_grad(|| forward(&self.actors.views, vec![Input::Own(obs)], &st).out.permute([2, 0, 1]))
+        tch::no_grad(|| self.actor_forward(&self.actors.views, &obs, &st).logits.permute([2, 0, 1]))
     }
 
     // --------------------------------------------------------------------------------------

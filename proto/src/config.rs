@@ -264,6 +264,12 @@ pub struct Observation {
     /// infer them from positions. (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub threat_features: bool,
+    /// Ours, not the paper's: also give each observed bystander's closing speed, how fast its
+    /// distance to the VIP shrinks, `−(b − v)·(v_b − v_v)/‖b − v‖` (1 per bystander, after the
+    /// threat features): the product of positions and velocities an MLP would otherwise have
+    /// to learn. (default: false)
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub closing_speeds: bool,
     /// Ours, not the paper's: also give each bodyguard the movement `shield` (the strongest
     /// hand-written team) would make in its place, as the force `(x, y)` in units of the
     /// largest, `|x| + |y| ≤ 1` (2 values, last). What `[policy] residual` adds to. (default: false)
@@ -273,7 +279,7 @@ pub struct Observation {
 
 impl Default for Observation {
     fn default() -> Self {
-        Self { nearest_bystanders: 10, threat_features: false, shield_advice: false }
+        Self { nearest_bystanders: 10, threat_features: false, closing_speeds: false, shield_advice: false }
     }
 }
 
@@ -326,11 +332,18 @@ pub struct PolicyShape {
     /// the network's alone. Needs `[scenario.observation] shield_advice`. (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub residual: bool,
+    /// Ours: the goal frame. The network reads each observation turned (or mirrored) by the one
+    /// of the square's eight symmetries that puts the VIP's goal direction between 0° and 45°,
+    /// and its movement is turned back: the VIP's frame, snapped to the turns that map the ±x,
+    /// ±y movement choices onto each other, so one network serves every orientation of a scene.
+    /// (default: false)
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub goal_frame: bool,
 }
 
 impl Default for PolicyShape {
     fn default() -> Self {
-        Self { hidden: vec![64, 64], residual: false }
+        Self { hidden: vec![64, 64], residual: false, goal_frame: false }
     }
 }
 
@@ -369,11 +382,13 @@ impl Scenario {
         let others = self.bodyguards.saturating_sub(1);
         let threat =
             if self.observation.threat_features { 2 * self.observation.nearest_bystanders } else { 0 };
+        let closing = if self.observation.closing_speeds { self.observation.nearest_bystanders } else { 0 };
         let advice = if self.observation.shield_advice { 2 } else { 0 };
         8 + 2 * others
             + 4 * self.observation.nearest_bystanders
             + others * self.bodyguard.dim_c
             + threat
+            + closing
             + advice
     }
 

@@ -2,8 +2,10 @@
 //! all envs at once as one matrix product per layer, then Gumbel-softmax exploration or the
 //! noiseless softmax of evaluation, separately over movement and utterance (SPEC §3.4). A
 //! residual policy (`[policy] residual`) then adds the observation's `shield_advice` to the
-//! movement.
+//! movement. With `[policy] goal_frame` each network reads its observation in the goal frame
+//! (`frame`) and its movement logits are turned back to the world's.
 
+use super::frame::GoalFrame;
 use super::scripted::write_movement;
 use super::{gumbel, softmax_in_place, Policy};
 use crate::rng::Rng;
@@ -37,6 +39,8 @@ pub struct MlpPolicy {
     act_dim: usize,
     /// With `[policy] residual`: where the observation holds the advice the movement adds to.
     advice_at: Option<usize>,
+    /// With `[policy] goal_frame`.
+    frame: Option<GoalFrame>,
     /// Per layer, the activations of one agent over all envs (`width × envs`), reused.
     activations: Vec<DMatrix<f32>>,
     logits: Vec<f32>,
@@ -59,6 +63,7 @@ impl MlpPolicy {
             obs_dim: scenario.obs_dim(),
             act_dim: scenario.act_dim(),
             advice_at,
+            frame: shape.goal_frame.then(|| GoalFrame::new(scenario)),
             activations: Vec::new(),
             logits: Vec::new(),
         };
@@ -111,7 +116,13 @@ impl MlpPolicy {
             let input = &mut self.activations[0];
             for e in 0..envs {
                 let at = (e * guards + agent) * self.obs_dim;
-                input.column_mut(e).copy_from_slice(&obs[at..at + self.obs_dim]);
+                let own = &obs[at..at + self.obs_dim];
+                match &self.frame {
+                    Some(frame) => {
+                        frame.turn(frame.symmetry_of(own), own, input.column_mut(e).as_mut_slice())
+                    }
+                    None => input.column_mut(e).copy_from_slice(own),
+                }
             }
             for (l, layer) in layers.iter().enumerate() {
                 let (before, after) = self.activations.split_at_mut(l + 1);
@@ -130,7 +141,12 @@ impl MlpPolicy {
             let out = self.activations.last().expect("at least one layer");
             for e in 0..envs {
                 let at = (e * guards + agent) * self.act_dim;
-                self.logits[at..at + self.act_dim].copy_from_slice(out.column(e).as_slice());
+                let logits = &mut self.logits[at..at + self.act_dim];
+                logits.copy_from_slice(out.column(e).as_slice());
+                if let Some(frame) = &self.frame {
+                    let own = &obs[(e * guards + agent) * self.obs_dim..][..self.obs_dim];
+                    frame.turn_back_logits(frame.symmetry_of(own), logits);
+                }
             }
         }
         &self.logits
@@ -272,6 +288,44 @@ mod tests {
             rollout.step(&mut Shield::default());
         }
         assert!(moved > 10.0, "shield hardly moved ({moved}): the test would prove nothing");
+    }
+
+    /// In the goal frame, a scene turned or mirrored as a whole gets the same movement turned
+    /// or mirrored alike: `logits(T·o)` at choice `T(c)` is `logits(o)` at `c`.
+    #[test]
+    fn a_goal_frame_policy_turns_with_its_scene() {
+        use crate::policy::frame::{self, GoalFrame};
+        let mut config = Config::default();
+        config.scenario.observation.shield_advice = true;
+        config.policy.goal_frame = true;
+        let s = &config.scenario;
+        let (obs_dim, act_dim) = (s.obs_dim(), s.act_dim());
+        let weights = random_weights(3, &[obs_dim, 32, act_dim], 4);
+        let mut policy = MlpPolicy::new(&weights, s, &config.policy, Exploration::Greedy).unwrap();
+        let mut rng = Rng::seed_from_u64(2);
+        let obs: Vec<f32> = (0..5 * 3 * obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let logits = policy.forward(&obs).to_vec();
+        let table = GoalFrame::new(s);
+        let mut plain = MlpPolicy::new(&weights, s, &PolicyShape::default(), Exploration::Greedy).unwrap();
+        assert_ne!(
+            plain.forward(&obs),
+            &logits[..],
+            "the frame changed nothing: the test would prove nothing"
+        );
+        for k in 0..frame::ORDER {
+            let mut turned = vec![0.0; obs.len()];
+            for (t, o) in turned.chunks_exact_mut(obs_dim).zip(obs.chunks_exact(obs_dim)) {
+                table.turn(k, o, t);
+            }
+            let turned_logits = policy.forward(&turned).to_vec();
+            let moves = frame::movement_map(k);
+            for (got, want) in turned_logits.chunks_exact(act_dim).zip(logits.chunks_exact(act_dim)) {
+                for c in 0..act_dim {
+                    let image = if c < MOVE_CHOICES { moves[c] } else { c };
+                    assert!((got[image] - want[c]).abs() < 1e-5, "symmetry {k}, choice {c}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! the chooser distilled from the planner (`distilled`).
 
 pub mod distilled;
+pub mod frame;
 pub mod mlp;
 pub mod planner;
 pub mod scripted;

@@ -518,6 +518,7 @@ impl World {
             dim_c: s.bodyguard.dim_c,
             crowd: &self.crowd,
             crowd_threat: &self.crowd_threat,
+            closing_speeds: s.observation.closing_speeds,
         };
         let dim = s.obs_dim();
         let advised = if s.observation.shield_advice { 2 } else { 0 };

@@ -12,12 +12,15 @@
 //! | … | the K bystanders nearest the VIP, nearest first: position − own, then velocity | 4·K [40] |
 //! | … | each other bodyguard's last utterance, in index order | dim_c·(N−1) [8] |
 //! | … | with `threat_features` only: per observed bystander, its threat level and 1 if a bodyguard blocks it | 2·K [0] |
+//! | … | with `closing_speeds` only: per observed bystander, how fast its distance to the VIP shrinks | K [0] |
 //! | … | with `shield_advice` only: `shield`'s movement in this bodyguard's place, `(x, y)` with `\|x\| + \|y\| ≤ 1` (written by `World`, not here; 0 for ghost bodyguards) | 2 [0] |
 
 use super::Vec2;
 
 /// Where "own position − VIP position" sits: the learner reads the ring term off it.
 pub const OWN_MINUS_VIP: usize = 2;
+/// Where "VIP goal − VIP position" sits: the goal frame (`policy::frame`) turns by it.
+pub const GOAL_MINUS_VIP: usize = 6;
 
 pub fn obs_dim(guards: usize, nearest: usize, dim_c: usize) -> usize {
     8 + 2 * (guards - 1) + 4 * nearest + dim_c * (guards - 1)
@@ -73,6 +76,21 @@ pub struct ObservationInputs<'a> {
     pub crowd: &'a [[f32; 4]],
     /// Per observed bystander `[threat level, blocked]`, when the scenario observes them; else empty.
     pub crowd_threat: &'a [[f32; 2]],
+    /// Whether the observation ends with each observed bystander's closing speed.
+    pub closing_speeds: bool,
+}
+
+/// How fast a bystander at `b` moving at `b_vel` closes on the VIP at `vip` moving at
+/// `vip_vel`: the rate its distance shrinks (0 where they touch centres).
+#[inline]
+pub fn closing_speed(b: Vec2, b_vel: Vec2, vip: Vec2, vip_vel: Vec2) -> f32 {
+    let (offset, relative) = (b - vip, b_vel - vip_vel);
+    let distance = offset.norm();
+    if distance > 0.0 {
+        -offset.dot(&relative) / distance
+    } else {
+        0.0
+    }
 }
 
 /// Fills `crowd` with the first `k` bystanders of `order`, as `ObservationInputs::crowd`.
@@ -121,14 +139,24 @@ pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
     }
 
     let dim_c = inputs.dim_c;
-    let (said, threat) = rest.split_at_mut(dim_c * others);
+    let (said, rest) = rest.split_at_mut(dim_c * others);
+    let (threat, closing) = rest.split_at_mut(2 * inputs.crowd_threat.len());
     let (said_before, said_after) = said.split_at_mut(dim_c * me);
     said_before.copy_from_slice(&inputs.utterances[..dim_c * me]);
     said_after.copy_from_slice(&inputs.utterances[dim_c * (me + 1)..]);
     for (slot, t) in threat.as_chunks_mut::<2>().0.iter_mut().zip(inputs.crowd_threat) {
         *slot = *t;
     }
-    debug_assert_eq!(threat.len(), 2 * inputs.crowd_threat.len(), "observation layout and obs_dim disagree");
+    if inputs.closing_speeds {
+        for (slot, b) in closing.iter_mut().zip(inputs.crowd) {
+            *slot = closing_speed(Vec2::new(b[0], b[1]), Vec2::new(b[2], b[3]), vip, vip_vel);
+        }
+    }
+    debug_assert_eq!(
+        closing.len(),
+        if inputs.closing_speeds { inputs.crowd.len() } else { 0 },
+        "observation layout and obs_dim disagree"
+    );
 }
 
 #[cfg(test)]
@@ -171,6 +199,7 @@ mod tests {
             dim_c: 4,
             crowd: &crowd,
             crowd_threat: &[],
+            closing_speeds: false,
         };
         let dim = obs_dim(3, 2, 4);
         assert_eq!(dim, 8 + 4 + 8 + 8);

@@ -339,3 +339,61 @@ fn threat_features_agree_with_the_threat_metric() {
     }
     assert!(threatened_steps > 10, "the case is exercised: {threatened_steps} steps with threat");
 }
+
+/// With `closing_speeds`, the observation's K values before the advice are the observed
+/// bystanders' closing speeds, nearest first, and a closing speed is what its name says: the
+/// rate the bystander's distance to the VIP shrank over the step that gave it its velocity.
+#[test]
+fn closing_speeds_are_the_rate_the_crowd_closes_on_the_vip() {
+    let mut config =
+        Config::parse("[scenario.observation]\nclosing_speeds = true\nshield_advice = true\n").unwrap();
+    config.scenario.observation.nearest_bystanders = 6;
+    let s = Arc::new(config.scenario);
+    let (dim, k) = (s.obs_dim(), s.observation.nearest_bystanders);
+    let mut world = World::new(Arc::clone(&s), true, 8);
+    let mut rng = Rng::seed_from_u64(3);
+    let (mut obs, mut rewards) = (vec![f32::NAN; s.bodyguards * dim], vec![0.0; s.bodyguards]);
+    let distances = |w: &World| -> Vec<f32> {
+        w.bystander_positions().iter().map(|&b| (b - w.vip_position()).norm()).collect()
+    };
+    let mut errors = Vec::new();
+    for _ in 0..200 {
+        let before = distances(&world);
+        let report = world.step(&random_actions(&mut rng, s.bodyguards * s.act_dim()), &mut rewards);
+        if report.ended() {
+            world.reset(rng.random());
+            continue;
+        }
+        world.observe(&mut obs);
+        let (vip, vip_vel) = (world.vip_position(), world.vip_velocity());
+        let closing: Vec<f32> = world
+            .bystander_positions()
+            .iter()
+            .zip(world.bystander_velocities())
+            .map(|(&b, &v)| observe::closing_speed(b, v, vip, vip_vel))
+            .collect();
+        for (i, (&was, &now)) in before.iter().zip(&distances(&world)).enumerate() {
+            errors.push(((was - now) / s.physics.dt - closing[i]).abs());
+        }
+        let mut nearest: Vec<usize> = (0..closing.len()).collect();
+        nearest.sort_by(|&a, &b| distances(&world)[a].total_cmp(&distances(&world)[b]));
+        for row in obs.chunks_exact(dim) {
+            let observed = &row[dim - 2 - k..dim - 2];
+            for (j, &b) in nearest.iter().take(k).enumerate() {
+                assert!(
+                    (observed[j] - closing[b]).abs() < 1e-5,
+                    "slot {j}: {} against {}",
+                    observed[j],
+                    closing[b]
+                );
+            }
+        }
+    }
+    // The distance is not linear in the step: a bystander passing close by at speed v changes
+    // its distance by about v²·dt/2d more than its closing speed says, so only most match well
+    // (seen: median 0.0015, 90th percentile 0.013, of closing speeds up to 1).
+    errors.sort_by(f32::total_cmp);
+    let at = |q: f64| errors[((errors.len() - 1) as f64 * q) as usize];
+    assert!(errors.len() > 1000);
+    assert!(at(0.5) < 0.005 && at(0.9) < 0.03, "median error {}, 90th percentile {}", at(0.5), at(0.9));
+}

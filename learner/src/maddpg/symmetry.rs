@@ -1,36 +1,27 @@
-//! The square's eight symmetries (quarter turns and reflections), acting on what the cloning
-//! term compares: a bodyguard's observation and a demonstrated action. `shield` decides from
-//! relative geometry only (no walls, no stores), so turning or mirroring a whole scene turns
-//! or mirrors its action the same way; and because the movement choices are ±x and ±y, each
-//! of these eight maps a soft one-hot action to another one exactly. A demonstration seen
-//! under all eight is eight demonstrations (`[maddpg] cloning_symmetries`).
+//! The square's eight symmetries (quarter turns and reflections) as tensors, for two uses:
 //!
-//! Every 2-vector of the observation (SPEC §3.3: velocities, positions and the goal, all
-//! relative) maps by the same signed permutation; the utterances and threat features are
-//! scalars that no symmetry changes.
+//! - the cloning term's spread (`[maddpg] cloning_symmetries`): `shield` decides from relative
+//!   geometry only (no walls, no stores), so turning or mirroring a whole scene turns or
+//!   mirrors its action the same way, and a demonstration seen under all eight is eight
+//!   demonstrations;
+//! - the goal frame (`[policy] goal_frame`): the actors read each observation turned by the
+//!   symmetry of its goal direction, and their movement logits are turned back.
+//!
+//! Every 2-vector of the observation maps by the same signed permutation, and each symmetry
+//! maps a soft one-hot movement onto another exactly. The tables are `actor::policy::frame`'s,
+//! which the actors' own `mlp` uses, so the learner's actors and the actors' agree.
 
 use crate::replay::Batch;
+use actor::policy::frame::{GoalFrame, ORDER};
+use actor::world::observe::GOAL_MINUS_VIP;
 use proto::config::{Scenario, MOVE_CHOICES};
 use tch::{Device, Kind, Tensor};
-
-/// How many symmetries the square has.
-const ORDER: usize = 8;
 
 /// The symmetries as right-multiplied matrices: `obs · O_k`, `act · A_k`.
 #[derive(Debug)]
 pub(crate) struct Symmetries {
     obs: Vec<Tensor>,
     act: Vec<Tensor>,
-}
-
-/// Symmetry `k` on a 2-vector: a quarter-turn count (`k mod 4`), then a mirror in x if `k ≥ 4`.
-fn map_vector(k: usize, [x, y]: [f32; 2]) -> [f32; 2] {
-    let turned = (0..k % 4).fold([x, y], |[x, y], _| [-y, x]);
-    if k >= 4 {
-        [-turned[0], turned[1]]
-    } else {
-        turned
-    }
 }
 
 /// `[n, n]` with `m[row, col]`, so that `v · m` maps each row vector `v`.
@@ -45,30 +36,16 @@ fn matrix(n: usize, entries: impl Iterator<Item = (usize, usize, f32)>, device: 
 impl Symmetries {
     pub(crate) fn new(scenario: &Scenario, device: Device) -> Symmetries {
         let (obs_dim, act_dim) = (scenario.obs_dim(), scenario.act_dim());
-        let others = scenario.bodyguards.saturating_sub(1);
-        // Own velocity, own − VIP, VIP velocity, goal − VIP, the others, then each bystander's
-        // position and velocity: every one a 2-vector, ahead of the scalars.
-        let pairs = 4 + others + 2 * scenario.observation.nearest_bystanders;
-        // Where each unit direction of the movement lives: +x, −x, +y, −y.
-        let slot = |[x, y]: [f32; 2]| match (x.round() as i32, y.round() as i32) {
-            (1, 0) => 1,
-            (-1, 0) => 2,
-            (0, 1) => 3,
-            _ => 4,
-        };
-        let units = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]];
+        let frame = GoalFrame::new(scenario);
         let (mut obs, mut act) = (Vec::new(), Vec::new());
         for k in 0..ORDER {
-            let (ex, ey) = (map_vector(k, [1.0, 0.0]), map_vector(k, [0.0, 1.0]));
-            let vector_part = (0..pairs).flat_map(|p| {
-                let (x, y) = (2 * p, 2 * p + 1);
-                // Row x carries the input's x into the output as ex; row y as ey.
-                [(x, x, ex[0]), (x, y, ex[1]), (y, x, ey[0]), (y, y, ey[1])]
-            });
-            let scalars = (2 * pairs..obs_dim).map(|i| (i, i, 1.0));
-            obs.push(matrix(obs_dim, vector_part.chain(scalars), device));
-            let moves = units.iter().enumerate().map(|(u, &v)| (u + 1, slot(map_vector(k, v)), 1.0));
-            let kept = std::iter::once(0).chain(MOVE_CHOICES..act_dim).map(|i| (i, i, 1.0));
+            // Turned column j is sign · column source: row source of O_k carries it there.
+            let columns =
+                frame.source[k].iter().zip(&frame.sign[k]).enumerate().map(|(j, (&r, &v))| (r, j, v));
+            obs.push(matrix(obs_dim, columns, device));
+            // A demonstrated choice c becomes the choice its direction turns to.
+            let moves = (0..MOVE_CHOICES).map(|c| (c, frame.moves[k][c], 1.0));
+            let kept = (MOVE_CHOICES..act_dim).map(|i| (i, i, 1.0));
             act.push(matrix(act_dim, moves.chain(kept), device));
         }
         Symmetries { obs, act }
@@ -90,6 +67,82 @@ impl Symmetries {
     }
 }
 
+/// The goal frame on the stacked actors' layout, `[S·A, dim, B/S]`: per sample, the symmetry
+/// of its goal direction, the observation turned by it, and logits turned back.
+#[derive(Debug)]
+pub(crate) struct TurnedFrame {
+    /// `[ORDER, obs_dim]`: turned column j is `sign · column source`.
+    source: Tensor,
+    sign: Tensor,
+    /// `[ORDER, act_dim]`: the world's choice c is the turned frame's choice `moves[k][c]`
+    /// (utterances map to themselves), and `back` is its inverse.
+    moves: Tensor,
+    back: Tensor,
+}
+
+impl TurnedFrame {
+    pub(crate) fn new(scenario: &Scenario, device: Device) -> TurnedFrame {
+        let frame = GoalFrame::new(scenario);
+        let act_dim = scenario.act_dim();
+        let table = |rows: Vec<Vec<i64>>| {
+            let width = rows[0].len() as i64;
+            Tensor::from_slice(&rows.concat()).view([ORDER as i64, width]).to_device(device)
+        };
+        let source = table(frame.source.iter().map(|r| r.iter().map(|&c| c as i64).collect()).collect());
+        let sign = Tensor::from_slice(&frame.sign.concat()).view([ORDER as i64, -1]).to_device(device);
+        let choices: Vec<Vec<usize>> = (0..ORDER)
+            .map(|k| (0..act_dim).map(|c| if c < MOVE_CHOICES { frame.moves[k][c] } else { c }).collect())
+            .collect();
+        let moves = table(choices.iter().map(|row| row.iter().map(|&c| c as i64).collect()).collect());
+        let inverse = |row: &Vec<usize>| {
+            let mut back = vec![0i64; act_dim];
+            for (c, &to) in row.iter().enumerate() {
+                back[to] = c as i64;
+            }
+            back
+        };
+        let back = table(choices.iter().map(inverse).collect());
+        TurnedFrame { source, sign, moves, back }
+    }
+
+    /// `table`'s row `k[n, m]` for each column `m` of entry `n`: `[N, width, M]`.
+    fn per_column(table: &Tensor, k: &Tensor) -> Tensor {
+        let (n, m) = (k.size()[0], k.size()[1]);
+        table.index_select(0, &k.reshape([-1])).view([n, m, -1]).permute([0, 2, 1])
+    }
+
+    /// Each column's symmetry, `[N, M]`: the first that puts its goal direction in the octant
+    /// `x ≥ y ≥ 0`, on exactly the values `GoalFrame::symmetry_of` compares.
+    pub(crate) fn symmetry(&self, obs: &Tensor) -> Tensor {
+        let goal = obs.narrow(1, GOAL_MINUS_VIP as i64, 2);
+        let mut chosen = Tensor::zeros([obs.size()[0], obs.size()[2]], (Kind::Int64, obs.device()));
+        for k in (0..ORDER as i64).rev() {
+            let index = self.source.get(k).narrow(0, GOAL_MINUS_VIP as i64, 2) - GOAL_MINUS_VIP as i64;
+            let image = goal.index_select(1, &index)
+                * self.sign.get(k).narrow(0, GOAL_MINUS_VIP as i64, 2).view([1, 2, 1]);
+            let (x, y) = (image.select(1, 0), image.select(1, 1));
+            let inside = x.ge_tensor(&y).logical_and(&y.ge(0.0));
+            chosen = chosen.where_self(&inside.logical_not(), &chosen.full_like(k));
+        }
+        chosen
+    }
+
+    /// `obs` (`[N, obs_dim, M]`) with each column turned by its symmetry `k` (`[N, M]`).
+    pub(crate) fn turn(&self, k: &Tensor, obs: &Tensor) -> Tensor {
+        obs.gather(1, &Self::per_column(&self.source, k), false) * Self::per_column(&self.sign, k)
+    }
+
+    /// Logits the actors chose in the turned frame (`[N, act_dim, M]`), in the world's.
+    pub(crate) fn logits_to_world(&self, k: &Tensor, logits: &Tensor) -> Tensor {
+        logits.gather(1, &Self::per_column(&self.moves, k), false)
+    }
+
+    /// The gradient of the world's logits as the gradient of the turned ones.
+    pub(crate) fn gradient_to_frame(&self, k: &Tensor, d_logits: &Tensor) -> Tensor {
+        d_logits.gather(1, &Self::per_column(&self.back, k), false)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,6 +152,8 @@ mod tests {
     use actor::world::Vec2;
     use proto::config::Config;
     use std::sync::Arc;
+
+    use actor::policy::frame::map_vector;
 
     fn map(k: usize, v: Vec2) -> Vec2 {
         let [x, y] = map_vector(k, [v.x, v.y]);

@@ -418,17 +418,25 @@ fn the_delivered_policy_is_the_target_actor_when_asked() {
     assert_eq!(first_weights(&learner.export_trained(1)), first_weights(&learner.export(1)));
 }
 
-/// The learner's tch actor and the actors' pure-Rust inference agree on exported weights.
+/// The learner's tch actor and the actors' pure-Rust inference agree on exported weights, in
+/// the world's frame and in the goal frame.
 #[test]
 fn exported_weights_run_the_same_in_the_actor_crate() {
+    exported_weights_run_the_same(false);
+    exported_weights_run_the_same(true);
+}
+
+fn exported_weights_run_the_same(goal_frame: bool) {
     use actor::policy::mlp::{Exploration, MlpPolicy};
     let scenario = paper_scenario();
-    let mut learner = Maddpg::new(&MaddpgConfig::default(), &scenario, 21, Device::Cpu).unwrap();
+    let hp = MaddpgConfig { goal_frame, ..MaddpgConfig::default() };
+    let mut learner = Maddpg::new(&hp, &scenario, 21, Device::Cpu).unwrap();
     // Move the weights off their initialisation so that every layer is exercised.
     let _ = learner.actors.online.normal_(0.0, 0.3);
     let weights = learner.export(7);
     assert_eq!(weights.version, 7);
-    let mut policy = MlpPolicy::new(&weights, &scenario, &Default::default(), Exploration::Greedy).unwrap();
+    let shape = proto::config::PolicyShape { goal_frame, ..Default::default() };
+    let mut policy = MlpPolicy::new(&weights, &scenario, &shape, Exploration::Greedy).unwrap();
     let envs = 33;
     let obs: Vec<f32> = uniforms(envs * 3 * 60, 8).iter().map(|u| 4.0 * u - 2.0).collect();
     let rust = policy.forward(&obs).to_vec();
@@ -735,7 +743,34 @@ fn following_a_slope_moves_the_actor_along_it_and_the_hold_pulls_it_back() {
 
 #[test]
 fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
-    assert_cloning_gradient_is_autograds(CriticKind::Global, false, false, false);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, false, false, false, false);
+}
+
+/// The same with actors in the goal frame, against a reference that turns each observation
+/// with the actor crate's tables (`GoalFrame`) and turns the logits back by a gather that
+/// autograd differentiates: the learner's tensor frame chooses, turns and back-propagates as
+/// the actors' own does. As the goal-frame arm trains: shared, residual.
+#[test]
+fn goal_frame_cloning_gradient_equals_autograd_through_the_actor_crates_frame() {
+    assert_cloning_gradient_is_autograds(CriticKind::Global, false, false, false, true);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, false, true, true, true);
+}
+
+/// Agent logits for `obs` (`[B, obs_dim]`) as `actor::policy::mlp` makes them in the goal
+/// frame, differentiable in `actor`.
+fn naive_goal_frame_logits(actor: &[Tensor], obs: &Tensor, scenario: &Scenario) -> Tensor {
+    use actor::policy::frame::GoalFrame;
+    let frame = GoalFrame::new(scenario);
+    let (b, d, u) = (obs.size()[0], obs.size()[1] as usize, scenario.act_dim());
+    let rows = Vec::<f32>::try_from(obs.contiguous().view(-1)).unwrap();
+    let (mut turned, mut back) = (vec![0f32; rows.len()], Vec::new());
+    for (row, out) in rows.chunks_exact(d).zip(turned.chunks_exact_mut(d)) {
+        let k = frame.symmetry_of(row);
+        frame.turn(k, row, out);
+        back.extend((0..u).map(|c| if c < MOVE_CHOICES { frame.moves[k][c] as i64 } else { c as i64 }));
+    }
+    let logits = mlp(actor, &Tensor::from_slice(&turned).view([b, d as i64]));
+    logits.gather(1, &Tensor::from_slice(&back).view([b, u as i64]), false)
 }
 
 /// With the Q-filter, the same loss counted only where the critic, written out naively,
@@ -743,12 +778,18 @@ fn cloning_gradient_equals_autograd_of_the_force_space_loss() {
 /// and as `configs/mall.toml` has it, a shared (rotated) critic of a residual actor.
 #[test]
 fn q_filtered_cloning_gradient_equals_autograd_under_the_critics_mask() {
-    assert_cloning_gradient_is_autograds(CriticKind::Global, true, false, false);
-    assert_cloning_gradient_is_autograds(CriticKind::Local, true, false, false);
-    assert_cloning_gradient_is_autograds(CriticKind::Global, true, true, true);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, true, false, false, false);
+    assert_cloning_gradient_is_autograds(CriticKind::Local, true, false, false, false);
+    assert_cloning_gradient_is_autograds(CriticKind::Global, true, true, true, false);
 }
 
-fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool, shared: bool, residual: bool) {
+fn assert_cloning_gradient_is_autograds(
+    critic: CriticKind,
+    q_filter: bool,
+    shared: bool,
+    residual: bool,
+    goal_frame: bool,
+) {
     let mut scenario = paper_scenario();
     scenario.observation.shield_advice = residual;
     let advice_at = scenario.shield_advice_offset().map(|at| at as i64);
@@ -758,6 +799,7 @@ fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool, shar
         cloning_weight: 1.0,
         share_parameters: shared,
         residual,
+        goal_frame,
         ..MaddpgConfig::default()
     };
     let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
@@ -782,11 +824,12 @@ fn assert_cloning_gradient_is_autograds(critic: CriticKind, q_filter: bool, shar
     for i in 0..scenario.bodyguards as i64 {
         let agent = unstack(&learner, i);
         let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
-        let soft = gumbel_softmax(
-            &mlp(&actor, &demo.obs.select(1, i)),
-            &Tensor::zeros([1], (Kind::Float, Device::Cpu)),
-            1.0,
-        );
+        let logits = if goal_frame {
+            naive_goal_frame_logits(&actor, &demo.obs.select(1, i), &scenario)
+        } else {
+            mlp(&actor, &demo.obs.select(1, i))
+        };
+        let soft = gumbel_softmax(&logits, &Tensor::zeros([1], (Kind::Float, Device::Cpu)), 1.0);
         let mask = if q_filter {
             tch::no_grad(|| {
                 let mut own = demonstrated.iter().map(Tensor::shallow_clone).collect::<Vec<_>>();
