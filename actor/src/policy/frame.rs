@@ -13,7 +13,7 @@
 //! the scene: what it learns walking east it knows walking north. Both implementations of an
 //! actor (`mlp` here, the learner's stacked one) take their tables from `GoalFrame`.
 
-use super::super::world::observe::GOAL_MINUS_VIP;
+use crate::world::observe::GOAL_MINUS_VIP;
 use proto::config::{Scenario, MOVE_CHOICES};
 
 /// How many symmetries the square has.
