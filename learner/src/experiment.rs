@@ -142,6 +142,9 @@ fn additions() -> Vec<(&'static str, &'static str, toml::Value)> {
     ]
 }
 
+/// The ablation arms' colour in the curves.
+const GREY: RGBColor = RGBColor(127, 127, 127);
+
 /// A switch of the config, for the additions that are not `[maddpg]` keys.
 type Switch = fn(&mut Config) -> &mut bool;
 
@@ -303,8 +306,11 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
             LearnerSettings::from_config(&config)?;
             let name = format!("maddpg without {lever}");
             let what = format!("`{}` back to the reference", keys.join("`, `"));
-            arms.push(arm(&name, Role::Ablation, &what, config, RGBColor(127, 127, 127)));
+            arms.push(arm(&name, Role::Ablation, &what, config, GREY));
         }
+        let added = |lever: &str, what: &str, config| {
+            arm(&format!("maddpg with {lever}"), Role::Ablation, what, config, GREY)
+        };
         for (lever, key, value) in additions() {
             if base.maddpg.contains_key(key) {
                 continue;
@@ -316,25 +322,12 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
                 // A lever this learner cannot take (symmetries do not turn shield's advice).
                 continue;
             }
-            arms.push(arm(
-                &format!("maddpg with {lever}"),
-                Role::Ablation,
-                &what,
-                config,
-                RGBColor(127, 127, 127),
-            ));
+            arms.push(added(lever, &what, config));
         }
         for (lever, key, flag) in SEEN_ADDITIONS {
             let mut config = with_critic(base, "global");
             if !std::mem::replace(flag(&mut config), true) {
-                let what = format!("`{key} = true` added");
-                arms.push(arm(
-                    &format!("maddpg with {lever}"),
-                    Role::Ablation,
-                    &what,
-                    config,
-                    RGBColor(127, 127, 127),
-                ));
+                arms.push(added(lever, &format!("`{key} = true` added"), config));
             }
         }
     }
@@ -555,6 +548,37 @@ mod tests {
         let plain = plain.expect("configs/mall.toml observes shield's advice");
         assert!(!plain.scenario.observation.shield_advice && !plain.policy.residual);
         assert_eq!(plain.scenario.obs_dim(), base.scenario.obs_dim() - 2);
+    }
+
+    /// The actors' additions (`SEEN_ADDITIONS`) are arms of the best MADDPG with that one
+    /// switch on, and nothing else changed.
+    #[test]
+    fn each_seen_addition_turns_on_its_switch_alone() {
+        let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/mall.toml"));
+        let base = Config::load(&path).unwrap();
+        let plan = Plan {
+            config_path: path,
+            reference_path: None,
+            authors_path: None,
+            ablations: true,
+            seeds: vec![1],
+            episodes: None,
+            eval_episodes: 1,
+            eval_seed: 1000,
+            runs_dir: PathBuf::new(),
+            results: PathBuf::new(),
+            command: String::new(),
+            jobs: 1,
+            resume: false,
+        };
+        let arms = arms(&plan, &base).unwrap();
+        let best = &arms.iter().find(|a| a.name == "maddpg").unwrap().config;
+        for (lever, _, flag) in SEEN_ADDITIONS {
+            let added = arms.iter().find(|a| a.name == format!("maddpg with {lever}")).expect(lever);
+            let mut want = best.clone();
+            assert!(!std::mem::replace(flag(&mut want), true), "{lever} is on in configs/mall.toml");
+            assert!(added.config == want, "{lever}: the arm changes more than its switch");
+        }
     }
 
     /// With `resume`, a run that finished on the arm's config is kept as it is (its policy, its
