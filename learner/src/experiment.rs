@@ -319,7 +319,7 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
             let what = format!("`{key} = {value}` added");
             config.maddpg.insert(key.into(), value);
             if MaddpgConfig::from_config(&config)?.validate_for(&config.scenario).is_err() {
-                // A lever this learner cannot take (symmetries do not turn shield's advice).
+                // A lever this learner cannot take (symmetries are refused with shield's advice).
                 continue;
             }
             arms.push(added(lever, &what, config));

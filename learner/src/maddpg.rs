@@ -322,9 +322,18 @@ impl MaddpgConfig {
             self.critic_action != CriticAction::Correction || self.residual,
             "maddpg.critic_action = \"correction\" needs [policy] residual: there is no advice to take off"
         );
+        let extra_columns = scenario.observation.threat_features || scenario.observation.closing_speeds;
+        ensure!(
+            self.critic_architecture != CriticArchitecture::DeepSets || !extra_columns,
+            "maddpg.critic_architecture = \"deep-sets\" does not read threat_features or closing_speeds: turn them off"
+        );
+        ensure!(
+            !(self.cloning_symmetries && self.goal_frame),
+            "maddpg.cloning_symmetries with [policy] goal_frame: the frame turns every copy back, use one or the other"
+        );
         ensure!(
             !(self.cloning_symmetries && scenario.observation.shield_advice),
-            "maddpg.cloning_symmetries does not turn the shield_advice columns: use one or the other"
+            "maddpg.cloning_symmetries has not been measured with shield_advice: use one or the other"
         );
         Ok(())
     }
@@ -1190,9 +1199,13 @@ impl Maddpg {
 
     /// The online actors' parameter gradients from the gradient of `pass`'s world logits.
     fn actor_backward(&self, pass: &ActorPass, d_logits: Tensor, st: &Stacking) -> Vec<Tensor> {
-        let d_out = match (&self.goal_frame, &pass.turns) {
-            (Some(frame), Some(turns)) => frame.gradient_to_frame(turns, &d_logits),
-            _ => d_logits,
+        let d_out = match &pass.turns {
+            Some(turns) => self
+                .goal_frame
+                .as_ref()
+                .expect("turns come from the frame")
+                .gradient_to_frame(turns, &d_logits),
+            None => d_logits,
         };
         backward(&self.actors.views, &pass.pass, d_out, st, true, None).0
     }

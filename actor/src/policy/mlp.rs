@@ -41,6 +41,8 @@ pub struct MlpPolicy {
     advice_at: Option<usize>,
     /// With `[policy] goal_frame`.
     frame: Option<GoalFrame>,
+    /// With it, the turn of each env's observation for the agent in hand.
+    turns: Vec<usize>,
     /// Per layer, the activations of one agent over all envs (`width × envs`), reused.
     activations: Vec<DMatrix<f32>>,
     logits: Vec<f32>,
@@ -64,6 +66,7 @@ impl MlpPolicy {
             act_dim: scenario.act_dim(),
             advice_at,
             frame: shape.goal_frame.then(|| GoalFrame::new(scenario)),
+            turns: Vec::new(),
             activations: Vec::new(),
             logits: Vec::new(),
         };
@@ -111,6 +114,7 @@ impl MlpPolicy {
             self.activations = widths.map(|w| DMatrix::zeros(w, envs)).collect();
         }
         self.logits.resize(envs * guards * self.act_dim, 0.0);
+        self.turns.resize(envs, 0);
         for (agent, layers) in self.agents.iter().enumerate() {
             // Column e of the input is env e's observation for this agent.
             let input = &mut self.activations[0];
@@ -119,7 +123,8 @@ impl MlpPolicy {
                 let own = &obs[at..at + self.obs_dim];
                 match &self.frame {
                     Some(frame) => {
-                        frame.turn(frame.symmetry_of(own), own, input.column_mut(e).as_mut_slice())
+                        self.turns[e] = frame.symmetry_of(own);
+                        frame.turn(self.turns[e], own, input.column_mut(e).as_mut_slice());
                     }
                     None => input.column_mut(e).copy_from_slice(own),
                 }
@@ -144,8 +149,7 @@ impl MlpPolicy {
                 let logits = &mut self.logits[at..at + self.act_dim];
                 logits.copy_from_slice(out.column(e).as_slice());
                 if let Some(frame) = &self.frame {
-                    let own = &obs[(e * guards + agent) * self.obs_dim..][..self.obs_dim];
-                    frame.turn_back_logits(frame.symmetry_of(own), logits);
+                    frame.turn_back_logits(self.turns[e], logits);
                 }
             }
         }
@@ -290,8 +294,8 @@ mod tests {
         assert!(moved > 10.0, "shield hardly moved ({moved}): the test would prove nothing");
     }
 
-    /// In the goal frame, a scene turned or mirrored as a whole gets the same movement turned
-    /// or mirrored alike: `logits(T·o)` at choice `T(c)` is `logits(o)` at `c`.
+    /// In the goal frame, a scene turned as a whole gets the same movement turned alike:
+    /// `logits(T·o)` at choice `T(c)` is `logits(o)` at `c`.
     #[test]
     fn a_goal_frame_policy_turns_with_its_scene() {
         use crate::policy::frame::{self, GoalFrame};
@@ -312,7 +316,7 @@ mod tests {
             &logits[..],
             "the frame changed nothing: the test would prove nothing"
         );
-        for k in 0..frame::ORDER {
+        for k in 0..frame::TURNS {
             let mut turned = vec![0.0; obs.len()];
             for (t, o) in turned.chunks_exact_mut(obs_dim).zip(obs.chunks_exact(obs_dim)) {
                 table.turn(k, o, t);

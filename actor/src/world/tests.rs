@@ -340,13 +340,15 @@ fn threat_features_agree_with_the_threat_metric() {
     assert!(threatened_steps > 10, "the case is exercised: {threatened_steps} steps with threat");
 }
 
-/// With `closing_speeds`, the observation's K values before the advice are the observed
+/// With `closing_speeds` (here beside the threat features, which come first), the
+/// observation's K values before the advice are the observed
 /// bystanders' closing speeds, nearest first, and a closing speed is what its name says: the
 /// rate the bystander's distance to the VIP shrank over the step that gave it its velocity.
 #[test]
 fn closing_speeds_are_the_rate_the_crowd_closes_on_the_vip() {
-    let mut config =
-        Config::parse("[scenario.observation]\nclosing_speeds = true\nshield_advice = true\n").unwrap();
+    let text =
+        "[scenario.observation]\nclosing_speeds = true\nthreat_features = true\nshield_advice = true\n";
+    let mut config = Config::parse(text).unwrap();
     config.scenario.observation.nearest_bystanders = 6;
     let s = Arc::new(config.scenario);
     let (dim, k) = (s.obs_dim(), s.observation.nearest_bystanders);
@@ -375,8 +377,9 @@ fn closing_speeds_are_the_rate_the_crowd_closes_on_the_vip() {
         for (i, (&was, &now)) in before.iter().zip(&distances(&world)).enumerate() {
             errors.push(((was - now) / s.physics.dt - closing[i]).abs());
         }
+        let distance_now = distances(&world);
         let mut nearest: Vec<usize> = (0..closing.len()).collect();
-        nearest.sort_by(|&a, &b| distances(&world)[a].total_cmp(&distances(&world)[b]));
+        nearest.sort_by(|&a, &b| distance_now[a].total_cmp(&distance_now[b]));
         for row in obs.chunks_exact(dim) {
             let observed = &row[dim - 2 - k..dim - 2];
             for (j, &b) in nearest.iter().take(k).enumerate() {

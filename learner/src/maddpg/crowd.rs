@@ -37,10 +37,6 @@ pub(crate) struct CrowdView {
 
 impl CrowdView {
     pub(crate) fn new(scenario: &Scenario, global: bool) -> anyhow::Result<CrowdView> {
-        anyhow::ensure!(
-            !scenario.observation.threat_features && !scenario.observation.closing_speeds,
-            "maddpg.critic_architecture = \"deep-sets\" does not read threat_features or closing_speeds: turn them off"
-        );
         let agents = scenario.bodyguards as i64;
         Ok(CrowdView {
             agents,

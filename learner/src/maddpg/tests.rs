@@ -328,16 +328,20 @@ fn random_replay(n: usize, scenario: &Scenario, seed: u64) -> ReplayBuffer {
 }
 
 #[test]
-fn a_residual_learner_needs_the_advice_and_symmetries_do_not_turn_it() {
+fn a_residual_learner_needs_the_advice_and_refuses_cloning_symmetries() {
     let mut scenario = paper_scenario();
     let residual = MaddpgConfig { residual: true, ..MaddpgConfig::default() };
     let err = Maddpg::new(&residual, &scenario, 1, Device::Cpu).err().expect("no advice to add to");
     assert!(err.to_string().contains("shield_advice"), "{err}");
     scenario.observation.shield_advice = true;
     assert!(Maddpg::new(&residual, &scenario, 1, Device::Cpu).is_ok());
-    let turned = MaddpgConfig { cloning_symmetries: true, ..residual };
+    let turned = MaddpgConfig { cloning_symmetries: true, ..residual.clone() };
     let err = Maddpg::new(&turned, &scenario, 1, Device::Cpu).err().expect("symmetries with advice");
     assert!(err.to_string().contains("cloning_symmetries"), "{err}");
+    scenario.observation.shield_advice = false;
+    let framed = MaddpgConfig { cloning_symmetries: true, goal_frame: true, ..MaddpgConfig::default() };
+    let err = Maddpg::new(&framed, &scenario, 1, Device::Cpu).err().expect("symmetries in the frame");
+    assert!(err.to_string().contains("goal_frame"), "{err}");
 }
 
 /// With `cloning_movement_weight` 0 the cloning term compares utterances only: a
@@ -382,6 +386,9 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
     let hp = parse("[maddpg]\ncritic = \"local\"\nlr = 0.001\n").unwrap();
     assert_eq!((hp.critic, hp.lr, hp.batch_size), (CriticKind::Local, 0.001, 1024));
     assert_eq!(parse("").unwrap(), MaddpgConfig::default());
+    // What the actors share comes from `[policy]`, so the learner trains the policy they run.
+    let shared = parse("[policy]\nhidden = [32]\ngoal_frame = true\n").unwrap();
+    assert_eq!((shared.actor_hidden, shared.goal_frame), (vec![32], true));
     for (text, needle) in [
         ("[maddpg]\nlearning_rate = 0.1\n", "learning_rate"),
         ("[maddpg]\ncritic = \"central\"\n", "central"),
