@@ -332,11 +332,11 @@ pub struct PolicyShape {
     /// the network's alone. Needs `[scenario.observation] shield_advice`. (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub residual: bool,
-    /// Ours: the goal frame. The network reads each observation turned by the quarter turn that
-    /// puts the VIP's goal direction within 45° of +x, and its movement is turned back: the
-    /// VIP's frame, snapped to the turns that map the ±x, ±y movement choices onto each other,
-    /// so one network serves every orientation of a scene (`actor::policy::frame`). (default:
-    /// false)
+    /// Ours: the goal frame. The network reads each observation turned (or mirrored) by the one
+    /// of the square's eight symmetries that puts the VIP's goal direction between 0° and 45°,
+    /// and its movement is turned back: the VIP's frame, snapped to the symmetries that map the
+    /// ±x, ±y movement choices onto each other, so one network serves every orientation of a
+    /// scene (`actor::policy::frame`). (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub goal_frame: bool,
 }

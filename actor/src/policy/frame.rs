@@ -7,23 +7,24 @@
 //! choices are `(stay, +x, −x, +y, −y)`, each symmetry maps a soft one-hot movement onto
 //! another one exactly, by permuting its last four entries.
 //!
-//! The goal frame: a policy that reads the scene turned by the quarter turn that puts the VIP's
-//! goal direction within 45° of +x, and whose movement is turned back. It is the VIP's frame
-//! snapped to the turns that keep the action space, so one network serves every orientation of
-//! the scene: what it learns walking east it knows walking north. Only turns, no mirrors: the
-//! crowd keeps right (`world::steering`), so a mirrored scene is not a scene of this world, and
-//! the sector's edges are the diagonals, where few of the mall's store-to-store walks lie (an
-//! octant's edges include the axes, on which many do, so a walk's small wobbles would flip its
-//! frame). Both implementations of an actor (`mlp` here, the learner's stacked one) take their
-//! tables from `GoalFrame`.
+//! The goal frame: a policy that reads the scene turned or mirrored by the symmetry that puts
+//! the VIP's goal direction between 0° and 45°, and whose movement is turned back. It is the
+//! VIP's frame snapped to the symmetries that keep the action space, so one network serves
+//! every orientation of the scene: what it learns walking east it knows walking north.
+//!
+//! The mirrors are not quite symmetries of this world (the crowd keeps right,
+//! `world::steering`), and the octant's edges include the axes, along which 52 of the mall's
+//! 132 store-to-store walks run, so such a walk's frame flips between two mirror images as it
+//! wobbles. A frame of the four turns alone (the sector `x ≥ |y|`, edged by the diagonals)
+//! avoids both, and measured no better: it kept the ring less well (docs/results/notes.md,
+//! hypothesis 35). Both implementations of an actor (`mlp` here, the learner's stacked one)
+//! take their tables from `GoalFrame`.
 
 use crate::world::observe::GOAL_MINUS_VIP;
 use proto::config::{Scenario, MOVE_CHOICES};
 
-/// How many symmetries the square has: `0..TURNS` are the quarter turns, the rest mirrors.
+/// How many symmetries the square has: four quarter turns, then each turn mirrored.
 pub const ORDER: usize = 8;
-/// How many of them are turns, the goal frame's choices.
-pub const TURNS: usize = 4;
 
 /// Symmetry `k` on a 2-vector: `k mod 4` quarter turns, then a mirror in x if `k ≥ 4`.
 pub fn map_vector(k: usize, [x, y]: [f32; 2]) -> [f32; 2] {
@@ -61,14 +62,15 @@ pub fn vector_columns(scenario: &Scenario) -> Vec<usize> {
     (0..leading).map(|p| 2 * p).chain(scenario.shield_advice_offset()).collect()
 }
 
-/// The quarter turn that puts `goal` in the sector `x ≥ |y|`: the first in `0..TURNS` that
-/// does (one always does; on the diagonals two, and the first is taken; a NaN goal gets 0).
-/// The images are exact (signed permutations), so the learner's tensor version agrees.
+/// The symmetry that puts `goal` in the octant `x ≥ y ≥ 0`: the first in `0..ORDER` that does
+/// (every vector's orbit meets that octant; on its edges two symmetries do, and the first is
+/// taken; a NaN goal gets 0). The images are exact (signed permutations), so the learner's
+/// tensor version agrees.
 pub fn goal_symmetry(goal: [f32; 2]) -> usize {
-    (0..TURNS)
+    (0..ORDER)
         .find(|&k| {
             let [x, y] = map_vector(k, goal);
-            x >= y.abs()
+            x >= y && y >= 0.0
         })
         .unwrap_or(0)
 }
@@ -139,19 +141,17 @@ mod tests {
     use proto::config::Config;
 
     #[test]
-    fn the_goal_symmetry_turns_every_direction_toward_plus_x() {
+    fn the_goal_symmetry_puts_every_direction_in_the_first_octant() {
         for i in 0..360 {
             let angle = (i as f32).to_radians();
             let goal = [0.7 * angle.cos(), 0.7 * angle.sin()];
-            let k = goal_symmetry(goal);
-            let [x, y] = map_vector(k, goal);
-            assert!(k < TURNS && x >= y.abs(), "{i}°: {x}, {y}");
+            let [x, y] = map_vector(goal_symmetry(goal), goal);
+            assert!(x >= y && y >= 0.0, "{i}°: {x}, {y}");
         }
-        // The axes are inside the sector: a walk along one keeps its frame as it wobbles.
-        for wobble in [1e-6, 0.0, -0.0, -1e-6] {
-            assert_eq!(goal_symmetry([0.6, wobble]), 0);
-            assert_eq!(goal_symmetry([wobble, 0.6]), 3);
-            assert_eq!(goal_symmetry([-0.6, wobble]), 2);
+        // On an edge the first symmetry is taken, on either side of the zero.
+        for zero in [0.0, -0.0] {
+            assert_eq!(goal_symmetry([0.6, zero]), 0);
+            assert_eq!(goal_symmetry([zero, 0.6]), 3);
         }
         assert_eq!(goal_symmetry([0.0, 0.0]), 0);
         assert_eq!(goal_symmetry([f32::NAN, 0.0]), 0);
@@ -194,8 +194,7 @@ mod tests {
 
     #[test]
     fn turned_scenes_share_one_goal_frame() {
-        // The turned observation of a scene and of any turned copy of it are the same (not of
-        // a mirrored one: the frame does not mirror, since the crowd keeps right).
+        // The turned observation of a scene and of any symmetric copy of it are the same.
         let config = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
         let frame = GoalFrame::new(&config.scenario);
         let dim = config.scenario.obs_dim();
@@ -205,7 +204,7 @@ mod tests {
         for k in 0..ORDER {
             frame.turn(k, &obs, &mut copy);
             frame.turn(frame.symmetry_of(&copy), &copy, &mut b);
-            assert_eq!(a == b, k < TURNS, "copy under symmetry {k}");
+            assert_eq!(a, b, "copy under symmetry {k}");
         }
     }
 }

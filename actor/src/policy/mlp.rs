@@ -294,8 +294,8 @@ mod tests {
         assert!(moved > 10.0, "shield hardly moved ({moved}): the test would prove nothing");
     }
 
-    /// In the goal frame, a scene turned as a whole gets the same movement turned alike:
-    /// `logits(T·o)` at choice `T(c)` is `logits(o)` at `c`.
+    /// In the goal frame, a scene turned or mirrored as a whole gets the same movement turned
+    /// or mirrored alike: `logits(T·o)` at choice `T(c)` is `logits(o)` at `c`.
     #[test]
     fn a_goal_frame_policy_turns_with_its_scene() {
         use crate::policy::frame::{self, GoalFrame};
@@ -316,7 +316,7 @@ mod tests {
             &logits[..],
             "the frame changed nothing: the test would prove nothing"
         );
-        for k in 0..frame::TURNS {
+        for k in 0..frame::ORDER {
             let mut turned = vec![0.0; obs.len()];
             for (t, o) in turned.chunks_exact_mut(obs_dim).zip(obs.chunks_exact(obs_dim)) {
                 table.turn(k, o, t);

@@ -5,14 +5,14 @@
 //!   mirrors its action the same way, and a demonstration seen under all eight is eight
 //!   demonstrations;
 //! - the goal frame (`[policy] goal_frame`): the actors read each observation turned by the
-//!   quarter turn of its goal direction, and their movement logits are turned back.
+//!   symmetry of its goal direction, and their movement logits are turned back.
 //!
 //! Every 2-vector of the observation maps by the same signed permutation, and each symmetry
 //! maps a soft one-hot movement onto another exactly. The tables are `actor::policy::frame`'s,
 //! which the actors' own `mlp` uses, so the learner's actors and the actors' agree.
 
 use crate::replay::Batch;
-use actor::policy::frame::{GoalFrame, ORDER, TURNS};
+use actor::policy::frame::{GoalFrame, ORDER};
 use actor::world::observe::GOAL_MINUS_VIP;
 use proto::config::{Scenario, MOVE_CHOICES};
 use tch::{Device, Kind, Tensor};
@@ -111,17 +111,17 @@ impl TurnedFrame {
         table.index_select(0, &k.reshape([-1])).view([n, m, -1]).permute([0, 2, 1])
     }
 
-    /// Each column's turn, `[N, M]`: the first that puts its goal direction in the sector
-    /// `x ≥ |y|`, on exactly the values `GoalFrame::symmetry_of` compares.
+    /// Each column's symmetry, `[N, M]`: the first that puts its goal direction in the octant
+    /// `x ≥ y ≥ 0`, on exactly the values `GoalFrame::symmetry_of` compares.
     pub(crate) fn symmetry(&self, obs: &Tensor) -> Tensor {
         let goal = obs.narrow(1, GOAL_MINUS_VIP as i64, 2);
         let mut chosen = Tensor::zeros([obs.size()[0], obs.size()[2]], (Kind::Int64, obs.device()));
-        for k in (0..TURNS as i64).rev() {
+        for k in (0..ORDER as i64).rev() {
             let index = self.source.get(k).narrow(0, GOAL_MINUS_VIP as i64, 2) - GOAL_MINUS_VIP as i64;
             let image = goal.index_select(1, &index)
                 * self.sign.get(k).narrow(0, GOAL_MINUS_VIP as i64, 2).view([1, 2, 1]);
             let (x, y) = (image.select(1, 0), image.select(1, 1));
-            let inside = x.ge_tensor(&y.abs());
+            let inside = x.ge_tensor(&y).logical_and(&y.ge(0.0));
             chosen = chosen.where_self(&inside.logical_not(), &chosen.full_like(k));
         }
         chosen
@@ -160,8 +160,8 @@ mod tests {
         Vec2::new(x, y)
     }
 
-    /// The tensor frame chooses the actor crate's turn, on the cases where a choice could go
-    /// either way: axes, diagonals, zero and negative zero, and a few ordinary directions.
+    /// The tensor frame chooses the actor crate's symmetry, on the cases where a choice could go
+    /// either way: axes, diagonals, zero and negative zero, NaN, and a few ordinary directions.
     #[test]
     fn the_tensor_frame_turns_as_the_actor_crates_frame_does() {
         use actor::policy::frame::goal_symmetry;
@@ -170,7 +170,7 @@ mod tests {
         let goals: Vec<[f32; 2]> = [0.0f32, -0.0, 0.3, -0.3, 1e-7, -1e-7]
             .iter()
             .flat_map(|&x| [0.0f32, -0.0, 0.3, -0.3, 1e-7, -1e-7, 0.7].map(|y| [x, y]))
-            .chain([[0.5, 0.2], [-0.2, 0.9], [0.1, -0.8]])
+            .chain([[0.5, 0.2], [-0.2, 0.9], [0.1, -0.8], [f32::NAN, 0.3], [0.3, 0.3], [-0.3, 0.3]])
             .collect();
         let dim = s.obs_dim();
         let mut obs = vec![0f32; goals.len() * dim];
