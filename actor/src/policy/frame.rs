@@ -3,9 +3,9 @@
 //!
 //! Every 2-vector of the observation (SPEC §3.3: velocities, positions, the goal, and
 //! `shield_advice`, all relative) maps by the same signed permutation of its two coordinates;
-//! utterances, threat features and closing speeds are scalars no symmetry changes. Because the movement
-//! choices are `(stay, +x, −x, +y, −y)`, each symmetry maps a soft one-hot movement onto
-//! another one exactly, by permuting its last four entries.
+//! utterances, threat features and closing speeds are scalars no symmetry changes. Because
+//! the movement choices are `(stay, +x, −x, +y, −y)`, each symmetry maps a soft one-hot
+//! movement onto another one exactly, by permuting its last four entries.
 //!
 //! The goal frame: a policy that reads the scene turned or mirrored by the symmetry that puts
 //! the VIP's goal direction between 0° and 45°, and whose movement is turned back. It is the
