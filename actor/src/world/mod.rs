@@ -125,6 +125,7 @@ pub struct World {
     crowd_order: observe::CrowdOrder,
     crowd: Vec<[f32; 4]>,
     crowd_threat: Vec<[f32; 2]>,
+    crowd_closing: Vec<f32>,
     /// `shield`'s plan for this step, when the scenario observes its advice (its buffers are
     /// reused; no forces for ghost bodyguards).
     advice_plan: crate::policy::shield::Plan,
@@ -175,6 +176,7 @@ impl World {
             crowd_order: observe::CrowdOrder::default(),
             crowd: Vec::with_capacity(nb),
             crowd_threat: Vec::with_capacity(nb),
+            crowd_closing: Vec::with_capacity(nb),
             advice_plan: Default::default(),
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
@@ -507,6 +509,15 @@ impl World {
                 [tl, blocked as u8 as f32]
             }));
         }
+        self.crowd_closing.clear();
+        if s.observation.closing_speeds {
+            let (vip, vip_vel) = (self.pos[0], self.vel[0]);
+            self.crowd_closing.extend(
+                self.crowd.iter().map(|b| {
+                    observe::closing_speed(Vec2::new(b[0], b[1]), Vec2::new(b[2], b[3]), vip, vip_vel)
+                }),
+            );
+        }
         let guards = self.guard_index(0)..self.pos.len();
         let inputs = observe::ObservationInputs {
             vip_pos: self.pos[0],
@@ -518,7 +529,7 @@ impl World {
             dim_c: s.bodyguard.dim_c,
             crowd: &self.crowd,
             crowd_threat: &self.crowd_threat,
-            closing_speeds: s.observation.closing_speeds,
+            crowd_closing: &self.crowd_closing,
         };
         let dim = s.obs_dim();
         let advised = if s.observation.shield_advice { 2 } else { 0 };

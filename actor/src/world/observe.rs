@@ -76,8 +76,8 @@ pub struct ObservationInputs<'a> {
     pub crowd: &'a [[f32; 4]],
     /// Per observed bystander `[threat level, blocked]`, when the scenario observes them; else empty.
     pub crowd_threat: &'a [[f32; 2]],
-    /// Whether the observation ends with each observed bystander's closing speed.
-    pub closing_speeds: bool,
+    /// Per observed bystander its `closing_speed`, when the scenario observes them; else empty.
+    pub crowd_closing: &'a [f32],
 }
 
 /// How fast a bystander at `b` moving at `b_vel` closes on the VIP at `vip` moving at
@@ -147,16 +147,8 @@ pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
     for (slot, t) in threat.as_chunks_mut::<2>().0.iter_mut().zip(inputs.crowd_threat) {
         *slot = *t;
     }
-    if inputs.closing_speeds {
-        for (slot, b) in closing.iter_mut().zip(inputs.crowd) {
-            *slot = closing_speed(Vec2::new(b[0], b[1]), Vec2::new(b[2], b[3]), vip, vip_vel);
-        }
-    }
-    debug_assert_eq!(
-        closing.len(),
-        if inputs.closing_speeds { inputs.crowd.len() } else { 0 },
-        "observation layout and obs_dim disagree"
-    );
+    debug_assert_eq!(closing.len(), inputs.crowd_closing.len(), "observation layout and obs_dim disagree");
+    closing.copy_from_slice(inputs.crowd_closing);
 }
 
 #[cfg(test)]
@@ -199,7 +191,7 @@ mod tests {
             dim_c: 4,
             crowd: &crowd,
             crowd_threat: &[],
-            closing_speeds: false,
+            crowd_closing: &[],
         };
         let dim = obs_dim(3, 2, 4);
         assert_eq!(dim, 8 + 4 + 8 + 8);
