@@ -1,6 +1,7 @@
 //! What both binaries share at the command line: logging set-up, and turning every error into
 //! one line on stderr with exit code 2 (no backtraces for users).
 
+use anyhow::Context as _;
 use clap::Parser;
 use std::process::ExitCode;
 
@@ -165,7 +166,11 @@ pub fn finish(program: &str, result: anyhow::Result<()>) -> ExitCode {
     }
 }
 
-/// Loads a config file, as every subcommand does.
+/// Loads a config file, as every subcommand does, with the network it names for the advice
+/// (so that a file that is not one is this error, not a world that cannot be built).
 pub fn load_config(path: &std::path::Path) -> anyhow::Result<proto::config::Config> {
-    Ok(proto::config::Config::load(path)?)
+    let config = proto::config::Config::load(path)?;
+    crate::policy::distilled::advice_chooser(&config.scenario)
+        .with_context(|| format!("config {}", path.display()))?;
+    Ok(config)
 }

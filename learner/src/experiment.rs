@@ -75,7 +75,12 @@ pub const LEVERS: &[(&str, &[&str])] = &[
     ("residual on shield's advice", &["policy.residual", "maddpg.cloning_movement_weight"]),
     (
         "shield's advice",
-        &["scenario.observation.shield_advice", "policy.residual", "maddpg.cloning_movement_weight"],
+        &[
+            "scenario.observation.shield_advice",
+            "scenario.observation.advice_chooser",
+            "policy.residual",
+            "maddpg.cloning_movement_weight",
+        ],
     ),
     (
         "imitation of shield",
@@ -89,6 +94,7 @@ pub const LEVERS: &[(&str, &[&str])] = &[
         ],
     ),
     ("labels of visited states", &["actor.label_policy"]),
+    ("the distilled chooser's advice", &["scenario.observation.advice_chooser"]),
     ("actor width", &["policy.hidden"]),
     ("reward heads", &["maddpg.reward_heads"]),
     ("parameter sharing", &["maddpg.share_parameters"]),
@@ -211,7 +217,7 @@ pub(crate) struct Scripted {
 
 /// Runs the plan and writes the results file; returns its path.
 pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
-    let base = Config::load(&plan.config_path)?;
+    let base = actor::cli::load_config(&plan.config_path)?;
     let mut arms = arms(plan, &base)?;
     train_every_arm(plan, &mut arms)?;
     for arm in &mut arms {

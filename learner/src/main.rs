@@ -467,20 +467,16 @@ fn run(args: Args) -> anyhow::Result<()> {
         Command::SlopeFollow { run_dir, out, options } => slope_follow::train(&run_dir, &out, &options)?,
         Command::EpisodeSearch { run_dir, out, options } => episode_search::search(&run_dir, &out, &options)?,
         Command::PlannerDump { config, planner, episodes, seed, out } => {
-            let config = proto::config::Config::load(&config)?;
+            let config = cli::load_config(&config)?;
             let planner = match actor::policy::PolicySpec::parse(&planner).map_err(anyhow::Error::msg)? {
                 actor::policy::PolicySpec::Planner(planner) => planner,
                 _ => anyhow::bail!("--planner {planner:?}: expected planner or planner-guess"),
             };
             planner_dump::dump(&config, &planner, episodes, seed, &out)?;
         }
-        Command::DistilEval { config, net, threshold, episodes, eval_seed } => planner_distil::eval(
-            &proto::config::Config::load(&config)?,
-            &net,
-            &threshold,
-            episodes,
-            eval_seed,
-        )?,
+        Command::DistilEval { config, net, threshold, episodes, eval_seed } => {
+            planner_distil::eval(&cli::load_config(&config)?, &net, &threshold, episodes, eval_seed)?
+        }
         Command::CriticChoose { run_dir, margin, episodes, eval_seed } => {
             critic_choose::eval(&run_dir, &margin, episodes, eval_seed)?
         }

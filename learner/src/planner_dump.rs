@@ -22,7 +22,11 @@ pub fn dump(config: &Config, planner: &Planner, episodes: u64, seed: u64, out: &
     std::fs::create_dir_all(out)?;
     // One world at a time, so that the file holds whole episodes in order and its last fifth
     // is episodes the fit never saw.
-    let mut envs = VecEnv::new(Arc::new(config.scenario.clone()), 1, seed, true).with_episode_limit(episodes);
+    // The observations with shield's own advice, as a chooser is fitted and reads them, even
+    // where the config takes its advice from one.
+    let mut scenario = config.scenario.clone();
+    scenario.observation.advice_chooser.clear();
+    let mut envs = VecEnv::new(Arc::new(scenario), 1, seed, true).with_episode_limit(episodes);
     let mut shield = PolicySpec::Shield.build(config, 0)?;
     let (guards, obs_dim) = (envs.guards(), envs.obs_dim());
     let mut actions = vec![0.0f32; guards * envs.act_dim()];

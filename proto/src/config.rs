@@ -275,11 +275,36 @@ pub struct Observation {
     /// largest, `|x| + |y| ≤ 1` (2 values, last). What `[policy] residual` adds to. (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub shield_advice: bool,
+    /// Ours: `NET[@THRESHOLD]`, a distilled chooser (`distilled:NET`, docs/results/notes.md,
+    /// hypothesis 40) whose movement replaces shield's in the advice, so that a residual policy
+    /// adds to the better team. The chooser reads the observation with shield's advice, as it
+    /// was fitted. Needs `shield_advice`; every machine that plays the scenario needs the file
+    /// at the same path. (default: "", shield's own advice)
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub advice_chooser: String,
+}
+
+impl Observation {
+    /// `advice_chooser` as its network's path and its `@THRESHOLD` (with the '@'), if any. A
+    /// file whose own name holds an '@' is the network, as in `distilled:NET[@T]`.
+    pub fn advice_chooser_parts(&self) -> (&str, &str) {
+        let named = self.advice_chooser.as_str();
+        match named.rfind('@').filter(|_| !Path::new(named).is_file()) {
+            Some(at) => named.split_at(at),
+            None => (named, ""),
+        }
+    }
 }
 
 impl Default for Observation {
     fn default() -> Self {
-        Self { nearest_bystanders: 10, threat_features: false, closing_speeds: false, shield_advice: false }
+        Self {
+            nearest_bystanders: 10,
+            threat_features: false,
+            closing_speeds: false,
+            shield_advice: false,
+            advice_chooser: String::new(),
+        }
     }
 }
 
@@ -512,19 +537,44 @@ impl Scenario {
         if self.episode_steps == 0 {
             return Err(invalid("scenario.episode_steps must be at least 1"));
         }
+        if !self.observation.advice_chooser.is_empty() && !self.observation.shield_advice {
+            return Err(invalid(
+                "scenario.observation.advice_chooser replaces shield's advice: set shield_advice = true",
+            ));
+        }
+        // The network itself is read (and its shapes checked) by the actor crate; a missing file
+        // is the common mistake, and is caught here, where every config is read.
+        let (net, _) = self.observation.advice_chooser_parts();
+        if !net.is_empty() && !Path::new(net).is_file() {
+            return Err(invalid(format!(
+                "scenario.observation.advice_chooser: no network file {net:?} (planner_distil.py --out writes one)"
+            )));
+        }
         Ok(())
     }
 }
 
 impl Config {
     /// Reads and validates a config file; every error is one line naming the file.
+    /// A relative `advice_chooser` is the file's beside the config (as a user who keeps the two
+    /// together expects), made absolute so that the copy a run keeps of its config still names it.
     pub fn load(path: &Path) -> Result<Config, ConfigError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| invalid(format!("cannot read config {}: {e}", path.display())))?;
-        Config::parse(&text).map_err(|e| invalid(format!("config {}: {}", path.display(), e.0)))
+        let in_file = |e: ConfigError| invalid(format!("config {}: {}", path.display(), e.0));
+        let mut config: Config =
+            toml::from_str(&text).map_err(|e| in_file(invalid(one_line_toml_error(&text, &e))))?;
+        let (net, threshold) = config.scenario.observation.advice_chooser_parts();
+        if !net.is_empty() && Path::new(net).is_relative() {
+            let beside = path.parent().unwrap_or(Path::new("")).join(net);
+            let beside = std::fs::canonicalize(&beside).unwrap_or(beside);
+            config.scenario.observation.advice_chooser = format!("{}{threshold}", beside.display());
+        }
+        config.validate().map_err(in_file)?;
+        Ok(config)
     }
 
-    /// Parses and validates config text.
+    /// Parses and validates config text (a relative path in it is the working directory's).
     pub fn parse(text: &str) -> Result<Config, ConfigError> {
         let config: Config = toml::from_str(text).map_err(|e| invalid(one_line_toml_error(text, &e)))?;
         config.validate()?;
@@ -561,8 +611,16 @@ impl Config {
     /// The fingerprint of everything two peers must agree on to exchange transitions and
     /// weights: the scenario (which fixes observation and action sizes) and the policy shape.
     pub fn fingerprint(&self) -> u64 {
+        // The advice chooser by what it is, not where it lies: two machines with the same
+        // network at different paths agree, and a weights file trained on one network is
+        // refused on another.
+        let mut scenario = self.scenario.clone();
+        let (net, threshold) = scenario.observation.advice_chooser_parts();
+        if let Ok(bytes) = std::fs::read(net) {
+            scenario.observation.advice_chooser = format!("fnv1a64:{:016x}{threshold}", fnv1a64(&bytes));
+        }
         let canonical = serde_json::json!({
-            "scenario": self.scenario,
+            "scenario": scenario,
             "policy": self.policy,
             "obs_dim": self.scenario.obs_dim(),
             "act_dim": self.scenario.act_dim(),
@@ -590,6 +648,36 @@ fn one_line_toml_error(text: &str, e: &toml::de::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_advice_chooser_is_found_beside_its_config_and_known_by_its_contents() {
+        let dir = std::env::temp_dir().join(format!("bodyguard-chooser-{}", std::process::id()));
+        let (here, there) = (dir.join("here"), dir.join("there"));
+        for d in [&here, &there] {
+            std::fs::create_dir_all(d).unwrap();
+            std::fs::write(d.join("chooser.safetensors"), b"the same bytes").unwrap();
+            let text = "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"chooser.safetensors@0.7\"\n";
+            std::fs::write(d.join("run.toml"), text).unwrap();
+        }
+        let config = Config::load(&here.join("run.toml")).unwrap();
+        let named = std::fs::canonicalize(here.join("chooser.safetensors")).unwrap();
+        assert_eq!(config.scenario.observation.advice_chooser, format!("{}@0.7", named.display()));
+        let elsewhere = Config::load(&there.join("run.toml")).unwrap();
+        assert_eq!(config.fingerprint(), elsewhere.fingerprint());
+        std::fs::write(there.join("chooser.safetensors"), b"another network").unwrap();
+        assert_ne!(config.fingerprint(), elsewhere.fingerprint());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn an_advice_chooser_needs_the_advice_and_its_file() {
+        let e = Config::parse("[scenario.observation]\nadvice_chooser = \"x.safetensors\"\n").unwrap_err();
+        assert!(e.0.contains("set shield_advice = true"), "{e}");
+        let text =
+            "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"/no/such.safetensors@0.8\"\n";
+        let e = Config::parse(text).unwrap_err();
+        assert!(e.0.contains("no network file \"/no/such.safetensors\""), "{e}");
+    }
 
     #[test]
     fn defaults_are_the_paper_scale() {

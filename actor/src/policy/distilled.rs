@@ -14,8 +14,10 @@ use super::Policy;
 use crate::tensor_file::floats;
 use crate::vec_env::VecEnv;
 use anyhow::Context as _;
+use proto::config::Scenario;
 use safetensors::SafeTensors;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 /// The threshold that validation chose for every network fitted so far (hypothesis 23).
 pub const DEFAULT_THRESHOLD: f32 = 0.8;
@@ -27,20 +29,26 @@ struct Dense {
 }
 
 impl Dense {
-    fn apply(&self, input: &[f32], relu: bool) -> Vec<f32> {
-        self.bias
-            .iter()
-            .zip(self.weight.chunks_exact(input.len()))
-            .map(|(b, row)| {
-                let z = flush(b + dot(row, input));
-                if relu {
-                    z.max(0.0)
-                } else {
-                    z
-                }
-            })
-            .collect()
+    /// The layer's outputs for `input`, into `out` (cleared first).
+    fn apply(&self, input: &[f32], relu: bool, out: &mut Vec<f32>) {
+        out.clear();
+        out.extend(self.bias.iter().zip(self.weight.chunks_exact(input.len())).map(|(b, row)| {
+            let z = flush(b + dot(row, input));
+            if relu {
+                z.max(0.0)
+            } else {
+                z
+            }
+        }));
     }
+}
+
+/// The activations one choice passes through, kept between choices so that a world choosing
+/// its advice every step allocates nothing once they have grown.
+#[derive(Debug, Clone, Default)]
+pub struct Scratch {
+    input: Vec<f32>,
+    output: Vec<f32>,
 }
 
 /// `x`, or 0 where it is subnormal. Weight decay leaves thousands of a fitted network's weights
@@ -79,6 +87,15 @@ pub struct Distilled {
     /// Bodyguard-steps of episodes still playing, and those where it left shield's movement.
     pub decisions: u64,
     pub departures: u64,
+    scratch: Scratch,
+}
+
+/// The network's shape, not its 80,000 weights (a `World` that holds one is `Debug`).
+impl std::fmt::Debug for Distilled {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let widths: Vec<usize> = self.layers.iter().map(|l| l.bias.len()).collect();
+        f.debug_struct("Distilled").field("layers", &widths).field("threshold", &self.threshold).finish()
+    }
 }
 
 impl Distilled {
@@ -116,7 +133,15 @@ impl Distilled {
             path.display(),
             1 + CANDIDATES.len()
         );
-        Ok(Distilled { mean, std, layers, threshold, decisions: 0, departures: 0 })
+        Ok(Distilled {
+            mean,
+            std,
+            layers,
+            threshold,
+            decisions: 0,
+            departures: 0,
+            scratch: Scratch::default(),
+        })
     }
 
     /// The share of decisions so far that left shield's movement.
@@ -124,12 +149,15 @@ impl Distilled {
         self.departures as f64 / self.decisions.max(1) as f64
     }
 
-    /// The candidate this bodyguard takes instead of shield's movement, if any.
-    fn choice(&self, obs: &[f32]) -> Option<usize> {
-        let mut x: Vec<f32> =
-            obs.iter().zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s).collect();
+    /// The candidate this bodyguard takes instead of shield's movement, if any, from its
+    /// observation with shield's advice (the one it was fitted on).
+    pub fn choice(&self, obs: &[f32], scratch: &mut Scratch) -> Option<usize> {
+        let Scratch { input: x, output } = scratch;
+        x.clear();
+        x.extend(obs.iter().zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s));
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.apply(&x, i + 1 < self.layers.len());
+            layer.apply(x, i + 1 < self.layers.len(), output);
+            std::mem::swap(x, output);
         }
         let top = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let total: f32 = x.iter().map(|z| (z - top).exp()).sum();
@@ -143,17 +171,25 @@ impl Policy for Distilled {
     fn act(&mut self, envs: &VecEnv, actions: &mut [f32]) {
         let (guards, obs_dim) = (envs.guards(), envs.obs_dim());
         let per_env = guards * envs.act_dim();
+        let mut scratch = std::mem::take(&mut self.scratch);
         for (e, (world, out)) in envs.worlds().iter().zip(actions.chunks_exact_mut(per_env)).enumerate() {
             // A world that observes shield's advice has planned this state already.
             let mut team = match world.shield_plan() {
                 Some(plan) => plan.forces.iter().map(|&f| movement_of(f, world.scenario())).collect(),
                 None => shield_movements(world),
             };
+            let advice_at = world.scenario().shield_advice_offset();
             if envs.is_active(e) {
                 for (guard, movement) in team.iter_mut().enumerate() {
                     let at = (e * guards + guard) * obs_dim;
                     self.decisions += 1;
-                    if let Some(k) = self.choice(&envs.observations()[at..at + obs_dim]) {
+                    // A scenario with an advice chooser observes the chooser's movement where
+                    // this network was fitted on shield's; give it shield's back.
+                    let mut obs = envs.observations()[at..at + obs_dim].to_vec();
+                    if let Some(a) = advice_at {
+                        obs[a..a + 2].copy_from_slice(&movement[..]);
+                    }
+                    if let Some(k) = self.choice(&obs, &mut scratch) {
                         *movement = CANDIDATES[k];
                         self.departures += 1;
                     }
@@ -161,6 +197,39 @@ impl Policy for Distilled {
             }
             write_team(&team, envs.act_dim(), out);
         }
+        self.scratch = scratch;
+    }
+}
+
+/// The chooser a scenario's advice comes from (`[scenario.observation] advice_chooser`), read
+/// once per process and shared by every world that plays the scenario; none for shield's own.
+pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distilled>>> {
+    static LOADED: Mutex<Vec<(String, usize, Arc<Distilled>)>> = Mutex::new(Vec::new());
+    let named = scenario.observation.advice_chooser.as_str();
+    if named.is_empty() {
+        return Ok(None);
+    }
+    let obs_dim = scenario.obs_dim();
+    let mut loaded = LOADED.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((_, _, chooser)) = loaded.iter().find(|(n, d, _)| n == named && *d == obs_dim) {
+        return Ok(Some(Arc::clone(chooser)));
+    }
+    let (net, threshold) = match super::PolicySpec::parse(&format!("distilled:{named}")) {
+        Ok(super::PolicySpec::Distilled { net, threshold }) => (net, threshold),
+        Ok(_) => unreachable!("distilled:… parses as a distilled policy"),
+        Err(e) => anyhow::bail!("scenario.observation.advice_chooser: {e}"),
+    };
+    let chooser =
+        Arc::new(Distilled::load(&net, obs_dim, threshold).context("scenario.observation.advice_chooser")?);
+    loaded.push((named.to_string(), obs_dim, Arc::clone(&chooser)));
+    Ok(Some(chooser))
+}
+
+/// Turns a bodyguard's observation with shield's advice (at `advice_at`) into the one an
+/// advice chooser gives: the chooser's candidate where it leaves shield's movement.
+pub fn choose_advice(chooser: &Distilled, obs: &mut [f32], advice_at: usize, scratch: &mut Scratch) {
+    if let Some(k) = chooser.choice(obs, scratch) {
+        obs[advice_at..advice_at + 2].copy_from_slice(&CANDIDATES[k]);
     }
 }
 
@@ -187,13 +256,18 @@ pub(crate) mod tests {
         path
     }
 
+    /// Output biases that put e⁵ / (e⁵ + 9) ≈ 0.94 on output `index` (0: keep shield's movement).
+    fn sure_of(index: usize) -> Vec<f32> {
+        let mut biases = vec![0.0; 1 + CANDIDATES.len()];
+        biases[index] = 5.0;
+        biases
+    }
+
     #[test]
     fn a_network_that_keeps_shields_movement_plays_shield() {
         let config = Config::parse("").unwrap();
         let obs_dim = config.scenario.obs_dim();
-        let mut biases = vec![0.0; 1 + CANDIDATES.len()];
-        biases[0] = 5.0; // leaving gets 9 / (e⁵ + 9) ≈ 0.06
-        let path = constant_network("keep", obs_dim, biases);
+        let path = constant_network("keep", obs_dim, sure_of(0));
         let mut policy = Distilled::load(&path, obs_dim, 0.5).unwrap();
         let played = crate::eval::play_built(&config, &mut policy, 5, 7).unwrap();
         let shield =
@@ -210,9 +284,7 @@ pub(crate) mod tests {
     fn a_network_sure_of_a_candidate_takes_it_everywhere() {
         let config = Config::parse("").unwrap();
         let obs_dim = config.scenario.obs_dim();
-        let mut biases = vec![0.0; 1 + CANDIDATES.len()];
-        biases[1 + 3] = 5.0;
-        let path = constant_network("leave", obs_dim, biases);
+        let path = constant_network("leave", obs_dim, sure_of(1 + 3));
         let mut policy = Distilled::load(&path, obs_dim, 0.5).unwrap();
         let envs = VecEnv::new(Arc::new(config.scenario.clone()), 2, 3, true);
         let mut actions = vec![0.0; 2 * envs.guards() * envs.act_dim()];
@@ -223,6 +295,91 @@ pub(crate) mod tests {
         assert_eq!((policy.decisions, policy.departures), (6, 6));
         assert_eq!(policy.departure_share(), 1.0);
         std::fs::remove_file(path).unwrap();
+    }
+
+    /// A scenario that observes shield's advice and takes it from the chooser at `net`.
+    fn advised_by(net: &Path, threshold: f32) -> Config {
+        let text = format!(
+            "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"{}@{threshold}\"\n",
+            net.display()
+        );
+        Config::parse(&text).unwrap()
+    }
+
+    #[test]
+    fn an_advice_chooser_puts_its_candidate_in_the_advice_and_nothing_else() {
+        let plain = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
+        let obs_dim = plain.scenario.obs_dim();
+        let sure = constant_network("advise-sure", obs_dim, sure_of(1 + 3));
+        let keep = constant_network("advise-keep", obs_dim, sure_of(0));
+        let observe = |config: &Config| {
+            VecEnv::new(Arc::new(config.scenario.clone()), 2, 3, true).observations().to_vec()
+        };
+        let shields = observe(&plain);
+        assert_eq!(observe(&advised_by(&keep, 0.5)), shields);
+        let chosen = observe(&advised_by(&sure, 0.5));
+        for (row, shield_row) in chosen.chunks_exact(obs_dim).zip(shields.chunks_exact(obs_dim)) {
+            assert_eq!(row[obs_dim - 2..], CANDIDATES[3]);
+            assert_eq!(row[..obs_dim - 2], shield_row[..obs_dim - 2]);
+        }
+        for p in [sure, keep] {
+            std::fs::remove_file(p).unwrap();
+        }
+    }
+
+    #[test]
+    fn the_distilled_team_under_its_own_advice_plays_that_advice() {
+        // Leaves for CANDIDATES[1] = (1, 0) where shield's advice has x < 0.5, so it would keep
+        // shield's movement if it read its own advice (x = 1) in place of shield's.
+        let plain = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
+        let obs_dim = plain.scenario.obs_dim();
+        let path =
+            std::env::temp_dir().join(format!("bodyguard-distil-flip-{}.safetensors", std::process::id()));
+        let outputs = 1 + CANDIDATES.len();
+        let mut weight = vec![0.0; outputs * obs_dim];
+        weight[2 * obs_dim + obs_dim - 2] = -20.0;
+        let mut bias = vec![-10.0; outputs];
+        (bias[0], bias[2]) = (0.0, 10.0);
+        let columns = vec![
+            ("mean", vec![0.0; obs_dim], vec![obs_dim]),
+            ("std", vec![1.0; obs_dim], vec![obs_dim]),
+            ("l0.weight", weight, vec![outputs, obs_dim]),
+            ("l0.bias", bias, vec![outputs]),
+        ];
+        write_columns(&path, &columns, "test").unwrap();
+        let config = advised_by(&path, 0.5);
+        let mut envs = VecEnv::new(Arc::new(config.scenario.clone()), 4, 3, true);
+        let mut team = Distilled::load(&path, obs_dim, 0.5).unwrap();
+        let per_guard = envs.act_dim();
+        let mut actions = vec![0.0; envs.len() * envs.guards() * per_guard];
+        for _ in 0..5 {
+            team.act(&envs, &mut actions);
+            for (obs, action) in
+                envs.observations().chunks_exact(obs_dim).zip(actions.chunks_exact(per_guard))
+            {
+                let mut advice = vec![0.0; per_guard];
+                write_team(&[[obs[obs_dim - 2], obs[obs_dim - 1]]], per_guard, &mut advice);
+                assert_eq!(action, &advice[..]);
+            }
+            envs.step(&actions);
+        }
+        assert!(
+            0 < team.departures && team.departures < team.decisions,
+            "{} of {}",
+            team.departures,
+            team.decisions
+        );
+        std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn a_chooser_that_is_not_one_is_a_clear_error() {
+        let plain = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
+        let wrong =
+            constant_network("advise-wrong", plain.scenario.obs_dim() + 1, vec![0.0; 1 + CANDIDATES.len()]);
+        let error = advice_chooser(&advised_by(&wrong, 0.8).scenario).unwrap_err();
+        assert!(format!("{error:#}").contains("advice_chooser"), "{error:#}");
+        std::fs::remove_file(wrong).unwrap();
     }
 
     #[test]

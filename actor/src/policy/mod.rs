@@ -2,6 +2,7 @@
 //! evaluation and benchmarks: the scripted baselines (`scripted`), the learned MLP (`mlp`), and
 //! the chooser distilled from the planner (`distilled`).
 
+pub mod advice;
 pub mod distilled;
 pub mod frame;
 pub mod mlp;
@@ -32,6 +33,9 @@ pub enum PolicySpec {
     /// `shield` improved by trying alternatives in copies of the world: a measurement of what
     /// one step's decisions could still gain, not one of the baselines (it needs the simulator).
     Planner(planner::Planner),
+    /// The movement each bodyguard observes as its advice (`shield`'s, or the advice
+    /// chooser's): what a residual policy adds to.
+    Advice,
     /// Exported learned weights (`PolicyWeights`, e.g. a run's `policy.bin`).
     Weights(PathBuf),
     /// `shield`, leaving its movement where a network distilled from the planner's decisions
@@ -63,11 +67,12 @@ impl PolicySpec {
             "circle" => PolicySpec::Circle,
             "threat-vector" => PolicySpec::ThreatVector,
             "shield" => PolicySpec::Shield,
+            "advice" => PolicySpec::Advice,
             planner if planner::Planner::names(planner) => PolicySpec::Planner(planner::Planner::parse(planner)?),
             path if std::path::Path::new(path).is_file() => PolicySpec::Weights(path.into()),
             other => {
                 return Err(format!(
-                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield, planner, planner-guess, distilled:NET or a weights file"
+                    "unknown policy {other:?}: expected none, random, circle, threat-vector, shield, advice, planner, planner-guess, distilled:NET or a weights file"
                 ))
             }
         })
@@ -80,6 +85,7 @@ impl PolicySpec {
             PolicySpec::Circle => "circle".into(),
             PolicySpec::ThreatVector => "threat-vector".into(),
             PolicySpec::Shield => "shield".into(),
+            PolicySpec::Advice => "advice".into(),
             PolicySpec::Planner(planner) => planner.name(),
             PolicySpec::Weights(path) => path.display().to_string(),
             PolicySpec::Distilled { net, threshold } => format!("distilled:{}@{threshold}", net.display()),
@@ -109,6 +115,7 @@ impl PolicySpec {
             PolicySpec::Circle => Box::new(scripted::Circle::default()),
             PolicySpec::ThreatVector => Box::new(scripted::ThreatVector::default()),
             PolicySpec::Shield => Box::new(shield::Shield::default()),
+            PolicySpec::Advice => Box::new(advice::Advice::new(&config.scenario)),
             PolicySpec::Planner(planner) => Box::new(*planner),
             PolicySpec::Weights(path) => {
                 let weights = mlp::load_weights(path, config)?;

@@ -129,6 +129,9 @@ pub struct World {
     /// `shield`'s plan for this step, when the scenario observes its advice (its buffers are
     /// reused; no forces for ghost bodyguards).
     advice_plan: crate::policy::shield::Plan,
+    /// The chooser whose movement replaces shield's in the advice, if the scenario names one.
+    advice_chooser: Option<Arc<crate::policy::distilled::Distilled>>,
+    chooser_scratch: crate::policy::distilled::Scratch,
     /// Stage 0's close pairs, for this step's positions.
     near: proximity::Proximity,
     intents: Vec<Intent>,
@@ -178,6 +181,11 @@ impl World {
             crowd_threat: Vec::with_capacity(nb),
             crowd_closing: Vec::with_capacity(nb),
             advice_plan: Default::default(),
+            // Every entry point reads the chooser first (`check_advice_chooser`), so this finds
+            // it loaded, or a file that has changed since.
+            advice_chooser: crate::policy::distilled::advice_chooser(&scenario)
+                .unwrap_or_else(|e| panic!("{e:#}")),
+            chooser_scratch: Default::default(),
             near: proximity::Proximity::default(),
             intents: vec![Intent::STILL; n],
             encounters: vec![Encounter::default(); n],
@@ -539,6 +547,14 @@ impl World {
             let force = self.advice_plan.forces.get(i);
             let movement = force.map_or([0.0; 2], |&f| crate::policy::shield::movement_of(f, s));
             advice.copy_from_slice(&movement[..advised]);
+            if let (Some(chooser), true) = (&self.advice_chooser, self.guards_present) {
+                crate::policy::distilled::choose_advice(
+                    chooser,
+                    row,
+                    dim - advised,
+                    &mut self.chooser_scratch,
+                );
+            }
         }
     }
 
