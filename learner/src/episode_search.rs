@@ -83,7 +83,7 @@ pub fn search(run_dir: &Path, out: &Path, opt: &Options) -> anyhow::Result<()> {
     anyhow::ensure!(opt.sigma > 0.0 && opt.sigma.is_finite(), "--sigma must be positive, not {}", opt.sigma);
     anyhow::ensure!(opt.step > 0.0 && opt.step.is_finite(), "--step must be positive, not {}", opt.step);
     anyhow::ensure!(opt.top <= opt.directions, "--top must be at most --directions ({})", opt.directions);
-    let config = Config::load(&run_dir.join("config.toml"))?;
+    let config = actor::cli::load_config(&run_dir.join("config.toml"))?;
     let start = load_weights(&run_dir.join("policy.bin"), &config)?;
     std::fs::create_dir_all(out)?;
     let player = Player { config: &config, threads: opt.threads as usize };

@@ -280,7 +280,7 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
         arm("ddpg", Role::Best, &best("local"), with_critic(base, "local"), RGBColor(214, 39, 40)),
     ];
     if let Some(path) = &plan.reference_path {
-        let reference = Config::load(path)?;
+        let reference = actor::cli::load_config(path)?;
         for (name, critic, colour) in [
             ("maddpg-reference", "global", RGBColor(23, 190, 207)),
             ("ddpg-reference", "local", RGBColor(255, 127, 14)),
@@ -290,7 +290,7 @@ fn arms(plan: &Plan, base: &Config) -> anyhow::Result<Vec<Arm>> {
         }
     }
     if let Some(path) = &plan.authors_path {
-        let authors = Config::load(path)?;
+        let authors = actor::cli::load_config(path)?;
         let hp = MaddpgConfig::from_config(&authors)?;
         for (name, critic, colour) in [
             ("maddpg-authors", "global", RGBColor(148, 103, 189)),

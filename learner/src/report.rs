@@ -216,7 +216,7 @@ fn config_log_every(config: &Config) -> u64 {
 /// Everything `learner report` writes for a finished run; returns the files written.
 pub fn report(run_dir: &Path, episodes: u64, seed: u64) -> anyhow::Result<Vec<PathBuf>> {
     let dir = RunDir(run_dir.to_path_buf());
-    let config = Config::load(&dir.config()).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let config = actor::cli::load_config(&dir.config())?;
     let name = algorithm_name(&config);
     anyhow::ensure!(dir.policy().is_file(), "{} has no policy.bin: train it first", run_dir.display());
     let table = evaluate_all(&config, &name, &dir.policy(), episodes, seed)?;
