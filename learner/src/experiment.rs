@@ -213,6 +213,44 @@ pub(crate) struct Scripted {
     pub(crate) behaviours: Vec<(String, Behaviour)>,
     /// `report::planners`' figures: the room above `shield`, not teams to beat.
     pub(crate) planners: Vec<(String, EvalSummary, Vec<EpisodeStats>)>,
+    /// The goal checked on episodes the table does not hold, and ten times as many of them.
+    pub(crate) goal: Option<GoalCheck>,
+}
+
+/// The best MADDPG against the best scripted team (by the table's return), paired by episode
+/// on `episodes` of `seed`, every training seed's episodes pooled: a gain on `shield` of a
+/// fortieth of an episode's return is within the interval of the table's 1,000 episodes.
+pub(crate) struct GoalCheck {
+    pub(crate) against: String,
+    pub(crate) episodes: u64,
+    pub(crate) seed: u64,
+    pub(crate) return_gain: actor::eval::MetricSummary,
+    pub(crate) residual_gain: actor::eval::MetricSummary,
+}
+
+/// Plays `arm`'s runs and the scripted team `against` on `GoalCheck`'s episodes.
+fn check_goal(plan: &Plan, arm: &Arm, against: &str, spec: &PolicySpec) -> anyhow::Result<GoalCheck> {
+    let (episodes, seed) = (10 * plan.eval_episodes, plan.eval_seed + 1000);
+    let theirs = play_episodes(&arm.config, spec, episodes, seed, false)?;
+    let (mut returns, mut residuals) = (Vec::new(), Vec::new());
+    for r in &arm.runs {
+        let ours = play_episodes(
+            &arm.config,
+            &PolicySpec::Weights(r.dir.join("policy.bin")),
+            episodes,
+            seed,
+            false,
+        )?;
+        returns.extend(ours.iter().zip(&theirs).map(|(a, b)| a.return_mean - b.return_mean));
+        residuals.extend(ours.iter().zip(&theirs).map(|(a, b)| a.residual_threat - b.residual_threat));
+    }
+    Ok(GoalCheck {
+        against: against.into(),
+        episodes,
+        seed,
+        return_gain: actor::eval::MetricSummary::of(&returns),
+        residual_gain: actor::eval::MetricSummary::of(&residuals),
+    })
 }
 
 /// Runs the plan and writes the results file; returns its path.
@@ -236,7 +274,8 @@ pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
             arm.slope = Some(critic_slope::check(&arm.runs[0].dir, SLOPE_EPISODES, plan.eval_seed + 1, 0.1)?);
         }
     }
-    let mut scripted = Scripted { table: Vec::new(), behaviours: Vec::new(), planners: Vec::new() };
+    let mut scripted =
+        Scripted { table: Vec::new(), behaviours: Vec::new(), planners: Vec::new(), goal: None };
     for (name, spec) in crate::report::planners() {
         let episodes = play_episodes(&base, &spec, plan.eval_episodes, plan.eval_seed, false)?;
         scripted.planners.push((name.into(), EvalSummary::of(name, plan.eval_seed, &episodes), episodes));
@@ -246,6 +285,14 @@ pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
         scripted.table.push((name.into(), EvalSummary::of(name, plan.eval_seed, &episodes), episodes));
         let b = behaviour::measure(&base, &spec, plan.eval_episodes, plan.eval_seed)?;
         scripted.behaviours.push((name.into(), b));
+    }
+    let best_scripted = baselines()
+        .into_iter()
+        .zip(&scripted.table)
+        .max_by(|(_, a), (_, b)| a.1.return_.mean.total_cmp(&b.1.return_.mean))
+        .map(|((name, spec), _)| (name, spec));
+    if let (Some((name, spec)), Some(maddpg)) = (best_scripted, arms.first()) {
+        scripted.goal = Some(check_goal(plan, maddpg, name, &spec)?);
     }
     let pictures = plan.results.parent().unwrap_or(Path::new(".")).join("results");
     std::fs::create_dir_all(&pictures)?;

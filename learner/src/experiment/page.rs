@@ -253,6 +253,20 @@ pub(crate) fn write(
         gain.ci95,
         check(gain.mean - gain.ci95 > 0.0)
     )?;
+    if let Some(goal) = &scripted.goal {
+        writeln!(
+            out,
+            "| goal, on {} more episodes (seed {}; every training seed's, pooled): MADDPG's return beats `{}`'s | {:+.3} ± {:.3} (paired; residual threat {:+.3} ± {:.3}) | {} |",
+            goal.episodes,
+            goal.seed,
+            goal.against,
+            goal.return_gain.mean,
+            goal.return_gain.ci95,
+            goal.residual_gain.mean,
+            goal.residual_gain.ci95,
+            check(goal.return_gain.mean - goal.return_gain.ci95 > 0.0)
+        )?;
+    }
     if let Some((_, _, tv_eps)) = scripted_of("threat-vector") {
         let diff = paired(maddpg, &[tv_eps], residual);
         writeln!(
