@@ -31,9 +31,8 @@ pub fn eval(
     );
     let episodes = episodes.unwrap_or(EVAL_EPISODES);
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
-    let obs_dim = config.scenario.obs_dim();
     // Read once, before any episode is played; each play sets its threshold and counts afresh.
-    let mut policy = Distilled::load(net, obs_dim, 0.0)?;
+    let mut policy = Distilled::load(net, &config.scenario, 0.0)?;
     let play = |threshold: f32, seed: u64, base: &Vec<EpisodeStats>, what: &str| -> anyhow::Result<f64> {
         (policy.threshold, policy.decisions, policy.departures) = (threshold, 0, 0);
         let clock = std::time::Instant::now();

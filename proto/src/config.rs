@@ -404,17 +404,18 @@ pub const MOVE_CHOICES: usize = 5;
 impl Scenario {
     /// Observation length of one bodyguard (SPEC §3.3).
     pub fn obs_dim(&self) -> usize {
-        let others = self.bodyguards.saturating_sub(1);
         let threat =
             if self.observation.threat_features { 2 * self.observation.nearest_bystanders } else { 0 };
         let closing = if self.observation.closing_speeds { self.observation.nearest_bystanders } else { 0 };
         let advice = if self.observation.shield_advice { 2 } else { 0 };
-        8 + 2 * others
-            + 4 * self.observation.nearest_bystanders
-            + others * self.bodyguard.dim_c
-            + threat
-            + closing
-            + advice
+        self.paper_obs_dim() + threat + closing + advice
+    }
+
+    /// The length of the paper's part of the observation, which comes first: what is left when
+    /// every feature of ours (threat features, closing speeds, the advice) is off.
+    pub fn paper_obs_dim(&self) -> usize {
+        let others = self.bodyguards.saturating_sub(1);
+        8 + 2 * others + 4 * self.observation.nearest_bystanders + others * self.bodyguard.dim_c
     }
 
     /// Where `shield_advice` sits in a bodyguard's observation (its last two values), if observed.

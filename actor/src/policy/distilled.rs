@@ -80,6 +80,9 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// The fitted classifier: standardisation, then ReLU layers; logit 0 is "keep shield's
 /// movement", logit `1 + k` is `CANDIDATES[k]`.
 pub struct Distilled {
+    /// The observation's values the network reads: the paper's part, then the advice where the
+    /// scenario observes it, whatever features of ours lie between (it is fitted without them).
+    columns: Vec<usize>,
     mean: Vec<f32>,
     std: Vec<f32>,
     layers: Vec<Dense>,
@@ -99,7 +102,11 @@ impl std::fmt::Debug for Distilled {
 }
 
 impl Distilled {
-    pub fn load(path: &Path, obs_dim: usize, threshold: f32) -> anyhow::Result<Distilled> {
+    pub fn load(path: &Path, scenario: &Scenario, threshold: f32) -> anyhow::Result<Distilled> {
+        let columns: Vec<usize> = (0..scenario.paper_obs_dim())
+            .chain(scenario.shield_advice_offset().into_iter().flat_map(|at| [at, at + 1]))
+            .collect();
+        let obs_dim = columns.len();
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let file = SafeTensors::deserialize(&bytes)
             .with_context(|| format!("{} is not safetensors", path.display()))?;
@@ -134,6 +141,7 @@ impl Distilled {
             1 + CANDIDATES.len()
         );
         Ok(Distilled {
+            columns,
             mean,
             std,
             layers,
@@ -154,7 +162,7 @@ impl Distilled {
     pub fn choice(&self, obs: &[f32], scratch: &mut Scratch) -> Option<usize> {
         let Scratch { input: x, output } = scratch;
         x.clear();
-        x.extend(obs.iter().zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s));
+        x.extend(self.columns.iter().zip(&self.mean).zip(&self.std).map(|((&c, m), s)| (obs[c] - m) / s));
         for (i, layer) in self.layers.iter().enumerate() {
             layer.apply(x, i + 1 < self.layers.len(), output);
             std::mem::swap(x, output);
@@ -209,6 +217,8 @@ pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distille
     if named.is_empty() {
         return Ok(None);
     }
+    // Keyed by the observation's length too: one process may play scenarios with and without
+    // features of ours, whose columns differ.
     let obs_dim = scenario.obs_dim();
     let mut loaded = LOADED.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     if let Some((_, _, chooser)) = loaded.iter().find(|(n, d, _)| n == named && *d == obs_dim) {
@@ -220,7 +230,7 @@ pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distille
         Err(e) => anyhow::bail!("scenario.observation.advice_chooser: {e}"),
     };
     let chooser =
-        Arc::new(Distilled::load(&net, obs_dim, threshold).context("scenario.observation.advice_chooser")?);
+        Arc::new(Distilled::load(&net, scenario, threshold).context("scenario.observation.advice_chooser")?);
     loaded.push((named.to_string(), obs_dim, Arc::clone(&chooser)));
     Ok(Some(chooser))
 }
@@ -268,7 +278,7 @@ pub(crate) mod tests {
         let config = Config::parse("").unwrap();
         let obs_dim = config.scenario.obs_dim();
         let path = constant_network("keep", obs_dim, sure_of(0));
-        let mut policy = Distilled::load(&path, obs_dim, 0.5).unwrap();
+        let mut policy = Distilled::load(&path, &config.scenario, 0.5).unwrap();
         let played = crate::eval::play_built(&config, &mut policy, 5, 7).unwrap();
         let shield =
             crate::eval::play_built(&config, PolicySpec::Shield.build(&config, 0).unwrap().as_mut(), 5, 7);
@@ -285,7 +295,7 @@ pub(crate) mod tests {
         let config = Config::parse("").unwrap();
         let obs_dim = config.scenario.obs_dim();
         let path = constant_network("leave", obs_dim, sure_of(1 + 3));
-        let mut policy = Distilled::load(&path, obs_dim, 0.5).unwrap();
+        let mut policy = Distilled::load(&path, &config.scenario, 0.5).unwrap();
         let envs = VecEnv::new(Arc::new(config.scenario.clone()), 2, 3, true);
         let mut actions = vec![0.0; 2 * envs.guards() * envs.act_dim()];
         policy.act(&envs, &mut actions);
@@ -327,14 +337,12 @@ pub(crate) mod tests {
         }
     }
 
-    #[test]
-    fn the_distilled_team_under_its_own_advice_plays_that_advice() {
-        // Leaves for CANDIDATES[1] = (1, 0) where shield's advice has x < 0.5, so it would keep
-        // shield's movement if it read its own advice (x = 1) in place of shield's.
-        let plain = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
-        let obs_dim = plain.scenario.obs_dim();
+    /// Leaves for CANDIDATES[1] = (1, 0) where the advice's first value (an observation of
+    /// `obs_dim` ends with the advice) is below 0.5, so it would keep shield's movement if it
+    /// read its own advice (x = 1) in place of shield's.
+    fn flip_network(name: &str, obs_dim: usize) -> std::path::PathBuf {
         let path =
-            std::env::temp_dir().join(format!("bodyguard-distil-flip-{}.safetensors", std::process::id()));
+            std::env::temp_dir().join(format!("bodyguard-distil-{name}-{}.safetensors", std::process::id()));
         let outputs = 1 + CANDIDATES.len();
         let mut weight = vec![0.0; outputs * obs_dim];
         weight[2 * obs_dim + obs_dim - 2] = -20.0;
@@ -347,9 +355,17 @@ pub(crate) mod tests {
             ("l0.bias", bias, vec![outputs]),
         ];
         write_columns(&path, &columns, "test").unwrap();
+        path
+    }
+
+    #[test]
+    fn the_distilled_team_under_its_own_advice_plays_that_advice() {
+        let plain = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
+        let obs_dim = plain.scenario.obs_dim();
+        let path = flip_network("flip", obs_dim);
         let config = advised_by(&path, 0.5);
         let mut envs = VecEnv::new(Arc::new(config.scenario.clone()), 4, 3, true);
-        let mut team = Distilled::load(&path, obs_dim, 0.5).unwrap();
+        let mut team = Distilled::load(&path, &config.scenario, 0.5).unwrap();
         let per_guard = envs.act_dim();
         let mut actions = vec![0.0; envs.len() * envs.guards() * per_guard];
         for _ in 0..5 {
@@ -369,6 +385,32 @@ pub(crate) mod tests {
             team.departures,
             team.decisions
         );
+        std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn a_chooser_reads_the_papers_observation_and_the_advice_whatever_lies_between() {
+        let plain = Config::parse("[scenario.observation]\nshield_advice = true\n").unwrap();
+        let obs_dim = plain.scenario.obs_dim();
+        let path = flip_network("cols", obs_dim);
+        let text = format!(
+            "[scenario.observation]\nshield_advice = true\nthreat_features = true\nclosing_speeds = true\nadvice_chooser = \"{}@0.5\"\n",
+            path.display()
+        );
+        let featured = Config::parse(&text).unwrap();
+        let wide = featured.scenario.obs_dim();
+        assert!(wide > obs_dim);
+        let advised = |config: &Config| {
+            VecEnv::new(Arc::new(config.scenario.clone()), 4, 3, true).observations().to_vec()
+        };
+        let (narrow, wide_rows) = (advised(&advised_by(&path, 0.5)), advised(&featured));
+        let mut left = 0;
+        for (n, w) in narrow.chunks_exact(obs_dim).zip(wide_rows.chunks_exact(wide)) {
+            assert_eq!(n[obs_dim - 2..], w[wide - 2..], "the same advice with and without the features");
+            assert_eq!(n[..obs_dim - 2], w[..obs_dim - 2]);
+            left += (n[obs_dim - 2..] == CANDIDATES[1]) as usize;
+        }
+        assert!(left > 0, "the chooser never left shield's movement");
         std::fs::remove_file(path).unwrap();
     }
 
@@ -430,10 +472,10 @@ pub(crate) mod tests {
         let config = Config::parse("").unwrap();
         let obs_dim = config.scenario.obs_dim();
         let path = constant_network("other", obs_dim + 1, vec![0.0; 1 + CANDIDATES.len()]);
-        let error = Distilled::load(&path, obs_dim, 0.5).err().unwrap().to_string();
+        let error = Distilled::load(&path, &config.scenario, 0.5).err().unwrap().to_string();
         assert!(error.contains("the scenario's have"), "{error}");
         let wrong_outputs = constant_network("outputs", obs_dim, vec![0.0; 3]);
-        let error = Distilled::load(&wrong_outputs, obs_dim, 0.5).err().unwrap().to_string();
+        let error = Distilled::load(&wrong_outputs, &config.scenario, 0.5).err().unwrap().to_string();
         assert!(error.contains("outputs, expected"), "{error}");
         for p in [path, wrong_outputs] {
             std::fs::remove_file(p).unwrap();

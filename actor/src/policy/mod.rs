@@ -130,7 +130,7 @@ impl PolicySpec {
                 Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, &config.policy, exploration)?)
             }
             PolicySpec::Distilled { net, threshold } => {
-                Box::new(distilled::Distilled::load(net, config.scenario.obs_dim(), *threshold)?)
+                Box::new(distilled::Distilled::load(net, &config.scenario, *threshold)?)
             }
         })
     }
