@@ -218,8 +218,9 @@ pub(crate) struct Scripted {
 }
 
 /// The best MADDPG against the best scripted team (by the table's return), paired by episode
-/// on `episodes` of `seed`, every training seed's episodes pooled: a gain on `shield` of a
-/// fortieth of an episode's return is within the interval of the table's 1,000 episodes.
+/// on `episodes` of `seed`, averaged over the training seeds episode by episode: a gain on
+/// `shield` of a fortieth of an episode's return is within the interval of the table's 1,000
+/// episodes.
 pub(crate) struct GoalCheck {
     pub(crate) against: String,
     pub(crate) episodes: u64,
@@ -232,7 +233,7 @@ pub(crate) struct GoalCheck {
 fn check_goal(plan: &Plan, arm: &Arm, against: &str, spec: &PolicySpec) -> anyhow::Result<GoalCheck> {
     let (episodes, seed) = (10 * plan.eval_episodes, plan.eval_seed + 1000);
     let theirs = play_episodes(&arm.config, spec, episodes, seed, false)?;
-    let (mut returns, mut residuals) = (Vec::new(), Vec::new());
+    let (mut returns, mut residuals): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (Vec::new(), Vec::new());
     for r in &arm.runs {
         let ours = play_episodes(
             &arm.config,
@@ -241,15 +242,16 @@ fn check_goal(plan: &Plan, arm: &Arm, against: &str, spec: &PolicySpec) -> anyho
             seed,
             false,
         )?;
-        returns.extend(ours.iter().zip(&theirs).map(|(a, b)| a.return_mean - b.return_mean));
-        residuals.extend(ours.iter().zip(&theirs).map(|(a, b)| a.residual_threat - b.residual_threat));
+        returns.push(ours.iter().zip(&theirs).map(|(a, b)| a.return_mean - b.return_mean).collect());
+        residuals
+            .push(ours.iter().zip(&theirs).map(|(a, b)| a.residual_threat - b.residual_threat).collect());
     }
     Ok(GoalCheck {
         against: against.into(),
         episodes,
         seed,
-        return_gain: actor::eval::MetricSummary::of(&returns),
-        residual_gain: actor::eval::MetricSummary::of(&residuals),
+        return_gain: actor::eval::MetricSummary::of(&page::episode_means(&returns)),
+        residual_gain: actor::eval::MetricSummary::of(&page::episode_means(&residuals)),
     })
 }
 

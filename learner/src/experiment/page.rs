@@ -75,14 +75,23 @@ fn signed_cell(m: &MetricSummary) -> String {
 }
 
 /// Per-episode differences `f(a) − f(b)` over paired episodes: each seed's run of arm `a`
-/// against the same seed's run of `b` (or, for a scripted `b`, its one set of episodes).
+/// against the same seed's run of `b` (or, for a scripted `b`, its one set of episodes),
+/// averaged over the seeds episode by episode. The seeds play the same episodes, whose
+/// differences go together, so the interval counts each episode once, not once per seed.
 fn paired(a: &Arm, b: &[&[EpisodeStats]], f: fn(&EpisodeStats) -> f64) -> MetricSummary {
-    let mut d = Vec::new();
-    for (s, run) in a.runs.iter().enumerate() {
-        let other = b[s.min(b.len() - 1)];
-        d.extend(run.episodes.iter().zip(other).map(|(x, y)| f(x) - f(y)));
-    }
-    MetricSummary::of(&d)
+    let runs: Vec<Vec<f64>> = a
+        .runs
+        .iter()
+        .enumerate()
+        .map(|(s, run)| run.episodes.iter().zip(b[s.min(b.len() - 1)]).map(|(x, y)| f(x) - f(y)).collect())
+        .collect();
+    MetricSummary::of(&episode_means(&runs))
+}
+
+/// The mean over runs of each episode's figure (runs of equal length: the same episodes).
+pub(crate) fn episode_means(runs: &[Vec<f64>]) -> Vec<f64> {
+    let episodes = runs.iter().map(Vec::len).min().unwrap_or(0);
+    (0..episodes).map(|e| runs.iter().map(|r| r[e]).sum::<f64>() / runs.len() as f64).collect()
 }
 
 /// One figure per training seed: `f`'s mean over that seed's evaluation episodes.
@@ -582,5 +591,25 @@ mod tests {
         assert!(shown.contains("paired by seed -1.000 ± 0.000; lower on 3 of 3"), "{shown}");
         let (_, apart) = over_seeds_against(&low, &arm_with("d", &[1.2, 0.8, 1.3]));
         assert!(!apart);
+    }
+
+    /// Three seeds that play the same team are one seed's evidence, not three times it.
+    #[test]
+    fn paired_differences_count_each_episode_once() {
+        let with_episodes = |residuals: &[f64], seeds: usize| {
+            let mut arm = arm_with("m", &vec![0.0; seeds]);
+            let episodes: Vec<EpisodeStats> = residuals
+                .iter()
+                .map(|&r| EpisodeStats { residual_threat: r, ..EpisodeStats::default() })
+                .collect();
+            arm.runs.iter_mut().for_each(|run| run.episodes = episodes.clone());
+            arm
+        };
+        let base = vec![EpisodeStats::default(); 4];
+        let team = [0.1, 0.4, 0.2, 0.7];
+        let (one, three) = (with_episodes(&team, 1), with_episodes(&team, 3));
+        let (one, three) = (paired(&one, &[&base], residual), paired(&three, &[&base], residual));
+        assert!((one.mean - three.mean).abs() < 1e-12 && (one.ci95 - three.ci95).abs() < 1e-12);
+        assert_eq!(episode_means(&[vec![1.0, 2.0], vec![3.0, 6.0]]), vec![2.0, 4.0]);
     }
 }
