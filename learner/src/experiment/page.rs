@@ -265,7 +265,7 @@ pub(crate) fn write(
     if let Some(goal) = &scripted.goal {
         writeln!(
             out,
-            "| goal, on {} more episodes (seed {}; every training seed's, pooled): MADDPG's return beats `{}`'s | {:+.3} ± {:.3} (paired; residual threat {:+.3} ± {:.3}) | {} |",
+            "| goal, on {} more episodes (seed {}; each episode's difference averaged over the training seeds): MADDPG's return beats `{}`'s | {:+.3} ± {:.3} (paired; residual threat {:+.3} ± {:.3}) | {} |",
             goal.episodes,
             goal.seed,
             goal.against,
