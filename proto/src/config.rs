@@ -278,8 +278,10 @@ pub struct Observation {
     /// Ours: `NET[@THRESHOLD]`, a distilled chooser (`distilled:NET`, docs/results/notes.md,
     /// hypothesis 40) whose movement replaces shield's in the advice, so that a residual policy
     /// adds to the better team. The chooser reads the observation with shield's advice, as it
-    /// was fitted. Needs `shield_advice`; every machine that plays the scenario needs the file
-    /// at the same path. (default: "", shield's own advice)
+    /// was fitted. Needs `shield_advice`. A relative path is the file's beside the config
+    /// (`Config::load`), and the fingerprint knows the file by its contents, so every machine
+    /// that plays the scenario needs the same file, wherever it keeps it. (default: "",
+    /// shield's own advice)
     #[serde(skip_serializing_if = "String::is_empty")]
     pub advice_chooser: String,
 }

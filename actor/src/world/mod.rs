@@ -181,8 +181,8 @@ impl World {
             crowd_threat: Vec::with_capacity(nb),
             crowd_closing: Vec::with_capacity(nb),
             advice_plan: Default::default(),
-            // Every entry point reads the chooser first (`check_advice_chooser`), so this finds
-            // it loaded, or a file that has changed since.
+            // Every command reads the chooser when it loads its config (`cli::load_config`), so
+            // this finds it loaded, or a file that has changed since.
             advice_chooser: crate::policy::distilled::advice_chooser(&scenario)
                 .unwrap_or_else(|e| panic!("{e:#}")),
             chooser_scratch: Default::default(),
