@@ -80,9 +80,11 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// The fitted classifier: standardisation, then ReLU layers; logit 0 is "keep shield's
 /// movement", logit `1 + k` is `CANDIDATES[k]`.
 pub struct Distilled {
-    /// The observation's values the network reads: the paper's part, then the advice where the
-    /// scenario observes it, whatever features of ours lie between (it is fitted without them).
-    columns: Vec<usize>,
+    /// What the network reads: the observation's first `paper_len` values (the paper's part),
+    /// then shield's advice where the scenario observes one (`advised`), whatever features of
+    /// ours lie between (it is fitted without them).
+    paper_len: usize,
+    advised: bool,
     mean: Vec<f32>,
     std: Vec<f32>,
     layers: Vec<Dense>,
@@ -103,10 +105,8 @@ impl std::fmt::Debug for Distilled {
 
 impl Distilled {
     pub fn load(path: &Path, scenario: &Scenario, threshold: f32) -> anyhow::Result<Distilled> {
-        let columns: Vec<usize> = (0..scenario.paper_obs_dim())
-            .chain(scenario.shield_advice_offset().into_iter().flat_map(|at| [at, at + 1]))
-            .collect();
-        let obs_dim = columns.len();
+        let (paper_len, advised) = input_layout(scenario);
+        let obs_dim = paper_len + if advised { 2 } else { 0 };
         let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let file = SafeTensors::deserialize(&bytes)
             .with_context(|| format!("{} is not safetensors", path.display()))?;
@@ -141,7 +141,8 @@ impl Distilled {
             1 + CANDIDATES.len()
         );
         Ok(Distilled {
-            columns,
+            paper_len,
+            advised,
             mean,
             std,
             layers,
@@ -158,11 +159,14 @@ impl Distilled {
     }
 
     /// The candidate this bodyguard takes instead of shield's movement, if any, from its
-    /// observation with shield's advice (the one it was fitted on).
-    pub fn choice(&self, obs: &[f32], scratch: &mut Scratch) -> Option<usize> {
+    /// observation and shield's movement in its place (the advice it was fitted on, whatever
+    /// advice the observation holds).
+    pub fn choice(&self, obs: &[f32], shield: [f32; 2], scratch: &mut Scratch) -> Option<usize> {
         let Scratch { input: x, output } = scratch;
+        let advice: &[f32] = if self.advised { &shield } else { &[] };
+        let read = obs[..self.paper_len].iter().chain(advice);
         x.clear();
-        x.extend(self.columns.iter().zip(&self.mean).zip(&self.std).map(|((&c, m), s)| (obs[c] - m) / s));
+        x.extend(read.zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s));
         for (i, layer) in self.layers.iter().enumerate() {
             layer.apply(x, i + 1 < self.layers.len(), output);
             std::mem::swap(x, output);
@@ -186,18 +190,15 @@ impl Policy for Distilled {
                 Some(plan) => plan.forces.iter().map(|&f| movement_of(f, world.scenario())).collect(),
                 None => shield_movements(world),
             };
-            let advice_at = world.scenario().shield_advice_offset();
             if envs.is_active(e) {
                 for (guard, movement) in team.iter_mut().enumerate() {
                     let at = (e * guards + guard) * obs_dim;
                     self.decisions += 1;
-                    // A scenario with an advice chooser observes the chooser's movement where
-                    // this network was fitted on shield's; give it shield's back.
-                    let mut obs = envs.observations()[at..at + obs_dim].to_vec();
-                    if let Some(a) = advice_at {
-                        obs[a..a + 2].copy_from_slice(&movement[..]);
-                    }
-                    if let Some(k) = self.choice(&obs, &mut scratch) {
+                    // `movement` is shield's, which is not the observed advice where the
+                    // scenario takes that from a chooser.
+                    if let Some(k) =
+                        self.choice(&envs.observations()[at..at + obs_dim], *movement, &mut scratch)
+                    {
                         *movement = CANDIDATES[k];
                         self.departures += 1;
                     }
@@ -209,19 +210,25 @@ impl Policy for Distilled {
     }
 }
 
+/// The length of the paper's part of `scenario`'s observation, and whether it observes shield's
+/// advice: what a network fitted on the paper's observation and the advice reads of it.
+fn input_layout(scenario: &Scenario) -> (usize, bool) {
+    (scenario.paper_obs_dim(), scenario.observation.shield_advice)
+}
+
 /// The chooser a scenario's advice comes from (`[scenario.observation] advice_chooser`), read
 /// once per process and shared by every world that plays the scenario; none for shield's own.
 pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distilled>>> {
-    static LOADED: Mutex<Vec<(String, usize, Arc<Distilled>)>> = Mutex::new(Vec::new());
+    static LOADED: Mutex<Vec<(String, Arc<Distilled>)>> = Mutex::new(Vec::new());
     let named = scenario.observation.advice_chooser.as_str();
     if named.is_empty() {
         return Ok(None);
     }
-    // Keyed by the observation's length too: one process may play scenarios with and without
-    // features of ours, whose columns differ.
-    let obs_dim = scenario.obs_dim();
+    // Keyed by what it reads too: one process may play scenarios whose paper's part differs.
+    let layout = input_layout(scenario);
     let mut loaded = LOADED.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    if let Some((_, _, chooser)) = loaded.iter().find(|(n, d, _)| n == named && *d == obs_dim) {
+    if let Some((_, chooser)) = loaded.iter().find(|(n, c)| n == named && (c.paper_len, c.advised) == layout)
+    {
         return Ok(Some(Arc::clone(chooser)));
     }
     let (net, threshold) = match super::PolicySpec::parse(&format!("distilled:{named}")) {
@@ -231,14 +238,15 @@ pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distille
     };
     let chooser =
         Arc::new(Distilled::load(&net, scenario, threshold).context("scenario.observation.advice_chooser")?);
-    loaded.push((named.to_string(), obs_dim, Arc::clone(&chooser)));
+    loaded.push((named.to_string(), Arc::clone(&chooser)));
     Ok(Some(chooser))
 }
 
 /// Turns a bodyguard's observation with shield's advice (at `advice_at`) into the one an
 /// advice chooser gives: the chooser's candidate where it leaves shield's movement.
 pub fn choose_advice(chooser: &Distilled, obs: &mut [f32], advice_at: usize, scratch: &mut Scratch) {
-    if let Some(k) = chooser.choice(obs, scratch) {
+    let shield = [obs[advice_at], obs[advice_at + 1]];
+    if let Some(k) = chooser.choice(obs, shield, scratch) {
         obs[advice_at..advice_at + 2].copy_from_slice(&CANDIDATES[k]);
     }
 }
