@@ -76,6 +76,31 @@ fn main() {
         let i = next(observed.len());
         observed[i].observe(&mut obs)
     });
+    // The default's observation, whose advice the distilled chooser gives: the network's
+    // share of a step.
+    let mall = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/mall.toml");
+    let advised = Arc::new(Config::load(&mall).expect("configs/mall.toml").scenario);
+    let mut advised_obs = vec![0.0; advised.bodyguards * advised.obs_dim()];
+    let mut advised_envs = actor::vec_env::VecEnv::new(Arc::clone(&advised), 64, 5, true);
+    let mut chosen: Vec<World> = Vec::new();
+    for _ in 0..40 {
+        actor::policy::Policy::act(&mut circle, &advised_envs, &mut actions);
+        advised_envs.step(&actions);
+        chosen.extend(advised_envs.worlds().iter().cloned());
+    }
+    time("observe, chooser's advice", 200_000, || {
+        let i = next(chosen.len());
+        chosen[i].observe(&mut advised_obs)
+    });
+    let mut unchosen = (*advised).clone();
+    unchosen.observation.advice_chooser.clear();
+    let unchosen = Arc::new(unchosen);
+    let mut shield_advised: Vec<World> =
+        (0..2560).map(|i| World::new(Arc::clone(&unchosen), true, i)).collect();
+    time("observe, shield's advice", 2_000_000, || {
+        let i = next(shield_advised.len());
+        shield_advised[i].observe(&mut advised_obs)
+    });
     time("threat", 2_000_000, || states[next(states.len())].assess_threat(None));
     let mut stepping = states.clone();
     let mut rewards = vec![0.0; scenario.bodyguards];

@@ -13,6 +13,7 @@ pub mod remote;
 pub mod render;
 pub mod rng;
 pub mod rollout;
+pub mod subnormals;
 pub mod tensor_file;
 pub mod trace;
 pub mod vec_env;

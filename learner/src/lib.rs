@@ -10,7 +10,6 @@ pub mod critic_check;
 pub mod critic_choose;
 pub mod critic_slope;
 pub mod demonstrations;
-pub mod denormals;
 pub mod distributed;
 pub mod episode_search;
 pub mod experiment;

@@ -282,7 +282,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    learner::denormals::flush_to_zero();
+    actor::subnormals::flush_to_zero();
     cli::default_stop_signals();
     cli::init_logging();
     match cli::parse_args::<Args>("learner") {

@@ -5,9 +5,10 @@
 //! classifier over "keep shield's movement" and the planner's candidates. Each bodyguard keeps
 //! shield's movement unless the network puts more than the threshold on leaving it, and then
 //! takes the candidate it rates highest. The network is read from the script's safetensors file
-//! (`mean`, `std`, then layers `l0`, `l1`, … with ReLU between) and applied in plain Rust, one
-//! bodyguard at a time, so actors run it without libtorch.
+//! (`mean`, `std`, then layers `l0`, `l1`, … with ReLU between) and applied in plain Rust, a
+//! world's team at a time (`dense`), so actors run it without libtorch.
 
+use super::dense::Dense;
 use super::planner::{shield_movements, write_team, CANDIDATES};
 use super::shield::movement_of;
 use super::Policy;
@@ -22,59 +23,14 @@ use std::sync::{Arc, Mutex};
 /// The threshold that validation chose for every network fitted so far (hypothesis 23).
 pub const DEFAULT_THRESHOLD: f32 = 0.8;
 
-/// One dense layer, `outputs × inputs` row-major.
-struct Dense {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-}
-
-impl Dense {
-    /// The layer's outputs for `input`, into `out` (cleared first).
-    fn apply(&self, input: &[f32], relu: bool, out: &mut Vec<f32>) {
-        out.clear();
-        out.extend(self.bias.iter().zip(self.weight.chunks_exact(input.len())).map(|(b, row)| {
-            let z = flush(b + dot(row, input));
-            if relu {
-                z.max(0.0)
-            } else {
-                z
-            }
-        }));
-    }
-}
-
-/// The activations one choice passes through, kept between choices so that a world choosing
-/// its advice every step allocates nothing once they have grown.
+/// What a batch of choices passes through, kept between calls so that a world choosing its
+/// advice every step allocates nothing once they have grown.
 #[derive(Debug, Clone, Default)]
 pub struct Scratch {
     input: Vec<f32>,
     output: Vec<f32>,
-}
-
-/// `x`, or 0 where it is subnormal. Weight decay leaves thousands of a fitted network's weights
-/// below `f32::MIN_POSITIVE`, and arithmetic on subnormals is some hundred times slower on x86;
-/// they are worth nothing to a logit.
-fn flush(x: f32) -> f32 {
-    if x.is_subnormal() {
-        0.0
-    } else {
-        x
-    }
-}
-
-/// `Σ aᵢbᵢ` in eight running sums: a single sum is a chain of dependent additions that the
-/// compiler may not reorder into vector lanes (eight sums halved the network's time).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    const LANES: usize = 8;
-    let (a8, b8) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let tail: f32 = a8.remainder().iter().zip(b8.remainder()).map(|(x, y)| x * y).sum();
-    let mut sums = [0f32; LANES];
-    for (x, y) in a8.zip(b8) {
-        for lane in 0..LANES {
-            sums[lane] += x[lane] * y[lane];
-        }
-    }
-    sums.iter().sum::<f32>() + tail
+    shields: Vec<[f32; 2]>,
+    chosen: Vec<Option<usize>>,
 }
 
 /// The fitted classifier: standardisation, then ReLU layers; logit 0 is "keep shield's
@@ -98,7 +54,7 @@ pub struct Distilled {
 /// The network's shape, not its 80,000 weights (a `World` that holds one is `Debug`).
 impl std::fmt::Debug for Distilled {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let widths: Vec<usize> = self.layers.iter().map(|l| l.bias.len()).collect();
+        let widths: Vec<usize> = self.layers.iter().map(Dense::outputs).collect();
         f.debug_struct("Distilled").field("layers", &widths).field("threshold", &self.threshold).finish()
     }
 }
@@ -127,12 +83,12 @@ impl Distilled {
                 (format!("l{}", layers.len()), weight.shape().first().copied().unwrap_or(0));
             let layer = || format!("{}: layer {name}", path.display());
             let read = |key: String, shape: &[usize]| -> anyhow::Result<Vec<f32>> {
-                Ok(floats(&file, &key, shape).with_context(layer)?.iter().map(|&v| flush(v)).collect())
+                Ok(floats(&file, &key, shape).with_context(layer)?.into_owned())
             };
             let bias = read(format!("{name}.bias"), &[outputs])?;
             let weight = read(format!("{name}.weight"), &[outputs, inputs])?;
             inputs = outputs;
-            layers.push(Dense { weight, bias });
+            layers.push(Dense::new(weight, bias));
         }
         anyhow::ensure!(
             inputs == 1 + CANDIDATES.len(),
@@ -158,24 +114,36 @@ impl Distilled {
         self.departures as f64 / self.decisions.max(1) as f64
     }
 
-    /// The candidate this bodyguard takes instead of shield's movement, if any, from its
-    /// observation and shield's movement in its place (the advice it was fitted on, whatever
-    /// advice the observation holds).
-    pub fn choice(&self, obs: &[f32], shield: [f32; 2], scratch: &mut Scratch) -> Option<usize> {
-        let Scratch { input: x, output } = scratch;
-        let advice: &[f32] = if self.advised { &shield } else { &[] };
-        let read = obs[..self.paper_len].iter().chain(advice);
+    /// The candidate each bodyguard takes instead of shield's movement, if any: one for each
+    /// of the `obs_dim`-long rows of `observations`, from the row and `shields`' movement for
+    /// it (the advice it was fitted on, whatever advice the observation holds).
+    pub fn choices<'s>(
+        &self,
+        observations: &[f32],
+        obs_dim: usize,
+        shields: &[[f32; 2]],
+        scratch: &'s mut Scratch,
+    ) -> &'s [Option<usize>] {
+        let Scratch { input: x, output, chosen, .. } = scratch;
         x.clear();
-        x.extend(read.zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s));
+        for (obs, shield) in observations.chunks_exact(obs_dim).zip(shields) {
+            let advice: &[f32] = if self.advised { shield } else { &[] };
+            let read = obs[..self.paper_len].iter().chain(advice);
+            x.extend(read.zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s));
+        }
         for (i, layer) in self.layers.iter().enumerate() {
             layer.apply(x, i + 1 < self.layers.len(), output);
             std::mem::swap(x, output);
         }
-        let top = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let total: f32 = x.iter().map(|z| (z - top).exp()).sum();
-        let leave = 1.0 - (x[0] - top).exp() / total;
-        let best = (1..x.len()).max_by(|&a, &b| x[a].total_cmp(&x[b]))?;
-        (leave > self.threshold).then_some(best - 1)
+        chosen.clear();
+        chosen.extend(x.chunks_exact(1 + CANDIDATES.len()).map(|logits| {
+            let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let total: f32 = logits.iter().map(|z| (z - top).exp()).sum();
+            let leave = 1.0 - (logits[0] - top).exp() / total;
+            let best = (1..logits.len()).max_by(|&a, &b| logits[a].total_cmp(&logits[b]))?;
+            (leave > self.threshold).then_some(best - 1)
+        }));
+        chosen
     }
 }
 
@@ -191,18 +159,17 @@ impl Policy for Distilled {
                 None => shield_movements(world),
             };
             if envs.is_active(e) {
-                for (guard, movement) in team.iter_mut().enumerate() {
-                    let at = (e * guards + guard) * obs_dim;
-                    self.decisions += 1;
-                    // `movement` is shield's, which is not the observed advice where the
-                    // scenario takes that from a chooser.
-                    if let Some(k) =
-                        self.choice(&envs.observations()[at..at + obs_dim], *movement, &mut scratch)
-                    {
+                let rows = &envs.observations()[e * guards * obs_dim..(e + 1) * guards * obs_dim];
+                // `team` is shield's, which is not the observed advice where the scenario takes
+                // that from a chooser.
+                let chosen = self.choices(rows, obs_dim, &team, &mut scratch);
+                for (movement, choice) in team.iter_mut().zip(chosen) {
+                    if let Some(k) = *choice {
                         *movement = CANDIDATES[k];
                         self.departures += 1;
                     }
                 }
+                self.decisions += guards as u64;
             }
             write_team(&team, envs.act_dim(), out);
         }
@@ -242,13 +209,27 @@ pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distille
     Ok(Some(chooser))
 }
 
-/// Turns a bodyguard's observation with shield's advice (at `advice_at`) into the one an
-/// advice chooser gives: the chooser's candidate where it leaves shield's movement.
-pub fn choose_advice(chooser: &Distilled, obs: &mut [f32], advice_at: usize, scratch: &mut Scratch) {
-    let shield = [obs[advice_at], obs[advice_at + 1]];
-    if let Some(k) = chooser.choice(obs, shield, scratch) {
-        obs[advice_at..advice_at + 2].copy_from_slice(&CANDIDATES[k]);
+/// Turns each bodyguard's observation (the `obs_dim`-long rows of `rows`) with shield's advice
+/// (at `advice_at`) into the one an advice chooser gives: the chooser's candidate where it
+/// leaves shield's movement. One call for a world's team, so that the network runs on them
+/// together.
+pub fn choose_advice(
+    chooser: &Distilled,
+    rows: &mut [f32],
+    obs_dim: usize,
+    advice_at: usize,
+    scratch: &mut Scratch,
+) {
+    let mut shields = std::mem::take(&mut scratch.shields);
+    shields.clear();
+    shields.extend(rows.chunks_exact(obs_dim).map(|row| [row[advice_at], row[advice_at + 1]]));
+    let chosen = chooser.choices(rows, obs_dim, &shields, scratch);
+    for (row, choice) in rows.chunks_exact_mut(obs_dim).zip(chosen) {
+        if let Some(k) = *choice {
+            row[advice_at..advice_at + 2].copy_from_slice(&CANDIDATES[k]);
+        }
     }
+    scratch.shields = shields;
 }
 
 #[cfg(test)]
@@ -430,23 +411,6 @@ pub(crate) mod tests {
         let error = advice_chooser(&advised_by(&wrong, 0.8).scenario).unwrap_err();
         assert!(format!("{error:#}").contains("advice_chooser"), "{error:#}");
         std::fs::remove_file(wrong).unwrap();
-    }
-
-    #[test]
-    fn the_dot_product_of_any_length_is_exact_on_small_integers() {
-        for n in [0, 1, 7, 8, 9, 71, 256] {
-            let a: Vec<f32> = (0..n).map(|i| (i % 5) as f32 - 2.0).collect();
-            let b: Vec<f32> = (0..n).map(|i| (i % 3) as f32).collect();
-            assert_eq!(dot(&a, &b), a.iter().zip(&b).map(|(x, y)| x * y).sum::<f32>(), "length {n}");
-        }
-    }
-
-    #[test]
-    fn subnormal_values_are_flushed_and_normal_ones_kept() {
-        assert_eq!(flush(1e-42), 0.0);
-        assert_eq!(flush(-1e-42), 0.0);
-        assert_eq!(flush(f32::MIN_POSITIVE), f32::MIN_POSITIVE);
-        assert_eq!(flush(-0.5), -0.5);
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! the chooser distilled from the planner (`distilled`).
 
 pub mod advice;
+mod dense;
 pub mod distilled;
 pub mod frame;
 pub mod mlp;

@@ -547,14 +547,16 @@ impl World {
             let force = self.advice_plan.forces.get(i);
             let movement = force.map_or([0.0; 2], |&f| crate::policy::shield::movement_of(f, s));
             advice.copy_from_slice(&movement[..advised]);
-            if let (Some(chooser), true) = (&self.advice_chooser, self.guards_present) {
-                crate::policy::distilled::choose_advice(
-                    chooser,
-                    row,
-                    dim - advised,
-                    &mut self.chooser_scratch,
-                );
-            }
+        }
+        if let (Some(chooser), true) = (&self.advice_chooser, self.guards_present) {
+            let team = &mut out[..s.bodyguards * dim];
+            crate::policy::distilled::choose_advice(
+                chooser,
+                team,
+                dim,
+                dim - advised,
+                &mut self.chooser_scratch,
+            );
         }
     }
 
