@@ -50,15 +50,24 @@ pub fn flush_to_zero() {
 #[inline]
 pub fn flushed<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
-    {
+    let _restore = {
         let saved = read_control();
         write_control(saved | FTZ_DAZ);
-        let result = f();
-        write_control(saved);
-        result
-    }
-    #[cfg(not(target_arch = "x86_64"))]
+        Restore(saved)
+    };
     f()
+}
+
+/// Puts the thread's saved control word back when dropped, so that a panic inside `flushed`
+/// that something catches leaves no flush behind on the thread.
+#[cfg(target_arch = "x86_64")]
+struct Restore(u32);
+
+#[cfg(target_arch = "x86_64")]
+impl Drop for Restore {
+    fn drop(&mut self) {
+        write_control(self.0);
+    }
 }
 
 #[cfg(test)]
@@ -70,6 +79,15 @@ mod tests {
         let flushed = super::flushed(|| std::hint::black_box(std::hint::black_box(tiny) * half));
         assert_eq!(flushed, 0.0);
         assert!((tiny * half).is_subnormal(), "the thread's own setting is back");
+    }
+
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn a_panic_inside_flushed_leaves_the_setting_restored() {
+        let tiny = std::hint::black_box(f32::MIN_POSITIVE);
+        let caught = std::panic::catch_unwind(|| super::flushed(|| panic!("inside")));
+        assert!(caught.is_err());
+        assert!((tiny * std::hint::black_box(0.5f32)).is_subnormal());
     }
 
     #[test]
