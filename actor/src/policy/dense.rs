@@ -169,7 +169,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// `x`, or 0 where it is subnormal. Weight decay leaves thousands of a fitted network's weights
 /// below `f32::MIN_POSITIVE`, and arithmetic on subnormals is some hundred times slower on x86;
 /// they are worth nothing to a logit.
-pub(crate) fn flush(x: f32) -> f32 {
+fn flush(x: f32) -> f32 {
     if x.is_subnormal() {
         0.0
     } else {
