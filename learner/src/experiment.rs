@@ -233,25 +233,20 @@ pub(crate) struct GoalCheck {
 fn check_goal(plan: &Plan, arm: &Arm, against: &str, spec: &PolicySpec) -> anyhow::Result<GoalCheck> {
     let (episodes, seed) = (10 * plan.eval_episodes, plan.eval_seed + 1000);
     let theirs = play_episodes(&arm.config, spec, episodes, seed, false)?;
-    let (mut returns, mut residuals): (Vec<Vec<f64>>, Vec<Vec<f64>>) = (Vec::new(), Vec::new());
-    for r in &arm.runs {
-        let ours = play_episodes(
-            &arm.config,
-            &PolicySpec::Weights(r.dir.join("policy.bin")),
-            episodes,
-            seed,
-            false,
-        )?;
-        returns.push(ours.iter().zip(&theirs).map(|(a, b)| a.return_mean - b.return_mean).collect());
-        residuals
-            .push(ours.iter().zip(&theirs).map(|(a, b)| a.residual_threat - b.residual_threat).collect());
-    }
+    let ours = arm
+        .runs
+        .iter()
+        .map(|r| {
+            play_episodes(&arm.config, &PolicySpec::Weights(r.dir.join("policy.bin")), episodes, seed, false)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let pairs = || ours.iter().map(|o| (&o[..], &theirs[..]));
     Ok(GoalCheck {
         against: against.into(),
         episodes,
         seed,
-        return_gain: actor::eval::MetricSummary::of(&page::episode_means(&returns)),
-        residual_gain: actor::eval::MetricSummary::of(&page::episode_means(&residuals)),
+        return_gain: page::paired_runs(pairs(), page::episode_return),
+        residual_gain: page::paired_runs(pairs(), page::residual),
     })
 }
 

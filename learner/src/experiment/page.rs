@@ -79,17 +79,21 @@ fn signed_cell(m: &MetricSummary) -> String {
 /// averaged over the seeds episode by episode. The seeds play the same episodes, whose
 /// differences go together, so the interval counts each episode once, not once per seed.
 fn paired(a: &Arm, b: &[&[EpisodeStats]], f: fn(&EpisodeStats) -> f64) -> MetricSummary {
-    let runs: Vec<Vec<f64>> = a
-        .runs
-        .iter()
-        .enumerate()
-        .map(|(s, run)| run.episodes.iter().zip(b[s.min(b.len() - 1)]).map(|(x, y)| f(x) - f(y)).collect())
-        .collect();
+    paired_runs(a.runs.iter().enumerate().map(|(s, run)| (&run.episodes[..], b[s.min(b.len() - 1)])), f)
+}
+
+/// `paired` for runs given as (ours, theirs) lists of the same episodes, one pair per seed.
+pub(crate) fn paired_runs<'e>(
+    pairs: impl Iterator<Item = (&'e [EpisodeStats], &'e [EpisodeStats])>,
+    f: fn(&EpisodeStats) -> f64,
+) -> MetricSummary {
+    let runs: Vec<Vec<f64>> =
+        pairs.map(|(ours, theirs)| ours.iter().zip(theirs).map(|(x, y)| f(x) - f(y)).collect()).collect();
     MetricSummary::of(&episode_means(&runs))
 }
 
 /// The mean over runs of each episode's figure (runs of equal length: the same episodes).
-pub(crate) fn episode_means(runs: &[Vec<f64>]) -> Vec<f64> {
+fn episode_means(runs: &[Vec<f64>]) -> Vec<f64> {
     let episodes = runs.iter().map(Vec::len).min().unwrap_or(0);
     (0..episodes).map(|e| runs.iter().map(|r| r[e]).sum::<f64>() / runs.len() as f64).collect()
 }
@@ -128,11 +132,11 @@ fn runs_of(arm: &Arm) -> Vec<&[EpisodeStats]> {
     arm.runs.iter().map(|r| r.episodes.as_slice()).collect()
 }
 
-fn residual(e: &EpisodeStats) -> f64 {
+pub(crate) fn residual(e: &EpisodeStats) -> f64 {
     e.residual_threat
 }
 
-fn episode_return(e: &EpisodeStats) -> f64 {
+pub(crate) fn episode_return(e: &EpisodeStats) -> f64 {
     e.return_mean
 }
 
