@@ -1,8 +1,9 @@
 """What the analysis scripts share: reading the safetensors dumps that `learner critic-check
 --dump`, `learner slope-follow --dump` and `learner planner-dump` write, and writing the
 networks `learner distil-eval` reads, with torch alone (the Python of ~/.cache/bodyguard/torch-*
-has no safetensors package); the regression's plain network and input scaling; and the
-square's symmetries of an observation."""
+has no safetensors package); the regression's plain network and input scaling; the
+square's symmetries of an observation; and the planner's labels and how well a chooser's
+logits take them."""
 import json
 import struct
 
@@ -89,3 +90,43 @@ def symmetric(obs, label, fixed=0):
         image = torch.cat([torch.arange(fixed), fixed + candidate_image(g)])
         pairs.append((transformed(obs, g), image[label]))
     return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
+
+
+def planner_labels(gain, margin):
+    """The planner's choice in each state: 1 + the best candidate where it gains more than
+    `margin` on shield's movement, else 0 (keep shield's)."""
+    best_gain, best = gain.max(1)
+    return torch.where(best_gain > margin, best + 1, torch.zeros_like(best))
+
+
+def report_choices(logits, gain, label, thresholds=(0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)):
+    """Prints how a chooser's logits (index 0: shield's movement, then CANDIDATES) do on these
+    states: how often the planner leaves shield and what that gains a decision, how often the
+    chooser's candidate is the planner's where it does, and what leaving at each threshold of
+    P(leave) gains. Acting leaves shield's movement where the network puts at least the
+    threshold on leaving, for the candidate it rates highest (an argmax over all ten would
+    almost never leave)."""
+    g = torch.cat([torch.zeros(len(gain), 1), gain], 1).double()
+    departs = label > 0
+    planner = torch.where(departs, g.max(1).values, torch.zeros(len(g), dtype=g.dtype))
+    leave = 1 - logits.softmax(1)[:, 0]
+    candidate = 1 + logits[:, 1:].argmax(1)
+    print(f"the planner leaves on {100 * departs.double().mean():.1f}% and gains {planner.mean():.4f} a "
+          f"decision; the network's candidate is the planner's on {100 * (candidate == label)[departs].double().mean():.1f}% "
+          f"of those")
+    for threshold in thresholds:
+        choice = torch.where(leave > threshold, candidate, torch.zeros_like(candidate))
+        realised = g.gather(1, choice.unsqueeze(1)).squeeze(1)
+        print(f"    leaving where P(leave) > {threshold}: on {100 * (choice > 0).double().mean():.1f}%, "
+              f"gains {realised.mean():.4f} a decision")
+
+
+def chooser_logits(net, obs):
+    """The logits of a network planner_distil.py wrote (a dict of its tensors) on `obs`."""
+    x = (obs - net['mean']) / net['std']
+    layers = sorted({k.split('.')[0] for k in net if k.startswith('l')})
+    for i, name in enumerate(layers):
+        x = x @ net[f'{name}.weight'].T + net[f'{name}.bias']
+        if i + 1 < len(layers):
+            x = x.clamp_min(0)
+    return x

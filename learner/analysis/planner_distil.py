@@ -21,7 +21,7 @@ import math
 
 import torch
 
-from dumps import CANDIDATES, load, mlp, save, symmetric
+from dumps import CANDIDATES, load, mlp, planner_labels, report_choices, save, symmetric
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
@@ -45,16 +45,16 @@ torch.manual_seed(args.seed)
 dumps = [load(path) for path in args.dumps]
 obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
 held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
+del dumps  # a tripled dump's rows are gigabytes; the fitted copies below need the room
 m = obs.shape[0]
-best_gain, best = gain.max(1)
-label = torch.where(best_gain > args.margin, best + 1, torch.zeros_like(best))
+label = planner_labels(gain, args.margin)
 keep = torch.rand(m) < args.keep_share
 fitted = ~held_out & ((label > 0) | keep)
 x, y = obs[fitted], label[fitted]
 if not args.no_symmetries:
     x, y = symmetric(x, y, fixed=1)
 mean, std = x.mean(0), x.std(0) + 1e-6
-x = (x - mean) / std
+x.sub_(mean).div_(std)
 print(f"{m} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
@@ -78,22 +78,8 @@ for epoch in range(args.epochs):
 with torch.no_grad():
     net[-1].bias[0] += math.log(1 / args.keep_share)
     logits = net((obs[held_out] - mean) / std)
-# Acting: leave shield's movement where the network puts at least `threshold` on leaving, for
-# the candidate it rates highest (an argmax over all ten would almost never leave).
-g = torch.cat([torch.zeros(int(held_out.sum()), 1), gain[held_out]], 1).double()
-truth = label[held_out]
-departs = truth > 0
-planner = torch.where(departs, g.max(1).values, torch.zeros(len(g), dtype=g.dtype))
-leave = 1 - logits.softmax(1)[:, 0]
-candidate = 1 + logits[:, 1:].argmax(1)
-print(f"held out: the planner leaves on {100 * departs.double().mean():.1f}% and gains {planner.mean():.4f} a "
-      f"decision; the network's candidate is the planner's on {100 * (candidate == truth)[departs].double().mean():.1f}% "
-      f"of those")
-for threshold in (0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8):
-    choice = torch.where(leave > threshold, candidate, torch.zeros_like(candidate))
-    realised = g.gather(1, choice.unsqueeze(1)).squeeze(1)
-    print(f"    leaving where P(leave) > {threshold}: on {100 * (choice > 0).double().mean():.1f}%, "
-          f"gains {realised.mean():.4f} a decision")
+print("held out: ", end='')
+report_choices(logits, gain[held_out], label[held_out])
 
 tensors = {'mean': mean, 'std': std}
 for i, layer in enumerate(l for l in net if isinstance(l, torch.nn.Linear)):

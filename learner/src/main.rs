@@ -171,14 +171,20 @@ enum Command {
         #[command(flatten)]
         options: episode_search::Options,
     },
-    /// Write what the planner's every candidate would gain in the states shield visits, for
-    /// learner/analysis/planner_ceiling.py (docs/results/notes.md, hypothesis 22).
+    /// Write what the planner's every candidate would gain in the states a team visits, for
+    /// learner/analysis/planner_ceiling.py and planner_distil.py (docs/results/notes.md,
+    /// hypotheses 22, 23 and 42).
     PlannerDump {
         #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,
         /// The planner asked: planner or planner-guess, with optional :HORIZON:FUTURES.
         #[arg(long, default_value = "planner")]
         planner: String,
+        /// The team that plays the episodes whose states are labelled: shield (what the chooser
+        /// was first fitted on), or distilled:NET@THRESHOLD for a DAgger round on the states the
+        /// chooser itself visits.
+        #[arg(long, default_value = "shield")]
+        policy: String,
         #[arg(long, default_value_t = 500)]
         episodes: u64,
         #[arg(long, default_value_t = 3000)]
@@ -466,13 +472,14 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         Command::SlopeFollow { run_dir, out, options } => slope_follow::train(&run_dir, &out, &options)?,
         Command::EpisodeSearch { run_dir, out, options } => episode_search::search(&run_dir, &out, &options)?,
-        Command::PlannerDump { config, planner, episodes, seed, out } => {
+        Command::PlannerDump { config, planner, policy, episodes, seed, out } => {
             let config = cli::load_config(&config)?;
             let planner = match actor::policy::PolicySpec::parse(&planner).map_err(anyhow::Error::msg)? {
                 actor::policy::PolicySpec::Planner(planner) => planner,
                 _ => anyhow::bail!("--planner {planner:?}: expected planner or planner-guess"),
             };
-            planner_dump::dump(&config, &planner, episodes, seed, &out)?;
+            let player = actor::policy::PolicySpec::parse(&policy).map_err(anyhow::Error::msg)?;
+            planner_dump::dump(&config, &planner, &player, episodes, seed, &out)?;
         }
         Command::DistilEval { config, net, threshold, episodes, eval_seed } => {
             planner_distil::eval(&cli::load_config(&config)?, &net, &threshold, episodes, eval_seed)?
