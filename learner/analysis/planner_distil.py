@@ -33,6 +33,9 @@ parser.add_argument('--epochs', type=int, default=4)
 parser.add_argument('--batch', type=int, default=1024)
 parser.add_argument('--hidden', type=int, default=256)
 parser.add_argument('--no-symmetries', action='store_true')
+parser.add_argument('--gain-weighted', action='store_true',
+                    help="weigh each departure's cross-entropy by what its best candidate gains, over the mean "
+                         "such gain (hypothesis 42: does the fit gain from knowing how much a decision is worth?)")
 parser.add_argument('--threads', type=int, default=1)
 parser.add_argument('--seed', type=int, default=0, help="the fit's random seed (the kept states, the order, the start)")
 args = parser.parse_args()
@@ -51,8 +54,15 @@ label = planner_labels(gain, args.margin)
 keep = torch.rand(m) < args.keep_share
 fitted = ~held_out & ((label > 0) | keep)
 x, y = obs[fitted], label[fitted]
+weight = None
+if args.gain_weighted:
+    best_gain = gain[fitted].max(1).values
+    weight = torch.ones(len(y))
+    weight[y > 0] = best_gain[y > 0] / best_gain[y > 0].mean()
 if not args.no_symmetries:
     x, y = symmetric(x, y, fixed=1)
+    if weight is not None:
+        weight = weight.repeat(len(x) // len(weight))
 mean, std = x.mean(0), x.std(0) + 1e-6
 x.sub_(mean).div_(std)
 print(f"{m} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
@@ -65,7 +75,11 @@ schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
 for epoch in range(args.epochs):
     total = 0.0
     for batch in torch.randperm(len(x)).split(args.batch):
-        loss = torch.nn.functional.cross_entropy(net(x[batch]), y[batch])
+        if args.gain_weighted:
+            losses = torch.nn.functional.cross_entropy(net(x[batch]), y[batch], reduction='none')
+            loss = (weight[batch] * losses).mean()
+        else:  # the plain mean, as the committed chooser was fitted (the same sum's order)
+            loss = torch.nn.functional.cross_entropy(net(x[batch]), y[batch])
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()

@@ -1,0 +1,96 @@
+"""Regress what every one of the planner's candidates gains, instead of classifying which one it
+takes (docs/results/notes.md, hypothesis 42): the classifier of planner_distil.py learns which
+candidate is best and not by how much, nor what a wrong one loses.
+
+The network predicts each candidate's gain on shield's movement from the bodyguard's
+observation (squared error, the states where the planner keeps shield's movement fitted at
+`--keep-share` of their number and weighed back up by its inverse, under the square's eight
+symmetries). It is written as planner_distil.py's networks are, so that `learner distil-eval`
+and `distilled:NET@T` play it: logit 0 ("keep shield's") is fixed at zero and the candidates'
+logits are `--sharpness` times their predicted gains, so P(leave) > T is a threshold on the
+predicted gains, and the candidate taken is the one predicted to gain most. Its held-out
+report is planner_distil.py's.
+
+    ~/.cache/bodyguard/torch-*/bin/python learner/analysis/planner_regress.py D/planner.safetensors [MORE] --out NET.safetensors
+"""
+import argparse
+import math
+
+import torch
+
+from dumps import CANDIDATES, SQUARE, candidate_image, load, mlp, planner_labels, report_choices, save, transformed
+
+parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
+parser.add_argument('--out', required=True, help='where the network goes (safetensors)')
+parser.add_argument('--margin', type=float, default=0.05, help="the gain a candidate must beat shield by (the report's labels)")
+parser.add_argument('--keep-share', type=float, default=0.15)
+parser.add_argument('--sharpness', type=float, default=40.0, help='logit per unit of predicted gain')
+parser.add_argument('--epochs', type=int, default=4)
+parser.add_argument('--batch', type=int, default=1024)
+parser.add_argument('--hidden', type=int, default=256)
+parser.add_argument('--threads', type=int, default=1)
+parser.add_argument('--seed', type=int, default=0)
+args = parser.parse_args()
+torch.set_num_threads(args.threads)
+torch.manual_seed(args.seed)
+
+dumps = [load(path) for path in args.dumps]
+obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
+held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
+del dumps
+label = planner_labels(gain, args.margin)
+keep = torch.rand(len(obs)) < args.keep_share
+fitted = ~held_out & ((label > 0) | keep)
+x0, g0 = obs[fitted], gain[fitted]
+w0 = torch.where(label[fitted] > 0, 1.0, 1.0 / args.keep_share)
+xs, gs = [], []
+for g in SQUARE:
+    moved = torch.empty_like(g0)
+    moved[:, candidate_image(g)] = g0  # candidate k's gain is g · k's under the symmetry
+    xs.append(transformed(x0, g))
+    gs.append(moved)
+x, target, weight = torch.cat(xs), torch.cat(gs), w0.repeat(len(SQUARE))
+del xs, gs
+mean, std = x.mean(0), x.std(0) + 1e-6
+x.sub_(mean).div_(std)
+print(f"{len(obs)} bodyguard-steps; fitting {len(x)} rows ({len(x) // len(SQUARE)} states)")
+
+net = mlp(x.shape[1], args.hidden, len(CANDIDATES))
+optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
+schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs * math.ceil(len(x) / args.batch))
+for epoch in range(args.epochs):
+    total = 0.0
+    for batch in torch.randperm(len(x)).split(args.batch):
+        loss = (weight[batch, None] * (net(x[batch]) - target[batch]) ** 2).mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        total += loss.item() * len(batch)
+    print(f"epoch {epoch + 1}/{args.epochs}: weighted squared error {total / len(x):.5f}", flush=True)
+
+# Written as a classifier over ten choices: logit 0 is zero, the others sharpness × gain.
+layers = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
+last = layers[-1]
+with torch.no_grad():
+    weight_out = torch.cat([torch.zeros(1, last.in_features), args.sharpness * last.weight])
+    bias_out = torch.cat([torch.zeros(1), args.sharpness * last.bias])
+    hidden = (obs[held_out] - mean) / std
+    for layer in layers[:-1]:
+        hidden = layer(hidden).clamp_min(0)
+    logits = hidden @ weight_out.T + bias_out
+    predicted = logits[:, 1:] / args.sharpness
+    print(f"held out: squared error {((predicted - gain[held_out]) ** 2).mean():.5f} "
+          f"(predicting zero: {(gain[held_out] ** 2).mean():.5f})")
+print("held out: ", end='')
+report_choices(logits, gain[held_out], label[held_out], thresholds=(0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99))
+
+tensors = {'mean': mean, 'std': std}
+for i, layer in enumerate(layers[:-1]):
+    tensors[f'l{i}.weight'] = layer.weight.detach()
+    tensors[f'l{i}.bias'] = layer.bias.detach()
+tensors[f'l{len(layers) - 1}.weight'] = weight_out
+tensors[f'l{len(layers) - 1}.bias'] = bias_out
+save(args.out, tensors)
+print(f"wrote {args.out}")
