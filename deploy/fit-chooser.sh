@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Remakes configs/shield-chooser.safetensors, the advice chooser configs/mall.toml plays
-# (docs/results/notes.md, hypotheses 23 and 40): 60,000 episodes of the planner's decisions in
-# shield's states (seed 100,000), the first 48,000 of them fitted as one classifier over
-# "keep shield's movement" and the planner's nine candidates, under the square's eight
-# symmetries. About 10 minutes of the dump and 10 of the fit on this 2-core machine; the dump
-# is 1.2 GB. A refit from the same dump scores the same to within 0.006 of return.
+# (docs/results/notes.md, hypotheses 23, 40 and 42): 180,000 episodes of the planner's decisions
+# in shield's states (60,000 of seed 100,000 and 120,000 of seed 300,000, dumped side by side),
+# the first four fifths of each (144,000) fitted as one classifier over "keep shield's movement"
+# and the planner's nine candidates, under the square's eight symmetries. About 15 minutes of
+# the dumps and 8 of the fit on this 2-core machine; the dumps are 3.6 GB and the fit needs
+# 15 GB of memory. Then choose its threshold on validation episodes with the command printed
+# at the end (hypothesis 42's chose 0.7, the config's).
 #   ./deploy/fit-chooser.sh [OUT]      (default configs/shield-chooser.safetensors)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,10 +14,16 @@ cd "$(dirname "$0")/.."
 # shellcheck source=/dev/null
 source "${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}/env"
 OUT=${1:-configs/shield-chooser.safetensors}
-DUMP=runs/chooser-dump
+DUMPS=runs/chooser-dump
 cargo build --release --locked --bins
-"$CARGO_TARGET_DIR/release/learner" planner-dump --config configs/mall.toml --episodes 60000 --seed 100000 --out "$DUMP"
+LEARNER="$CARGO_TARGET_DIR/release/learner"
+"$LEARNER" planner-dump --config configs/mall.toml --episodes 60000 --seed 100000 --out "$DUMPS/a" &
+first=$!
+"$LEARNER" planner-dump --config configs/mall.toml --episodes 120000 --seed 300000 --out "$DUMPS/b"
+wait "$first"
 # The Python of the virtual environment setup.sh installed libtorch into.
 PYTHON="$LIBTORCH/../../../../bin/python"
-"$PYTHON" learner/analysis/planner_distil.py "$DUMP/planner.safetensors" --out "$OUT" --threads 2
-echo "fit-chooser: wrote $OUT; score it with: learner distil-eval --net $OUT --episodes 10000"
+"$PYTHON" learner/analysis/planner_distil.py "$DUMPS/a/planner.safetensors" "$DUMPS/b/planner.safetensors" \
+    --out "$OUT" --threads 2
+echo "fit-chooser: wrote $OUT; choose its threshold and score it with:" \
+    "learner distil-eval --net $OUT --threshold 0.6,0.7,0.8 --episodes 10000"
