@@ -5,6 +5,7 @@ has no safetensors package); the regression's plain network and input scaling; t
 square's symmetries of an observation; and the planner's labels and how well a chooser's
 logits take them."""
 import json
+import math
 import struct
 
 import torch
@@ -43,6 +44,24 @@ def mlp(inputs, hidden, outputs):
     """Two ReLU layers of `hidden` units."""
     return torch.nn.Sequential(torch.nn.Linear(inputs, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden),
                                torch.nn.ReLU(), torch.nn.Linear(hidden, outputs))
+
+
+def train(net, rows, loss_of, epochs, batch, what='loss'):
+    """Fits `net` by Adam (learning rate 2e-3, weight decay 1e-4) on a cosine schedule, over
+    `epochs` passes of `rows` rows in random batches of `batch`; `loss_of(indices)` is a
+    batch's loss. Prints each pass's mean loss."""
+    optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, epochs * math.ceil(rows / batch))
+    for epoch in range(epochs):
+        total = 0.0
+        for indices in torch.randperm(rows).split(batch):
+            loss = loss_of(indices)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += loss.item() * len(indices)
+        print(f"epoch {epoch + 1}/{epochs}: {what} {total / rows:.5f}", flush=True)
 
 
 def standardise(x, like):

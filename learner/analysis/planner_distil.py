@@ -21,7 +21,7 @@ import math
 
 import torch
 
-from dumps import CANDIDATES, load, mlp, planner_labels, report_choices, save, symmetric
+from dumps import CANDIDATES, load, mlp, planner_labels, report_choices, save, symmetric, train
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
@@ -69,23 +69,17 @@ print(f"{m} bodyguard-steps, the planner leaves shield on {100 * (label > 0).dou
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
 net = mlp(x.shape[1], args.hidden, 1 + len(CANDIDATES))
-optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
-steps = args.epochs * math.ceil(len(x) / args.batch)
-schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
-for epoch in range(args.epochs):
-    total = 0.0
-    for batch in torch.randperm(len(x)).split(args.batch):
-        if args.gain_weighted:
-            losses = torch.nn.functional.cross_entropy(net(x[batch]), y[batch], reduction='none')
-            loss = (weight[batch] * losses).mean()
-        else:  # the plain mean, as the committed chooser was fitted (the same sum's order)
-            loss = torch.nn.functional.cross_entropy(net(x[batch]), y[batch])
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        schedule.step()
-        total += loss.item() * len(batch)
-    print(f"epoch {epoch + 1}/{args.epochs}: loss {total / len(x):.4f}", flush=True)
+
+
+def loss_of(batch):
+    if args.gain_weighted:
+        losses = torch.nn.functional.cross_entropy(net(x[batch]), y[batch], reduction='none')
+        return (weight[batch] * losses).mean()
+    # The plain mean, as the committed chooser was fitted (the same sum's order).
+    return torch.nn.functional.cross_entropy(net(x[batch]), y[batch])
+
+
+train(net, len(x), loss_of, args.epochs, args.batch)
 
 # The states where the planner keeps shield's movement were fitted at keep_share of their
 # number: adding log(1 / keep_share) to that logit restores their prior.

@@ -14,11 +14,10 @@ report is planner_distil.py's.
     ~/.cache/bodyguard/torch-*/bin/python learner/analysis/planner_regress.py D/planner.safetensors [MORE] --out NET.safetensors
 """
 import argparse
-import math
 
 import torch
 
-from dumps import CANDIDATES, SQUARE, candidate_image, load, mlp, planner_labels, report_choices, save, transformed
+from dumps import CANDIDATES, SQUARE, candidate_image, load, mlp, planner_labels, report_choices, save, train, transformed
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
@@ -57,18 +56,8 @@ x.sub_(mean).div_(std)
 print(f"{len(obs)} bodyguard-steps; fitting {len(x)} rows ({len(x) // len(SQUARE)} states)")
 
 net = mlp(x.shape[1], args.hidden, len(CANDIDATES))
-optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
-schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs * math.ceil(len(x) / args.batch))
-for epoch in range(args.epochs):
-    total = 0.0
-    for batch in torch.randperm(len(x)).split(args.batch):
-        loss = (weight[batch, None] * (net(x[batch]) - target[batch]) ** 2).mean()
-        optimiser.zero_grad()
-        loss.backward()
-        optimiser.step()
-        schedule.step()
-        total += loss.item() * len(batch)
-    print(f"epoch {epoch + 1}/{args.epochs}: weighted squared error {total / len(x):.5f}", flush=True)
+train(net, len(x), lambda batch: (weight[batch, None] * (net(x[batch]) - target[batch]) ** 2).mean(),
+      args.epochs, args.batch, what='weighted squared error')
 
 # Written as a classifier over ten choices: logit 0 is zero, the others sharpness × gain.
 layers = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
