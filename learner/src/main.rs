@@ -172,8 +172,7 @@ enum Command {
         options: episode_search::Options,
     },
     /// Write what the planner's every candidate would gain in the states a team visits, for
-    /// learner/analysis/planner_ceiling.py and planner_distil.py (docs/results/notes.md,
-    /// hypotheses 22, 23 and 42).
+    /// the fits in learner/analysis/ (docs/results/notes.md, hypotheses 22, 23, 42 and 43).
     PlannerDump {
         #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,

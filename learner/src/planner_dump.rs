@@ -5,8 +5,9 @@
 //! This plays a team (`shield`, or for DAgger rounds the distilled chooser itself, whose states
 //! are the ones it meets when it acts) and, at every step, asks the planner what each of its
 //! candidate movements would add in each bodyguard's place (teammates at shield's), and writes
-//! every bodyguard's observation with those gains for `learner/analysis/planner_ceiling.py`
-//! and `planner_distil.py`, which fit classifiers from the observation to the planner's choice.
+//! every bodyguard's observation with those gains for the scripts in `learner/analysis/`
+//! (`planner_ceiling.py`, `planner_distil.py`, `planner_regress.py`, `planner_score.py`), which
+//! fit choosers from the observation to the planner's decisions and score them.
 
 use actor::policy::planner::{shield_movements, Planner, CANDIDATES};
 use actor::policy::PolicySpec;
