@@ -19,6 +19,8 @@ cargo build --release --locked --bins
 LEARNER="$CARGO_TARGET_DIR/release/learner"
 "$LEARNER" planner-dump --config configs/mall.toml --episodes 60000 --seed 100000 --out "$DUMPS/a" &
 first=$!
+# If the second dump fails, the first is stopped rather than left running.
+trap 'kill "$first" 2>/dev/null || true' EXIT
 "$LEARNER" planner-dump --config configs/mall.toml --episodes 120000 --seed 300000 --out "$DUMPS/b"
 wait "$first"
 # The Python of the virtual environment setup.sh installed libtorch into.

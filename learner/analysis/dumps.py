@@ -122,7 +122,7 @@ def report_choices(logits, gain, label, thresholds=(0.2, 0.3, 0.4, 0.5, 0.6, 0.7
     """Prints how a chooser's logits (index 0: shield's movement, then CANDIDATES) do on these
     states: how often the planner leaves shield and what that gains a decision, how often the
     chooser's candidate is the planner's where it does, and what leaving at each threshold of
-    P(leave) gains. Acting leaves shield's movement where the network puts at least the
+    P(leave) gains. Acting leaves shield's movement where the network puts more than the
     threshold on leaving, for the candidate it rates highest (an argmax over all ten would
     almost never leave)."""
     g = torch.cat([torch.zeros(len(gain), 1), gain], 1).double()

@@ -31,6 +31,8 @@ parser.add_argument('--hidden', type=int, default=256)
 parser.add_argument('--threads', type=int, default=1)
 parser.add_argument('--seed', type=int, default=0)
 args = parser.parse_args()
+if not 0 < args.keep_share <= 1:
+    parser.error('--keep-share must be in (0, 1]')
 torch.set_num_threads(args.threads)
 torch.manual_seed(args.seed)
 
