@@ -2,8 +2,9 @@
 --dump`, `learner slope-follow --dump` and `learner planner-dump` write, and writing the
 networks `learner distil-eval` reads, with torch alone (the Python of ~/.cache/bodyguard/torch-*
 has no safetensors package); the regression's plain network and input scaling; the
-square's symmetries of an observation; and the planner's labels and how well a chooser's
-logits take them."""
+square's symmetries of an observation; and, for the fits of the planner's decisions, their
+common options, the states they fit, their training loop, the planner's labels and how well a
+chooser's logits take them."""
 import json
 import math
 import struct
@@ -109,6 +110,45 @@ def symmetric(obs, label, fixed=0):
         image = torch.cat([torch.arange(fixed), fixed + candidate_image(g)])
         pairs.append((transformed(obs, g), image[label]))
     return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
+
+
+def fit_arguments(parser):
+    """Adds the options every fit of the planner's decisions takes to `parser`."""
+    parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
+    parser.add_argument('--out', required=True, help='where the network goes (safetensors)')
+    parser.add_argument('--margin', type=float, default=0.05, help='the gain a candidate must beat shield by')
+    parser.add_argument('--keep-share', type=float, default=0.15,
+                        help="the share of the states where the planner keeps shield's movement that is fitted")
+    parser.add_argument('--epochs', type=int, default=4)
+    parser.add_argument('--batch', type=int, default=1024)
+    parser.add_argument('--hidden', type=int, default=256)
+    parser.add_argument('--threads', type=int, default=1)
+    parser.add_argument('--seed', type=int, default=0, help="the fit's random seed (the kept states, the order, the start)")
+
+
+def parse_fit_arguments(parser):
+    """`parser`'s arguments, checked, with torch's threads and seed set from them."""
+    args = parser.parse_args()
+    if not 0 < args.keep_share <= 1:
+        parser.error('--keep-share must be in (0, 1]')
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    return args
+
+
+def planner_states(paths, margin, keep_share):
+    """The planner dumps at `paths`, concatenated, as the fits take them: `obs`, `gain`,
+    `held_out` (each file's last fifth, whole episodes the fit never sees), `label`
+    (planner_labels) and `fitted` (the states fitted: every departure outside the held-out
+    fifths, and `keep_share` of the states where the planner keeps shield's movement, drawn
+    from torch's generator)."""
+    dumps = [load(path) for path in paths]
+    obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
+    held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
+    del dumps  # a tripled dump's rows are gigabytes; the fitted copies need the room
+    label = planner_labels(gain, margin)
+    keep = torch.rand(len(obs)) < keep_share
+    return obs, gain, held_out, label, ~held_out & ((label > 0) | keep)
 
 
 def planner_labels(gain, margin):

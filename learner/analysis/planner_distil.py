@@ -21,38 +21,17 @@ import math
 
 import torch
 
-from dumps import CANDIDATES, load, mlp, planner_labels, report_choices, save, symmetric, train
+from dumps import CANDIDATES, fit_arguments, mlp, parse_fit_arguments, planner_states, report_choices, save, symmetric, train
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
-parser.add_argument('--out', required=True, help='where the network goes (safetensors)')
-parser.add_argument('--margin', type=float, default=0.05, help='the gain a candidate must beat shield by')
-parser.add_argument('--keep-share', type=float, default=0.15,
-                    help="the share of the states where the planner keeps shield's movement that is fitted")
-parser.add_argument('--epochs', type=int, default=4)
-parser.add_argument('--batch', type=int, default=1024)
-parser.add_argument('--hidden', type=int, default=256)
+fit_arguments(parser)
 parser.add_argument('--no-symmetries', action='store_true')
 parser.add_argument('--gain-weighted', action='store_true',
                     help="weigh each departure's cross-entropy by what its best candidate gains, over the mean "
                          "such gain (hypothesis 42: does the fit gain from knowing how much a decision is worth?)")
-parser.add_argument('--threads', type=int, default=1)
-parser.add_argument('--seed', type=int, default=0, help="the fit's random seed (the kept states, the order, the start)")
-args = parser.parse_args()
-if not 0 < args.keep_share <= 1:
-    parser.error('--keep-share must be in (0, 1]')
-torch.set_num_threads(args.threads)
-torch.manual_seed(args.seed)
+args = parse_fit_arguments(parser)
 
-
-dumps = [load(path) for path in args.dumps]
-obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
-held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
-del dumps  # a tripled dump's rows are gigabytes; the fitted copies below need the room
-m = obs.shape[0]
-label = planner_labels(gain, args.margin)
-keep = torch.rand(m) < args.keep_share
-fitted = ~held_out & ((label > 0) | keep)
+obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
 x, y = obs[fitted], label[fitted]
 weight = None
 if args.gain_weighted:
@@ -65,7 +44,7 @@ if not args.no_symmetries:
         weight = weight.repeat(len(x) // len(weight))
 mean, std = x.mean(0), x.std(0) + 1e-6
 x.sub_(mean).div_(std)
-print(f"{m} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
+print(f"{len(obs)} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
 net = mlp(x.shape[1], args.hidden, 1 + len(CANDIDATES))

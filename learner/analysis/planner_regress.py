@@ -17,32 +17,15 @@ import argparse
 
 import torch
 
-from dumps import CANDIDATES, SQUARE, candidate_image, load, mlp, planner_labels, report_choices, save, train, transformed
+from dumps import (CANDIDATES, SQUARE, candidate_image, fit_arguments, mlp, parse_fit_arguments, planner_states,
+                   report_choices, save, train, transformed)
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
-parser.add_argument('dumps', nargs='+', help="planner-dump files (planner.safetensors); each one's last fifth is held out")
-parser.add_argument('--out', required=True, help='where the network goes (safetensors)')
-parser.add_argument('--margin', type=float, default=0.05, help="the gain a candidate must beat shield by (the report's labels)")
-parser.add_argument('--keep-share', type=float, default=0.15)
+fit_arguments(parser)
 parser.add_argument('--sharpness', type=float, default=40.0, help='logit per unit of predicted gain')
-parser.add_argument('--epochs', type=int, default=4)
-parser.add_argument('--batch', type=int, default=1024)
-parser.add_argument('--hidden', type=int, default=256)
-parser.add_argument('--threads', type=int, default=1)
-parser.add_argument('--seed', type=int, default=0)
-args = parser.parse_args()
-if not 0 < args.keep_share <= 1:
-    parser.error('--keep-share must be in (0, 1]')
-torch.set_num_threads(args.threads)
-torch.manual_seed(args.seed)
+args = parse_fit_arguments(parser)
 
-dumps = [load(path) for path in args.dumps]
-obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
-held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
-del dumps
-label = planner_labels(gain, args.margin)
-keep = torch.rand(len(obs)) < args.keep_share
-fitted = ~held_out & ((label > 0) | keep)
+obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
 x0, g0 = obs[fitted], gain[fitted]
 w0 = torch.where(label[fitted] > 0, 1.0, 1.0 / args.keep_share)
 xs, gs = [], []
