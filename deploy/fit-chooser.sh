@@ -1,19 +1,23 @@
 #!/usr/bin/env bash
-# Remakes configs/shield-chooser.safetensors, the advice chooser configs/mall.toml plays
-# (docs/results/notes.md, hypotheses 23, 40 and 42): 180,000 episodes of the planner's decisions
-# in shield's states (60,000 of seed 100,000 and 120,000 of seed 300,000, dumped side by side),
-# the first four fifths of each (144,000) fitted as one classifier over "keep shield's movement"
-# and the planner's nine candidates, under the square's eight symmetries. About 15 minutes of
-# the dumps and 8 of the fit on this 2-core machine; the dumps are 3.6 GB and the fit needs
-# 15 GB of memory. Then choose its threshold on validation episodes with the command printed
-# at the end (hypothesis 42's chose 0.7, the config's).
-#   ./deploy/fit-chooser.sh [OUT]      (default configs/shield-chooser.safetensors)
+# Remakes the advice choosers configs/mall.toml plays (docs/results/notes.md, hypotheses 23, 40,
+# 42, 43 and 44): 180,000 episodes of the planner's decisions in shield's states (60,000 of seed
+# 100,000 and 120,000 of seed 300,000, dumped side by side), the first four fifths of each
+# (144,000) fitted under the square's eight symmetries twice: as a classifier over "keep
+# shield's movement" and the planner's nine candidates (configs/shield-chooser.safetensors),
+# and as a regression of each candidate's gain (configs/shield-gain-chooser.safetensors), which
+# decides where the classifier keeps shield's. About 15 minutes of the dumps, 8 of the first fit
+# and 21 of the second on this 2-core machine (on the one thread the committed file was fitted
+# with: libtorch's sums depend on the thread count); the dumps are 3.6 GB and the fits, one after
+# the other, need 15 and 18 GB of memory. Then choose the thresholds on validation episodes with the
+# commands printed at the end (hypotheses 42 and 44 chose 0.7 and 0.98, the config's).
+#   ./deploy/fit-chooser.sh [CLASSIFIER [REGRESSION]]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./deploy/setup.sh
 # shellcheck source=/dev/null
 source "${BODYGUARD_CACHE:-$HOME/.cache/bodyguard}/env"
 OUT=${1:-configs/shield-chooser.safetensors}
+GAINS=${2:-configs/shield-gain-chooser.safetensors}
 DUMPS=runs/chooser-dump
 cargo build --release --locked --bins
 LEARNER="$CARGO_TARGET_DIR/release/learner"
@@ -25,7 +29,9 @@ trap 'kill "$first" 2>/dev/null || true' EXIT
 wait "$first"
 # The Python of the virtual environment setup.sh installed libtorch into.
 PYTHON="$LIBTORCH/../../../../bin/python"
-"$PYTHON" learner/analysis/planner_distil.py "$DUMPS/a/planner.safetensors" "$DUMPS/b/planner.safetensors" \
-    --out "$OUT" --threads 2
-echo "fit-chooser: wrote $OUT; choose its threshold and score it with:" \
-    "learner distil-eval --net $OUT --threshold 0.6,0.7,0.8 --episodes 10000"
+DUMPED=("$DUMPS/a/planner.safetensors" "$DUMPS/b/planner.safetensors")
+"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --out "$OUT" --threads 2
+"$PYTHON" learner/analysis/planner_regress.py "${DUMPED[@]}" --out "$GAINS" --threads 1
+echo "fit-chooser: wrote $OUT and $GAINS; choose their thresholds and score them with:" \
+    "learner distil-eval --net $OUT --threshold 0.6,0.7,0.8 --episodes 10000, then" \
+    "learner distil-eval --after $OUT@T --net $GAINS --threshold 0.9,0.95,0.98,0.99 --episodes 10000"

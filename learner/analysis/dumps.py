@@ -183,7 +183,8 @@ def report_choices(logits, gain, label, thresholds=(0.2, 0.3, 0.4, 0.5, 0.6, 0.7
 def chooser_logits(net, obs):
     """The logits of a network planner_distil.py wrote (a dict of its tensors) on `obs`."""
     x = (obs - net['mean']) / net['std']
-    layers = sorted({k.split('.')[0] for k in net if k.startswith('l')})
+    # l0, l1, … in the order the Rust loader reads them (by number: 'l10' after 'l9').
+    layers = sorted({k.split('.')[0] for k in net if k.startswith('l')}, key=lambda name: int(name[1:]))
     for i, name in enumerate(layers):
         x = x @ net[f'{name}.weight'].T + net[f'{name}.bias']
         if i + 1 < len(layers):

@@ -1,5 +1,5 @@
 """Regress what every one of the planner's candidates gains, instead of classifying which one it
-takes (docs/results/notes.md, hypothesis 42): the classifier of planner_distil.py learns which
+takes (docs/results/notes.md, hypothesis 43): the classifier of planner_distil.py learns which
 candidate is best and not by how much, nor what a wrong one loses.
 
 The network predicts each candidate's gain on shield's movement from the bodyguard's

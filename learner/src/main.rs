@@ -204,6 +204,10 @@ enum Command {
         /// several, each is played on validation episodes and the best there is evaluated.
         #[arg(long, value_delimiter = ',', default_value = "0.5")]
         threshold: Vec<f32>,
+        /// A chooser (NET[@THRESHOLD]) whose departures come first: the network is played
+        /// where it keeps shield's movement, as in `distilled:FIRST+NET`.
+        #[arg(long)]
+        after: Option<String>,
         /// Episodes of the validation (seed 77,000) and of the evaluation; default 1,000.
         #[arg(long)]
         episodes: Option<u64>,
@@ -480,8 +484,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             let player = actor::policy::PolicySpec::parse(&policy).map_err(anyhow::Error::msg)?;
             planner_dump::dump(&config, &planner, &player, episodes, seed, &out)?;
         }
-        Command::DistilEval { config, net, threshold, episodes, eval_seed } => {
-            planner_distil::eval(&cli::load_config(&config)?, &net, &threshold, episodes, eval_seed)?
+        Command::DistilEval { config, net, threshold, after, episodes, eval_seed } => {
+            let config = cli::load_config(&config)?;
+            planner_distil::eval(&config, &net, &threshold, after.as_deref(), episodes, eval_seed)?
         }
         Command::CriticChoose { run_dir, margin, episodes, eval_seed } => {
             critic_choose::eval(&run_dir, &margin, episodes, eval_seed)?

@@ -16,11 +16,13 @@ use std::path::Path;
 
 /// Plays the network at each threshold on validation episodes, and the threshold that scores
 /// best there on the evaluation's episodes (seed 1000 unless `eval_seed` says otherwise);
-/// prints each against `shield`, paired by episode.
+/// prints each against `shield`, paired by episode. With `after` (`NET@THRESHOLD`), that
+/// chooser's departures come first and the swept network is its fallback (hypothesis 44).
 pub fn eval(
     config: &Config,
     net: &Path,
     thresholds: &[f32],
+    after: Option<&str>,
     episodes: Option<u64>,
     eval_seed: Option<u64>,
 ) -> anyhow::Result<()> {
@@ -32,9 +34,25 @@ pub fn eval(
     let episodes = episodes.unwrap_or(EVAL_EPISODES);
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     // Read once, before any episode is played; each play sets its threshold and counts afresh.
-    let mut policy = Distilled::load(net, &config.scenario, 0.0)?;
+    let swept = Distilled::load(net, &config.scenario, 0.0)?;
+    let mut policy = match after {
+        Some(first) => match PolicySpec::parse(&format!("distilled:{first}")) {
+            Ok(PolicySpec::Distilled { net, threshold, fallback: None }) => {
+                let mut first = Distilled::load(&net, &config.scenario, threshold)?;
+                first.fallback = Some(Box::new(swept));
+                first
+            }
+            Ok(_) => anyhow::bail!("--after {first}: one network, NET[@THRESHOLD]"),
+            Err(e) => anyhow::bail!("--after {e}"),
+        },
+        None => swept,
+    };
     let play = |threshold: f32, seed: u64, base: &Vec<EpisodeStats>, what: &str| -> anyhow::Result<f64> {
-        (policy.threshold, policy.decisions, policy.departures) = (threshold, 0, 0);
+        match policy.fallback.as_mut() {
+            Some(second) => second.threshold = threshold,
+            None => policy.threshold = threshold,
+        }
+        (policy.decisions, policy.departures) = (0, 0);
         let clock = std::time::Instant::now();
         let now = actor::eval::play_built(config, &mut policy, episodes, seed)?;
         println!(

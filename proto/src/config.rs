@@ -275,9 +275,9 @@ pub struct Observation {
     /// largest, `|x| + |y| ≤ 1` (2 values, last). What `[policy] residual` adds to. (default: false)
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub shield_advice: bool,
-    /// Ours: `NET[@THRESHOLD]`, a distilled chooser (`distilled:NET`, docs/results/notes.md,
-    /// hypothesis 40) whose movement replaces shield's in the advice, so that a residual policy
-    /// adds to the better team. The chooser reads the observation with shield's advice, as it
+    /// Ours: `NET[@THRESHOLD][+NET2[@THRESHOLD2]]`, a distilled chooser (`distilled:NET`,
+    /// docs/results/notes.md, hypotheses 40 and 44) whose movement replaces shield's in the
+    /// advice, so that a residual policy adds to the better team. The chooser reads the observation with shield's advice, as it
     /// was fitted. Needs `shield_advice`. A relative path is the file's beside the config
     /// (`Config::load`), and the fingerprint knows the file by its contents, so every machine
     /// that plays the scenario needs the same file, wherever it keeps it. (default: "",
@@ -287,14 +287,33 @@ pub struct Observation {
 }
 
 impl Observation {
-    /// `advice_chooser` as its network's path and its `@THRESHOLD` (with the '@'), if any. A
-    /// file whose own name holds an '@' is the network, as in `distilled:NET[@T]`.
-    pub fn advice_chooser_parts(&self) -> (&str, &str) {
+    /// `advice_chooser`'s networks, each as its path and its `@THRESHOLD` (with the '@'), if
+    /// any: one, or two joined by '+', as in `distilled:NET+NET2`. A file whose own name holds
+    /// an '@' or a '+' is one network.
+    pub fn advice_chooser_parts(&self) -> Vec<(&str, &str)> {
         let named = self.advice_chooser.as_str();
-        match named.rfind('@').filter(|_| !Path::new(named).is_file()) {
-            Some(at) => named.split_at(at),
-            None => (named, ""),
+        let is_file = |text: &str| Path::new(text).is_file();
+        let networks = match named.split_once('+').filter(|_| !is_file(named)) {
+            Some((first, second)) => vec![first, second],
+            None => vec![named],
+        };
+        fn split(net: &str) -> (&str, &str) {
+            match net.rfind('@').filter(|_| !Path::new(net).is_file()) {
+                Some(at) => net.split_at(at),
+                None => (net, ""),
+            }
         }
+        networks.into_iter().map(split).collect()
+    }
+
+    /// `advice_chooser` with each network's path replaced by `rename`'s, thresholds kept.
+    fn advice_chooser_renamed(&self, rename: impl Fn(&str) -> String) -> String {
+        let parts = self.advice_chooser_parts();
+        parts
+            .iter()
+            .map(|(net, threshold)| format!("{}{threshold}", rename(net)))
+            .collect::<Vec<_>>()
+            .join("+")
     }
 }
 
@@ -547,11 +566,12 @@ impl Scenario {
         }
         // The network itself is read (and its shapes checked) by the actor crate; a missing file
         // is the common mistake, and is caught here, where every config is read.
-        let (net, _) = self.observation.advice_chooser_parts();
-        if !net.is_empty() && !Path::new(net).is_file() {
-            return Err(invalid(format!(
-                "scenario.observation.advice_chooser: no network file {net:?} (planner_distil.py --out writes one)"
-            )));
+        for (net, _) in self.observation.advice_chooser_parts() {
+            if !self.observation.advice_chooser.is_empty() && !Path::new(net).is_file() {
+                return Err(invalid(format!(
+                    "scenario.observation.advice_chooser: no network file {net:?} (planner_distil.py --out writes one)"
+                )));
+            }
         }
         Ok(())
     }
@@ -567,11 +587,15 @@ impl Config {
         let in_file = |e: ConfigError| invalid(format!("config {}: {}", path.display(), e.0));
         let mut config: Config =
             toml::from_str(&text).map_err(|e| in_file(invalid(one_line_toml_error(&text, &e))))?;
-        let (net, threshold) = config.scenario.observation.advice_chooser_parts();
-        if !net.is_empty() && Path::new(net).is_relative() {
-            let beside = path.parent().unwrap_or(Path::new("")).join(net);
-            let beside = std::fs::canonicalize(&beside).unwrap_or(beside);
-            config.scenario.observation.advice_chooser = format!("{}{threshold}", beside.display());
+        let observation = &mut config.scenario.observation;
+        if !observation.advice_chooser.is_empty() {
+            observation.advice_chooser = observation.advice_chooser_renamed(|net| {
+                if Path::new(net).is_absolute() {
+                    return net.to_string();
+                }
+                let beside = path.parent().unwrap_or(Path::new("")).join(net);
+                std::fs::canonicalize(&beside).unwrap_or(beside).display().to_string()
+            });
         }
         config.validate().map_err(in_file)?;
         Ok(config)
@@ -618,9 +642,12 @@ impl Config {
         // network at different paths agree, and a weights file trained on one network is
         // refused on another.
         let mut scenario = self.scenario.clone();
-        let (net, threshold) = scenario.observation.advice_chooser_parts();
-        if let Ok(bytes) = std::fs::read(net) {
-            scenario.observation.advice_chooser = format!("fnv1a64:{:016x}{threshold}", fnv1a64(&bytes));
+        if !scenario.observation.advice_chooser.is_empty() {
+            scenario.observation.advice_chooser =
+                scenario.observation.advice_chooser_renamed(|net| match std::fs::read(net) {
+                    Ok(bytes) => format!("fnv1a64:{:016x}", fnv1a64(&bytes)),
+                    Err(_) => net.to_string(),
+                });
         }
         let canonical = serde_json::json!({
             "scenario": scenario,
@@ -669,6 +696,38 @@ mod tests {
         assert_eq!(config.fingerprint(), elsewhere.fingerprint());
         std::fs::write(there.join("chooser.safetensors"), b"another network").unwrap();
         assert_ne!(config.fingerprint(), elsewhere.fingerprint());
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_pair_of_choosers_is_found_beside_its_config_and_known_by_both_contents() {
+        let dir = std::env::temp_dir().join(format!("bodyguard-chooser-pair-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (name, bytes) in [("first.safetensors", "one network"), ("second.safetensors", "another")] {
+            std::fs::write(dir.join(name), bytes).unwrap();
+        }
+        let write = |chooser: &str| {
+            let text =
+                format!("[scenario.observation]\nshield_advice = true\nadvice_chooser = \"{chooser}\"\n");
+            std::fs::write(dir.join("run.toml"), text).unwrap();
+            Config::load(&dir.join("run.toml")).unwrap()
+        };
+        let pair = write("first.safetensors@0.7+second.safetensors@0.98");
+        let named = |name: &str| std::fs::canonicalize(dir.join(name)).unwrap().display().to_string();
+        assert_eq!(
+            pair.scenario.observation.advice_chooser,
+            format!("{}@0.7+{}@0.98", named("first.safetensors"), named("second.safetensors"))
+        );
+        let alone = write("first.safetensors@0.7");
+        let before = pair.fingerprint();
+        assert_ne!(before, alone.fingerprint(), "the second network is part of the advice");
+        std::fs::write(dir.join("second.safetensors"), b"changed").unwrap();
+        assert_ne!(before, pair.fingerprint(), "the second network is known by its contents");
+        std::fs::remove_file(dir.join("second.safetensors")).unwrap();
+        let text = "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"first.safetensors+second.safetensors\"\n";
+        std::fs::write(dir.join("run.toml"), text).unwrap();
+        let e = Config::load(&dir.join("run.toml")).unwrap_err();
+        assert!(e.0.contains("no network file") && e.0.contains("second.safetensors"), "{e}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 

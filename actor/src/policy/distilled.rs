@@ -31,6 +31,8 @@ pub struct Scratch {
     output: Vec<f32>,
     shields: Vec<[f32; 2]>,
     chosen: Vec<Option<usize>>,
+    /// The fallback network's, where there is one.
+    fallback: Option<Box<Scratch>>,
 }
 
 /// The fitted classifier: standardisation, then ReLU layers; logit 0 is "keep shield's
@@ -45,6 +47,8 @@ pub struct Distilled {
     std: Vec<f32>,
     layers: Vec<Dense>,
     pub threshold: f32,
+    /// The network that decides where this one keeps shield's movement, if any.
+    pub fallback: Option<Box<Distilled>>,
     /// Bodyguard-steps of episodes still playing, and those where it left shield's movement.
     pub decisions: u64,
     pub departures: u64,
@@ -55,7 +59,11 @@ pub struct Distilled {
 impl std::fmt::Debug for Distilled {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let widths: Vec<usize> = self.layers.iter().map(Dense::outputs).collect();
-        f.debug_struct("Distilled").field("layers", &widths).field("threshold", &self.threshold).finish()
+        f.debug_struct("Distilled")
+            .field("layers", &widths)
+            .field("threshold", &self.threshold)
+            .field("fallback", &self.fallback)
+            .finish()
     }
 }
 
@@ -103,6 +111,7 @@ impl Distilled {
             std,
             layers,
             threshold,
+            fallback: None,
             decisions: 0,
             departures: 0,
             scratch: Scratch::default(),
@@ -124,7 +133,7 @@ impl Distilled {
         shields: &[[f32; 2]],
         scratch: &'s mut Scratch,
     ) -> &'s [Option<usize>] {
-        let Scratch { input: x, output, chosen, .. } = scratch;
+        let Scratch { input: x, output, chosen, fallback, .. } = scratch;
         x.clear();
         for (obs, shield) in observations.chunks_exact(obs_dim).zip(shields) {
             let advice: &[f32] = if self.advised { shield } else { &[] };
@@ -143,6 +152,13 @@ impl Distilled {
             let best = (1..logits.len()).max_by(|&a, &b| logits[a].total_cmp(&logits[b]))?;
             (leave > self.threshold).then_some(best - 1)
         }));
+        if let Some(second) = &self.fallback {
+            let inner = fallback.get_or_insert_with(Default::default);
+            let theirs = second.choices(observations, obs_dim, shields, inner);
+            for (mine, theirs) in chosen.iter_mut().zip(theirs) {
+                *mine = mine.or(*theirs);
+            }
+        }
         chosen
     }
 }
@@ -198,13 +214,19 @@ pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distille
     {
         return Ok(Some(Arc::clone(chooser)));
     }
-    let (net, threshold) = match super::PolicySpec::parse(&format!("distilled:{named}")) {
-        Ok(super::PolicySpec::Distilled { net, threshold }) => (net, threshold),
+    let (net, threshold, fallback) = match super::PolicySpec::parse(&format!("distilled:{named}")) {
+        Ok(super::PolicySpec::Distilled { net, threshold, fallback }) => (net, threshold, fallback),
         Ok(_) => unreachable!("distilled:… parses as a distilled policy"),
         Err(e) => anyhow::bail!("scenario.observation.advice_chooser: {e}"),
     };
-    let chooser =
-        Arc::new(Distilled::load(&net, scenario, threshold).context("scenario.observation.advice_chooser")?);
+    let load = |net: &Path, threshold| {
+        Distilled::load(net, scenario, threshold).context("scenario.observation.advice_chooser")
+    };
+    let mut chooser = load(&net, threshold)?;
+    if let Some((net, threshold)) = fallback {
+        chooser.fallback = Some(Box::new(load(&net, threshold)?));
+    }
+    let chooser = Arc::new(chooser);
     loaded.push((named.to_string(), Arc::clone(&chooser)));
     Ok(Some(chooser))
 }
@@ -294,6 +316,35 @@ pub(crate) mod tests {
         assert_eq!((policy.decisions, policy.departures), (6, 6));
         assert_eq!(policy.departure_share(), 1.0);
         std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn a_fallback_decides_only_where_the_first_network_keeps_shields_movement() {
+        let config = Config::parse("").unwrap();
+        let obs_dim = config.scenario.obs_dim();
+        let (keep, three, one) = (
+            constant_network("first-keeps", obs_dim, sure_of(0)),
+            constant_network("second-three", obs_dim, sure_of(1 + 3)),
+            constant_network("first-one", obs_dim, sure_of(1 + 1)),
+        );
+        let envs = VecEnv::new(Arc::new(config.scenario.clone()), 2, 3, true);
+        let team_of = |first: &Path| {
+            let spec = format!("distilled:{}@0.5+{}@0.5", first.display(), three.display());
+            let mut policy = PolicySpec::parse(&spec).unwrap().build(&config, 0).unwrap();
+            let mut actions = vec![0.0; 2 * envs.guards() * envs.act_dim()];
+            policy.act(&envs, &mut actions);
+            actions
+        };
+        let everywhere = |candidate: usize| {
+            let mut team = vec![0.0; envs.guards() * envs.act_dim()];
+            write_team(&vec![CANDIDATES[candidate]; envs.guards()], envs.act_dim(), &mut team);
+            [team.clone(), team].concat()
+        };
+        assert_eq!(team_of(&keep), everywhere(3), "where the first keeps shield's, the second's candidate");
+        assert_eq!(team_of(&one), everywhere(1), "where the first leaves, its own candidate");
+        for p in [keep, three, one] {
+            std::fs::remove_file(p).unwrap();
+        }
     }
 
     /// A scenario that observes shield's advice and takes it from the chooser at `net`.
@@ -419,16 +470,30 @@ pub(crate) mod tests {
         let path = constant_network("spec", config.scenario.obs_dim(), vec![0.0; 1 + CANDIDATES.len()]);
         let shown = path.display().to_string();
         let spec = PolicySpec::parse(&format!("distilled:{shown}")).unwrap();
-        assert_eq!(spec, PolicySpec::Distilled { net: path.clone(), threshold: DEFAULT_THRESHOLD });
+        assert_eq!(
+            spec,
+            PolicySpec::Distilled { net: path.clone(), threshold: DEFAULT_THRESHOLD, fallback: None }
+        );
         assert_eq!(spec.name(), format!("distilled:{shown}@0.8"));
         let spec = PolicySpec::parse(&format!("distilled:{shown}@0.5")).unwrap();
-        assert_eq!(spec, PolicySpec::Distilled { net: path.clone(), threshold: 0.5 });
+        assert_eq!(spec, PolicySpec::Distilled { net: path.clone(), threshold: 0.5, fallback: None });
         assert!(spec.build(&config, 0).is_ok());
         let at_sign = constant_network("at@sign", config.scenario.obs_dim(), vec![0.0; 1 + CANDIDATES.len()]);
         let spec = PolicySpec::parse(&format!("distilled:{}", at_sign.display())).unwrap();
-        assert_eq!(spec, PolicySpec::Distilled { net: at_sign.clone(), threshold: DEFAULT_THRESHOLD });
+        assert_eq!(
+            spec,
+            PolicySpec::Distilled { net: at_sign.clone(), threshold: DEFAULT_THRESHOLD, fallback: None }
+        );
         std::fs::remove_file(at_sign).unwrap();
+        let pair = format!("distilled:{shown}@0.7+{shown}@0.98");
+        let spec = PolicySpec::parse(&pair).unwrap();
+        let fallback = Some((path.clone(), 0.98));
+        assert_eq!(spec, PolicySpec::Distilled { net: path.clone(), threshold: 0.7, fallback });
+        assert_eq!(spec.name(), pair);
+        assert!(spec.build(&config, 0).is_ok());
         for (bad, says) in [
+            (format!("distilled:{shown}+{shown}@2"), "in [0, 1)"),
+            (format!("distilled:{shown}+/no/such/net.safetensors"), "no network file"),
             (format!("distilled:{shown}@1.5"), "in [0, 1)"),
             (format!("distilled:{shown}@high"), "not a number"),
             ("distilled:/no/such/net.safetensors".to_string(), "no network file"),

@@ -40,10 +40,13 @@ pub enum PolicySpec {
     /// Exported learned weights (`PolicyWeights`, e.g. a run's `policy.bin`).
     Weights(PathBuf),
     /// `shield`, leaving its movement where a network distilled from the planner's decisions
-    /// puts more than `threshold` on leaving it (`distilled:NET[@THRESHOLD]`).
+    /// puts more than `threshold` on leaving it (`distilled:NET[@THRESHOLD]`); with a
+    /// `fallback` (`distilled:NET[@THRESHOLD]+NET2[@THRESHOLD2]`), the second network decides
+    /// where the first keeps shield's movement.
     Distilled {
         net: PathBuf,
         threshold: f32,
+        fallback: Option<(PathBuf, f32)>,
     },
 }
 
@@ -89,7 +92,13 @@ impl PolicySpec {
             PolicySpec::Advice => "advice".into(),
             PolicySpec::Planner(planner) => planner.name(),
             PolicySpec::Weights(path) => path.display().to_string(),
-            PolicySpec::Distilled { net, threshold } => format!("distilled:{}@{threshold}", net.display()),
+            PolicySpec::Distilled { net, threshold, fallback } => {
+                let first = format!("distilled:{}@{threshold}", net.display());
+                match fallback {
+                    Some((net, threshold)) => format!("{first}+{}@{threshold}", net.display()),
+                    None => first,
+                }
+            }
         }
     }
 
@@ -130,34 +139,51 @@ impl PolicySpec {
                 };
                 Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, &config.policy, exploration)?)
             }
-            PolicySpec::Distilled { net, threshold } => {
-                Box::new(distilled::Distilled::load(net, &config.scenario, *threshold)?)
+            PolicySpec::Distilled { net, threshold, fallback } => {
+                let mut first = distilled::Distilled::load(net, &config.scenario, *threshold)?;
+                if let Some((net, threshold)) = fallback {
+                    first.fallback =
+                        Some(Box::new(distilled::Distilled::load(net, &config.scenario, *threshold)?));
+                }
+                Box::new(first)
             }
         })
     }
 }
 
-/// `NET[@THRESHOLD]` of `distilled:NET[@THRESHOLD]`.
+/// `NET[@THRESHOLD][+NET2[@THRESHOLD2]]` of `distilled:…`.
 fn parse_distilled(rest: &str) -> Result<PolicySpec, String> {
+    // A file whose own name holds a '+' is one network, not a pair.
+    let (first, second) = match rest.split_once('+').filter(|_| !std::path::Path::new(rest).is_file()) {
+        Some((first, second)) => (first, Some(second)),
+        None => (rest, None),
+    };
+    let (net, threshold) = parse_network(first)?;
+    let fallback = second.map(parse_network).transpose()?;
+    Ok(PolicySpec::Distilled { net, threshold, fallback })
+}
+
+/// `NET[@THRESHOLD]`: one network of a `distilled:` policy.
+fn parse_network(text: &str) -> Result<(PathBuf, f32), String> {
     // A file whose own name holds an '@' is the network, at the default threshold.
-    let (net, threshold) = match rest.rsplit_once('@').filter(|_| !std::path::Path::new(rest).is_file()) {
+    let (net, threshold) = match text.rsplit_once('@').filter(|_| !std::path::Path::new(text).is_file()) {
         Some((net, threshold)) => {
             let t: f32 = threshold
                 .parse()
-                .map_err(|_| format!("distilled:{rest}: the threshold {threshold:?} is not a number"))?;
+                .map_err(|_| format!("distilled:{text}: the threshold {threshold:?} is not a number"))?;
             (net, t)
         }
-        None => (rest, distilled::DEFAULT_THRESHOLD),
+        None => (text, distilled::DEFAULT_THRESHOLD),
     };
     if !(0.0..1.0).contains(&threshold) {
-        return Err(format!("distilled:{rest}: the threshold must be in [0, 1), not {threshold}"));
+        return Err(format!("distilled:{text}: the threshold must be in [0, 1), not {threshold}"));
     }
     if !std::path::Path::new(net).is_file() {
         return Err(format!(
-            "distilled:{rest}: no network file {net:?} (planner_distil.py --out writes one)"
+            "distilled:{text}: no network file {net:?} (planner_distil.py --out writes one)"
         ));
     }
-    Ok(PolicySpec::Distilled { net: net.into(), threshold })
+    Ok((net.into(), threshold))
 }
 
 /// A standard Gumbel sample, `−ln(−ln u)` with `u` uniform in (0, 1).
