@@ -34,18 +34,16 @@ pub fn eval(
     let episodes = episodes.unwrap_or(EVAL_EPISODES);
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     // Read once, before any episode is played; each play sets its threshold and counts afresh.
-    let swept = Distilled::load(net, &config.scenario, 0.0)?;
     let mut policy = match after {
         Some(first) => match PolicySpec::parse(&format!("distilled:{first}")) {
-            Ok(PolicySpec::Distilled { net, threshold, fallback: None }) => {
-                let mut first = Distilled::load(&net, &config.scenario, threshold)?;
-                first.fallback = Some(Box::new(swept));
-                first
+            Ok(PolicySpec::Distilled { net: first, threshold, fallback: None }) => {
+                let swept = (net.to_path_buf(), 0.0);
+                Distilled::load_with_fallback(&first, threshold, Some(&swept), &config.scenario)?
             }
             Ok(_) => anyhow::bail!("--after {first}: one network, NET[@THRESHOLD]"),
             Err(e) => anyhow::bail!("--after {e}"),
         },
-        None => swept,
+        None => Distilled::load(net, &config.scenario, 0.0)?,
     };
     let play = |threshold: f32, seed: u64, base: &Vec<EpisodeStats>, what: &str| -> anyhow::Result<f64> {
         match policy.fallback.as_mut() {

@@ -118,6 +118,21 @@ impl Distilled {
         })
     }
 
+    /// The chooser a `distilled:NET@T[+NET2@T2]` names: the network at `net`, and the one at
+    /// `fallback`, if any, deciding where it keeps shield's movement.
+    pub fn load_with_fallback(
+        net: &Path,
+        threshold: f32,
+        fallback: Option<&(std::path::PathBuf, f32)>,
+        scenario: &Scenario,
+    ) -> anyhow::Result<Distilled> {
+        let mut chooser = Distilled::load(net, scenario, threshold)?;
+        if let Some((net, threshold)) = fallback {
+            chooser.fallback = Some(Box::new(Distilled::load(net, scenario, *threshold)?));
+        }
+        Ok(chooser)
+    }
+
     /// The share of decisions so far that left shield's movement.
     pub fn departure_share(&self) -> f64 {
         self.departures as f64 / self.decisions.max(1) as f64
@@ -219,13 +234,8 @@ pub fn advice_chooser(scenario: &Scenario) -> anyhow::Result<Option<Arc<Distille
         Ok(_) => unreachable!("distilled:… parses as a distilled policy"),
         Err(e) => anyhow::bail!("scenario.observation.advice_chooser: {e}"),
     };
-    let load = |net: &Path, threshold| {
-        Distilled::load(net, scenario, threshold).context("scenario.observation.advice_chooser")
-    };
-    let mut chooser = load(&net, threshold)?;
-    if let Some((net, threshold)) = fallback {
-        chooser.fallback = Some(Box::new(load(&net, threshold)?));
-    }
+    let chooser = Distilled::load_with_fallback(&net, threshold, fallback.as_ref(), scenario)
+        .context("scenario.observation.advice_chooser")?;
     let chooser = Arc::new(chooser);
     loaded.push((named.to_string(), Arc::clone(&chooser)));
     Ok(Some(chooser))

@@ -140,12 +140,12 @@ impl PolicySpec {
                 Box::new(mlp::MlpPolicy::new(&weights, &config.scenario, &config.policy, exploration)?)
             }
             PolicySpec::Distilled { net, threshold, fallback } => {
-                let mut first = distilled::Distilled::load(net, &config.scenario, *threshold)?;
-                if let Some((net, threshold)) = fallback {
-                    first.fallback =
-                        Some(Box::new(distilled::Distilled::load(net, &config.scenario, *threshold)?));
-                }
-                Box::new(first)
+                Box::new(distilled::Distilled::load_with_fallback(
+                    net,
+                    *threshold,
+                    fallback.as_ref(),
+                    &config.scenario,
+                )?)
             }
         })
     }
