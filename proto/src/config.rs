@@ -291,19 +291,13 @@ impl Observation {
     /// any: one, or two joined by '+', as in `distilled:NET+NET2`. A file whose own name holds
     /// an '@' or a '+' is one network.
     pub fn advice_chooser_parts(&self) -> Vec<(&str, &str)> {
-        let named = self.advice_chooser.as_str();
-        let is_file = |text: &str| Path::new(text).is_file();
-        let networks = match named.split_once('+').filter(|_| !is_file(named)) {
-            Some((first, second)) => vec![first, second],
-            None => vec![named],
-        };
         fn split(net: &str) -> (&str, &str) {
             match net.rfind('@').filter(|_| !Path::new(net).is_file()) {
                 Some(at) => net.split_at(at),
                 None => (net, ""),
             }
         }
-        networks.into_iter().map(split).collect()
+        chooser_networks(&self.advice_chooser).into_iter().map(split).collect()
     }
 
     /// `advice_chooser` with each network's path replaced by `rename`'s, thresholds kept.
@@ -314,6 +308,24 @@ impl Observation {
             .map(|(net, threshold)| format!("{}{threshold}", rename(net)))
             .collect::<Vec<_>>()
             .join("+")
+    }
+}
+
+/// The networks of a chooser `NET[@T][+NET2[@T2]]`, each with its `@T`. The '+' that joins two
+/// is the first after which the part before it names a file, so a directory or file whose name
+/// holds a '+' (or an '@') still reads as one network; where none does, the first '+' (and the
+/// missing file is then the error).
+pub fn chooser_networks(text: &str) -> Vec<&str> {
+    let names_a_file = |part: &str| {
+        Path::new(part).is_file() || part.rsplit_once('@').is_some_and(|(net, _)| Path::new(net).is_file())
+    };
+    if names_a_file(text) {
+        return vec![text];
+    }
+    let joins = text.match_indices('+').map(|(at, _)| at);
+    match joins.clone().find(|&at| names_a_file(&text[..at])).or(joins.min()) {
+        Some(at) => vec![&text[..at], &text[at + 1..]],
+        None => vec![text],
     }
 }
 
@@ -728,6 +740,23 @@ mod tests {
         std::fs::write(dir.join("run.toml"), text).unwrap();
         let e = Config::load(&dir.join("run.toml")).unwrap_err();
         assert!(e.0.contains("no network file") && e.0.contains("second.safetensors"), "{e}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn a_plus_in_a_directorys_name_does_not_split_a_chooser() {
+        let dir = std::env::temp_dir().join(format!("bodyguard-owner+name-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (first, second) = (dir.join("a+b.safetensors"), dir.join("c.safetensors"));
+        for path in [&first, &second] {
+            std::fs::write(path, b"a network").unwrap();
+        }
+        let (first, second) = (first.display().to_string(), second.display().to_string());
+        assert_eq!(chooser_networks(&format!("{first}@0.7")), [format!("{first}@0.7")]);
+        assert_eq!(chooser_networks(&first), [first.as_str()]);
+        let pair = format!("{first}@0.7+{second}@0.98");
+        assert_eq!(chooser_networks(&pair), [format!("{first}@0.7"), format!("{second}@0.98")]);
+        assert_eq!(chooser_networks(&format!("{first}+{second}")), [first.clone(), second.clone()]);
         std::fs::remove_dir_all(dir).unwrap();
     }
 

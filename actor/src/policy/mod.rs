@@ -153,13 +153,9 @@ impl PolicySpec {
 
 /// `NET[@THRESHOLD][+NET2[@THRESHOLD2]]` of `distilled:…`.
 fn parse_distilled(rest: &str) -> Result<PolicySpec, String> {
-    // A file whose own name holds a '+' is one network, not a pair.
-    let (first, second) = match rest.split_once('+').filter(|_| !std::path::Path::new(rest).is_file()) {
-        Some((first, second)) => (first, Some(second)),
-        None => (rest, None),
-    };
-    let (net, threshold) = parse_network(first)?;
-    let fallback = second.map(parse_network).transpose()?;
+    let networks = proto::config::chooser_networks(rest);
+    let (net, threshold) = parse_network(networks[0])?;
+    let fallback = networks.get(1).map(|second| parse_network(second)).transpose()?;
     Ok(PolicySpec::Distilled { net, threshold, fallback })
 }
 
