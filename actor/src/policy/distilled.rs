@@ -7,6 +7,10 @@
 //! takes the candidate it rates highest. The network is read from the script's safetensors file
 //! (`mean`, `std`, then layers `l0`, `l1`, … with ReLU between) and applied in plain Rust, a
 //! world's team at a time (`dense`), so actors run it without libtorch.
+//!
+//! `distilled:NET@T+NET2@T2` is one chooser of two networks: the second (`fallback`, e.g.
+//! `planner_regress.py`'s regression of the candidates' gains) decides where the first keeps
+//! shield's movement (hypothesis 44).
 
 use super::dense::Dense;
 use super::planner::{shield_movements, write_team, CANDIDATES};
