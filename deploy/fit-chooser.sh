@@ -30,8 +30,11 @@ wait "$first"
 # The Python of the virtual environment setup.sh installed libtorch into.
 PYTHON="$LIBTORCH/../../../../bin/python"
 DUMPED=("$DUMPS/a/planner.safetensors" "$DUMPS/b/planner.safetensors")
-"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --out "$OUT" --threads 2
-"$PYTHON" learner/analysis/planner_regress.py "${DUMPED[@]}" --out "$GAINS" --threads 1
+# Both are fitted before either replaces its file, so a failed second fit leaves the pair as it was.
+"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --out "$OUT.new" --threads 2
+"$PYTHON" learner/analysis/planner_regress.py "${DUMPED[@]}" --out "$GAINS.new" --threads 1
+mv "$OUT.new" "$OUT"
+mv "$GAINS.new" "$GAINS"
 echo "fit-chooser: wrote $OUT and $GAINS; choose their thresholds and score them with:" \
     "learner distil-eval --net $OUT --threshold 0.6,0.7,0.8 --episodes 10000, then" \
     "learner distil-eval --after $OUT@T --net $GAINS --threshold 0.9,0.95,0.98,0.99 --episodes 10000"

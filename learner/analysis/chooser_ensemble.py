@@ -35,13 +35,15 @@ for i in range(depth):
             w, b = w * (std / net['std']), b + w @ ((mean - net['mean']) / net['std'])
         weights.append(w)
         biases.append(b)
-    if i == 0:
+    if i + 1 == depth:
+        # The last layer averages: over the shared input if it is also the first, else over
+        # the members' hidden units side by side.
+        joined = torch.stack(weights).mean(0) if depth == 1 else torch.cat(weights, dim=1) / len(nets)
+        out[f'l{i}.weight'], out[f'l{i}.bias'] = joined, torch.stack(biases).mean(0)
+    elif i == 0:
         out['l0.weight'], out['l0.bias'] = torch.cat(weights), torch.cat(biases)
-    elif i + 1 < depth:
-        out[f'l{i}.weight'], out[f'l{i}.bias'] = torch.block_diag(*weights), torch.cat(biases)
     else:
-        out[f'l{i}.weight'] = torch.cat(weights, dim=1) / len(nets)
-        out[f'l{i}.bias'] = torch.stack(biases).mean(0)
+        out[f'l{i}.weight'], out[f'l{i}.bias'] = torch.block_diag(*weights), torch.cat(biases)
 
 # The ensemble's logits are the members' mean, to rounding.
 probe = mean + std * torch.randn(64, len(mean))

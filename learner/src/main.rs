@@ -205,7 +205,8 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "0.5")]
         threshold: Vec<f32>,
         /// A chooser (NET[@THRESHOLD]) whose departures come first: the network is played
-        /// where it keeps shield's movement, as in `distilled:FIRST+NET`.
+        /// where it keeps shield's movement, as in `distilled:FIRST+NET`, and the figures
+        /// printed are the pair's (its departures and its gain on shield).
         #[arg(long)]
         after: Option<String>,
         /// Episodes of the validation (seed 77,000) and of the evaluation; default 1,000.

@@ -291,18 +291,23 @@ impl Observation {
     /// any: one, or two joined by '+', as in `distilled:NET+NET2`. A file whose own name holds
     /// an '@' or a '+' is one network.
     pub fn advice_chooser_parts(&self) -> Vec<(&str, &str)> {
-        fn split(net: &str) -> (&str, &str) {
-            match net.rfind('@').filter(|_| !Path::new(net).is_file()) {
+        self.advice_chooser_parts_within(Path::new(""))
+    }
+
+    /// The same, for relative paths that are `within`'s (the config's directory while it loads).
+    fn advice_chooser_parts_within(&self, within: &Path) -> Vec<(&str, &str)> {
+        chooser_networks_within(&self.advice_chooser, within)
+            .into_iter()
+            .map(|net| match net.rfind('@').filter(|_| !within.join(net).is_file()) {
                 Some(at) => net.split_at(at),
                 None => (net, ""),
-            }
-        }
-        chooser_networks(&self.advice_chooser).into_iter().map(split).collect()
+            })
+            .collect()
     }
 
     /// `advice_chooser` with each network's path replaced by `rename`'s, thresholds kept.
-    fn advice_chooser_renamed(&self, rename: impl Fn(&str) -> String) -> String {
-        let parts = self.advice_chooser_parts();
+    fn advice_chooser_renamed(&self, within: &Path, rename: impl Fn(&str) -> String) -> String {
+        let parts = self.advice_chooser_parts_within(within);
         parts
             .iter()
             .map(|(net, threshold)| format!("{}{threshold}", rename(net)))
@@ -316,9 +321,14 @@ impl Observation {
 /// holds a '+' (or an '@') still reads as one network; where none does, the first '+' (and the
 /// missing file is then the error).
 pub fn chooser_networks(text: &str) -> Vec<&str> {
-    let names_a_file = |part: &str| {
-        Path::new(part).is_file() || part.rsplit_once('@').is_some_and(|(net, _)| Path::new(net).is_file())
-    };
+    chooser_networks_within(text, Path::new(""))
+}
+
+/// The same, for relative paths that are `within`'s.
+fn chooser_networks_within<'t>(text: &'t str, within: &Path) -> Vec<&'t str> {
+    let is_file = |part: &str| within.join(part).is_file();
+    let names_a_file =
+        |part: &str| is_file(part) || part.rsplit_once('@').is_some_and(|(net, _)| is_file(net));
     if names_a_file(text) {
         return vec![text];
     }
@@ -601,11 +611,12 @@ impl Config {
             toml::from_str(&text).map_err(|e| in_file(invalid(one_line_toml_error(&text, &e))))?;
         let observation = &mut config.scenario.observation;
         if !observation.advice_chooser.is_empty() {
-            observation.advice_chooser = observation.advice_chooser_renamed(|net| {
+            let within = path.parent().unwrap_or(Path::new(""));
+            observation.advice_chooser = observation.advice_chooser_renamed(within, |net| {
                 if Path::new(net).is_absolute() {
                     return net.to_string();
                 }
-                let beside = path.parent().unwrap_or(Path::new("")).join(net);
+                let beside = within.join(net);
                 std::fs::canonicalize(&beside).unwrap_or(beside).display().to_string()
             });
         }
@@ -656,7 +667,7 @@ impl Config {
         let mut scenario = self.scenario.clone();
         if !scenario.observation.advice_chooser.is_empty() {
             scenario.observation.advice_chooser =
-                scenario.observation.advice_chooser_renamed(|net| match std::fs::read(net) {
+                scenario.observation.advice_chooser_renamed(Path::new(""), |net| match std::fs::read(net) {
                     Ok(bytes) => format!("fnv1a64:{:016x}", fnv1a64(&bytes)),
                     Err(_) => net.to_string(),
                 });
@@ -757,6 +768,12 @@ mod tests {
         let pair = format!("{first}@0.7+{second}@0.98");
         assert_eq!(chooser_networks(&pair), [format!("{first}@0.7"), format!("{second}@0.98")]);
         assert_eq!(chooser_networks(&format!("{first}+{second}")), [first.clone(), second.clone()]);
+        // Relative names are the config's directory's, also in deciding where the '+' is.
+        let text = "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"a+b.safetensors@0.7\"\n";
+        std::fs::write(dir.join("run.toml"), text).unwrap();
+        let config = Config::load(&dir.join("run.toml")).unwrap();
+        let beside = std::fs::canonicalize(&first).unwrap().display().to_string();
+        assert_eq!(config.scenario.observation.advice_chooser, format!("{beside}@0.7"));
         std::fs::remove_dir_all(dir).unwrap();
     }
 
