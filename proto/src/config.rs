@@ -296,13 +296,8 @@ impl Observation {
 
     /// The same, for relative paths that are `within`'s (the config's directory while it loads).
     fn advice_chooser_parts_within(&self, within: &Path) -> Vec<(&str, &str)> {
-        chooser_networks_within(&self.advice_chooser, within)
-            .into_iter()
-            .map(|net| match net.rfind('@').filter(|_| !within.join(net).is_file()) {
-                Some(at) => net.split_at(at),
-                None => (net, ""),
-            })
-            .collect()
+        let networks = chooser_networks_within(&self.advice_chooser, within);
+        networks.into_iter().map(|net| split_threshold_within(net, within)).collect()
     }
 
     /// `advice_chooser` with each network's path replaced by `rename`'s, thresholds kept.
@@ -336,6 +331,20 @@ fn chooser_networks_within<'t>(text: &'t str, within: &Path) -> Vec<&'t str> {
     match joins.clone().find(|&at| names_a_file(&text[..at])).or(joins.min()) {
         Some(at) => vec![&text[..at], &text[at + 1..]],
         None => vec![text],
+    }
+}
+
+/// One network of a chooser, `NET[@T]`, as its path and its `@T` (with the '@'), if any. A file
+/// whose own name holds an '@' is the network, at the default threshold.
+pub fn split_threshold(net: &str) -> (&str, &str) {
+    split_threshold_within(net, Path::new(""))
+}
+
+/// The same, for a relative path that is `within`'s.
+fn split_threshold_within<'t>(net: &'t str, within: &Path) -> (&'t str, &'t str) {
+    match net.rfind('@').filter(|_| !within.join(net).is_file()) {
+        Some(at) => net.split_at(at),
+        None => (net, ""),
     }
 }
 

@@ -161,15 +161,15 @@ fn parse_distilled(rest: &str) -> Result<PolicySpec, String> {
 
 /// `NET[@THRESHOLD]`: one network of a `distilled:` policy.
 fn parse_network(text: &str) -> Result<(PathBuf, f32), String> {
-    // A file whose own name holds an '@' is the network, at the default threshold.
-    let (net, threshold) = match text.rsplit_once('@').filter(|_| !std::path::Path::new(text).is_file()) {
-        Some((net, threshold)) => {
+    let (net, threshold) = match proto::config::split_threshold(text) {
+        (net, "") => (net, distilled::DEFAULT_THRESHOLD),
+        (net, at) => {
+            let threshold = &at[1..];
             let t: f32 = threshold
                 .parse()
                 .map_err(|_| format!("distilled:{text}: the threshold {threshold:?} is not a number"))?;
             (net, t)
         }
-        None => (text, distilled::DEFAULT_THRESHOLD),
     };
     if !(0.0..1.0).contains(&threshold) {
         return Err(format!("distilled:{text}: the threshold must be in [0, 1), not {threshold}"));
