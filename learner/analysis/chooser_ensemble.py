@@ -20,6 +20,8 @@ parser.add_argument('--out', required=True)
 args = parser.parse_args()
 
 nets = [load(path) for path in args.members]
+if any('phi0.weight' in net for net in nets):
+    raise SystemExit('chooser_ensemble.py: averages flat choosers only (a --sets chooser reads the crowd as a set)')
 depths = {len({k.split('.')[0] for k in net if k.startswith('l')}) for net in nets}
 if len(depths) != 1:
     raise SystemExit(f'chooser_ensemble.py: the members have different depths ({sorted(depths)})')

@@ -47,6 +47,69 @@ def mlp(inputs, hidden, outputs):
                                torch.nn.ReLU(), torch.nn.Linear(hidden, outputs))
 
 
+# Where the observation's bystanders are (actor/src/world/observe.rs, 3 bodyguards, 4 symbols,
+# shield's advice last): each one's position minus own and velocity, nearest the VIP first.
+BYSTANDERS_AT = 12
+BYSTANDER_LEN = 4
+
+
+def bystander_count(obs_dim):
+    """K, the observed bystanders, of an observation of `obs_dim` values (as `transformed` reads it)."""
+    return (obs_dim - 8 - 4 - 8 - 2) // BYSTANDER_LEN
+
+
+def context_and_crowd(x):
+    """An observation's parts as a set network reads them: the context (everything but the
+    bystanders: own state, the VIP, teammates, utterances, the advice) and the crowd,
+    (rows, K, BYSTANDER_LEN)."""
+    end = BYSTANDERS_AT + BYSTANDER_LEN * bystander_count(x.shape[1])
+    context = torch.cat([x[:, :BYSTANDERS_AT], x[:, end:]], 1)
+    return context, x[:, BYSTANDERS_AT:end].reshape(len(x), -1, BYSTANDER_LEN)
+
+
+class SetChooser(torch.nn.Module):
+    """A chooser that reads the crowd as a set (hypothesis 46): one network `phi` (two ReLU
+    layers) sees each bystander with the context, its outputs are summed and maxed over the
+    bystanders, and `rho` (one ReLU layer, then the logits) reads the context with both.
+    The same network for every bystander learns what one at a given place means once, where
+    the flat network learns it for each of the K slots of the sorted crowd.
+
+    actor/src/policy/distilled.rs plays it from the tensors `set_tensors` names: phi0, phi1
+    ([bystander, context] in), rho0 ([context, sum, max] in), rho1."""
+
+    def __init__(self, obs_dim, phi_hidden, hidden, outputs):
+        super().__init__()
+        context = obs_dim - BYSTANDER_LEN * bystander_count(obs_dim)
+        self.phi0 = torch.nn.Linear(BYSTANDER_LEN + context, phi_hidden)
+        self.phi1 = torch.nn.Linear(phi_hidden, phi_hidden)
+        self.rho0 = torch.nn.Linear(context + 2 * phi_hidden, hidden)
+        self.rho1 = torch.nn.Linear(hidden, outputs)
+
+    def forward(self, x):
+        context, crowd = context_and_crowd(x)
+        each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
+        each = self.phi1(self.phi0(each).relu()).relu()
+        pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
+        return self.rho1(self.rho0(pooled).relu())
+
+    def set_tensors(self):
+        return {f'{name}.{part}': getattr(getattr(self, name), part).detach()
+                for name in ('phi0', 'phi1', 'rho0', 'rho1') for part in ('weight', 'bias')}
+
+
+def crowd_shared_standardisation(x):
+    """Per-feature mean and spread of `x`, with each bystander feature's pooled over the K
+    slots: a set network's `phi` must see a bystander at a given place the same whichever slot
+    of the sorted crowd it sits in."""
+    mean, std = x.mean(0), x.std(0)
+    k = bystander_count(x.shape[1])
+    crowd = x[:, BYSTANDERS_AT:BYSTANDERS_AT + BYSTANDER_LEN * k].reshape(-1, BYSTANDER_LEN)
+    end = BYSTANDERS_AT + BYSTANDER_LEN * k
+    mean[BYSTANDERS_AT:end] = crowd.mean(0).repeat(k)
+    std[BYSTANDERS_AT:end] = crowd.std(0).repeat(k)
+    return mean, std + 1e-6
+
+
 def train(net, rows, loss_of, epochs, batch, what='loss'):
     """Fits `net` by Adam (learning rate 2e-3, weight decay 1e-4) on a cosine schedule, over
     `epochs` passes of `rows` rows in random batches of `batch`; `loss_of(indices)` is a
@@ -180,9 +243,30 @@ def report_choices(logits, gain, label, thresholds=(0.2, 0.3, 0.4, 0.5, 0.6, 0.7
               f"gains {realised.mean():.4f} a decision")
 
 
+def chooser_tensors(net, mean, std):
+    """What `distilled:NET` reads of a fitted chooser (a flat `mlp` or a `SetChooser`) and
+    the standardisation its rows were fitted under, by name."""
+    tensors = {'mean': mean, 'std': std}
+    if isinstance(net, SetChooser):
+        tensors.update(net.set_tensors())
+    else:
+        for i, layer in enumerate(l for l in net if isinstance(l, torch.nn.Linear)):
+            tensors[f'l{i}.weight'] = layer.weight.detach()
+            tensors[f'l{i}.bias'] = layer.bias.detach()
+    return tensors
+
+
 def chooser_logits(net, obs):
     """The logits of a network planner_distil.py wrote (a dict of its tensors) on `obs`."""
     x = (obs - net['mean']) / net['std']
+    if 'phi0.weight' in net:
+        context, crowd = context_and_crowd(x)
+        each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
+        for name in ('phi0', 'phi1'):
+            each = (each @ net[f'{name}.weight'].T + net[f'{name}.bias']).clamp_min(0)
+        pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
+        hidden = (pooled @ net['rho0.weight'].T + net['rho0.bias']).clamp_min(0)
+        return hidden @ net['rho1.weight'].T + net['rho1.bias']
     # l0, l1, … in the order the Rust loader reads them (by number: 'l10' after 'l9').
     layers = sorted({k.split('.')[0] for k in net if k.startswith('l')}, key=lambda name: int(name[1:]))
     for i, name in enumerate(layers):

@@ -12,7 +12,9 @@ written network carries. The last fifth of each file (whole episodes) is held ou
 Writes NET.safetensors for `learner distil-eval --net NET.safetensors`, which plays the
 network in closed loop: the observation is standardised by `mean` and `std`, then
 `l0`, ReLU, `l1`, ReLU, `l2` give the logits (index 0: shield's movement, then
-planner.rs's CANDIDATES in order).
+planner.rs's CANDIDATES in order). With `--sets` the network reads the crowd as a set
+(dumps.SetChooser: each bystander through one shared network, summed and maxed; hypothesis 46,
+the classifier configs/mall.toml plays), and every bystander slot shares one standardisation.
 
     ~/.cache/bodyguard/torch-*/bin/python learner/analysis/planner_distil.py D/planner.safetensors [MORE] --out NET.safetensors
 """
@@ -21,7 +23,8 @@ import math
 
 import torch
 
-from dumps import CANDIDATES, fit_arguments, mlp, parse_fit_arguments, planner_states, report_choices, save, symmetric, train
+from dumps import (CANDIDATES, SetChooser, chooser_tensors, crowd_shared_standardisation, fit_arguments, mlp,
+                   parse_fit_arguments, planner_states, report_choices, save, symmetric, train)
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 fit_arguments(parser)
@@ -29,6 +32,9 @@ parser.add_argument('--no-symmetries', action='store_true')
 parser.add_argument('--gain-weighted', action='store_true',
                     help="weigh each departure's cross-entropy by what its best candidate gains, over the mean "
                          "such gain (hypothesis 42: does the fit gain from knowing how much a decision is worth?)")
+parser.add_argument('--sets', action='store_true',
+                    help="read the crowd as a set (dumps.SetChooser, hypothesis 46) instead of the flat network")
+parser.add_argument('--phi-hidden', type=int, default=64, help="with --sets: the units of each bystander's network")
 args = parse_fit_arguments(parser)
 
 obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
@@ -42,12 +48,18 @@ if not args.no_symmetries:
     x, y = symmetric(x, y, fixed=1)
     if weight is not None:
         weight = weight.repeat(len(x) // len(weight))
-mean, std = x.mean(0), x.std(0) + 1e-6
+if args.sets:
+    mean, std = crowd_shared_standardisation(x)
+else:
+    mean, std = x.mean(0), x.std(0) + 1e-6
 x.sub_(mean).div_(std)
 print(f"{len(obs)} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
-net = mlp(x.shape[1], args.hidden, 1 + len(CANDIDATES))
+if args.sets:
+    net = SetChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES))
+else:
+    net = mlp(x.shape[1], args.hidden, 1 + len(CANDIDATES))
 
 
 def loss_of(batch):
@@ -63,14 +75,10 @@ train(net, len(x), loss_of, args.epochs, args.batch)
 # The states where the planner keeps shield's movement were fitted at keep_share of their
 # number: adding log(1 / keep_share) to that logit restores their prior.
 with torch.no_grad():
-    net[-1].bias[0] += math.log(1 / args.keep_share)
-    logits = net((obs[held_out] - mean) / std)
+    (net.rho1 if args.sets else net[-1]).bias[0] += math.log(1 / args.keep_share)
+    logits = torch.cat([net((part - mean) / std) for part in obs[held_out].split(1 << 16)])
 print("held out: ", end='')
 report_choices(logits, gain[held_out], label[held_out])
 
-tensors = {'mean': mean, 'std': std}
-for i, layer in enumerate(l for l in net if isinstance(l, torch.nn.Linear)):
-    tensors[f'l{i}.weight'] = layer.weight.detach()
-    tensors[f'l{i}.bias'] = layer.bias.detach()
-save(args.out, tensors)
+save(args.out, chooser_tensors(net, mean, std))
 print(f"wrote {args.out}")

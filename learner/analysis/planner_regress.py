@@ -17,12 +17,15 @@ import argparse
 
 import torch
 
-from dumps import (CANDIDATES, SQUARE, candidate_image, fit_arguments, mlp, parse_fit_arguments, planner_states,
-                   report_choices, save, train, transformed)
+from dumps import (CANDIDATES, SQUARE, SetChooser, candidate_image, chooser_tensors, crowd_shared_standardisation,
+                   fit_arguments, mlp, parse_fit_arguments, planner_states, report_choices, save, train, transformed)
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 fit_arguments(parser)
 parser.add_argument('--sharpness', type=float, default=40.0, help='logit per unit of predicted gain')
+parser.add_argument('--sets', action='store_true',
+                    help="read the crowd as a set (dumps.SetChooser, hypothesis 46) instead of the flat network")
+parser.add_argument('--phi-hidden', type=int, default=64, help="with --sets: the units of each bystander's network")
 args = parse_fit_arguments(parser)
 
 obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
@@ -36,35 +39,36 @@ for g in SQUARE:
     gs.append(moved)
 x, target, weight = torch.cat(xs), torch.cat(gs), w0.repeat(len(SQUARE))
 del xs, gs
-mean, std = x.mean(0), x.std(0) + 1e-6
+if args.sets:
+    mean, std = crowd_shared_standardisation(x)
+else:
+    mean, std = x.mean(0), x.std(0) + 1e-6
 x.sub_(mean).div_(std)
 print(f"{len(obs)} bodyguard-steps; fitting {len(x)} rows ({len(x) // len(SQUARE)} states)")
 
-net = mlp(x.shape[1], args.hidden, len(CANDIDATES))
+if args.sets:
+    net = SetChooser(x.shape[1], args.phi_hidden, args.hidden, len(CANDIDATES))
+else:
+    net = mlp(x.shape[1], args.hidden, len(CANDIDATES))
 train(net, len(x), lambda batch: (weight[batch, None] * (net(x[batch]) - target[batch]) ** 2).mean(),
       args.epochs, args.batch, what='weighted squared error')
 
 # Written as a classifier over ten choices: logit 0 is zero, the others sharpness × gain.
-layers = [layer for layer in net if isinstance(layer, torch.nn.Linear)]
-last = layers[-1]
+last = net.rho1 if args.sets else net[-1]
+classifier = torch.nn.Linear(last.in_features, 1 + len(CANDIDATES))
 with torch.no_grad():
-    weight_out = torch.cat([torch.zeros(1, last.in_features), args.sharpness * last.weight])
-    bias_out = torch.cat([torch.zeros(1), args.sharpness * last.bias])
-    hidden = (obs[held_out] - mean) / std
-    for layer in layers[:-1]:
-        hidden = layer(hidden).clamp_min(0)
-    logits = hidden @ weight_out.T + bias_out
+    classifier.weight.copy_(torch.cat([torch.zeros(1, last.in_features), args.sharpness * last.weight]))
+    classifier.bias.copy_(torch.cat([torch.zeros(1), args.sharpness * last.bias]))
+    if args.sets:
+        net.rho1 = classifier
+    else:
+        net[-1] = classifier
+    logits = torch.cat([net((part - mean) / std) for part in obs[held_out].split(1 << 16)])
     predicted = logits[:, 1:] / args.sharpness
     print(f"held out: squared error {((predicted - gain[held_out]) ** 2).mean():.5f} "
           f"(predicting zero: {(gain[held_out] ** 2).mean():.5f})")
 print("held out: ", end='')
 report_choices(logits, gain[held_out], label[held_out], thresholds=(0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99))
 
-tensors = {'mean': mean, 'std': std}
-for i, layer in enumerate(layers[:-1]):
-    tensors[f'l{i}.weight'] = layer.weight.detach()
-    tensors[f'l{i}.bias'] = layer.bias.detach()
-tensors[f'l{len(layers) - 1}.weight'] = weight_out
-tensors[f'l{len(layers) - 1}.bias'] = bias_out
-save(args.out, tensors)
+save(args.out, chooser_tensors(net, mean, std))
 print(f"wrote {args.out}")

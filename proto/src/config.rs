@@ -334,6 +334,16 @@ fn chooser_networks_within<'t>(text: &'t str, within: &Path) -> Vec<&'t str> {
     }
 }
 
+/// What to say of a chooser's network `net` that is no file: a name that still holds a '+' is
+/// most likely a third network, which a chooser cannot have.
+pub fn missing_network_hint(net: &str) -> &'static str {
+    if net.contains('+') {
+        "a chooser is one network or two, NET[@T]+NET2[@T2]"
+    } else {
+        "planner_distil.py --out writes one"
+    }
+}
+
 /// One network of a chooser, `NET[@T]`, as its path and its `@T` (with the '@'), if any. A file
 /// whose own name holds an '@' is the network, at the default threshold.
 pub fn split_threshold(net: &str) -> (&str, &str) {
@@ -600,7 +610,8 @@ impl Scenario {
         for (net, _) in self.observation.advice_chooser_parts() {
             if !self.observation.advice_chooser.is_empty() && !Path::new(net).is_file() {
                 return Err(invalid(format!(
-                    "scenario.observation.advice_chooser: no network file {net:?} (planner_distil.py --out writes one)"
+                    "scenario.observation.advice_chooser: no network file {net:?} ({})",
+                    missing_network_hint(net)
                 )));
             }
         }
@@ -760,6 +771,10 @@ mod tests {
         std::fs::write(dir.join("run.toml"), text).unwrap();
         let e = Config::load(&dir.join("run.toml")).unwrap_err();
         assert!(e.0.contains("no network file") && e.0.contains("second.safetensors"), "{e}");
+        let text = "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"first.safetensors+first.safetensors+first.safetensors\"\n";
+        std::fs::write(dir.join("run.toml"), text).unwrap();
+        let e = Config::load(&dir.join("run.toml")).unwrap_err();
+        assert!(e.0.contains("one network or two"), "a third network is named as the mistake: {e}");
         std::fs::remove_dir_all(dir).unwrap();
     }
 

@@ -35,6 +35,10 @@ impl Dense {
         self.bias.len()
     }
 
+    pub fn inputs(&self) -> usize {
+        self.weight.len() / self.bias.len()
+    }
+
     /// The layer's outputs for each of the rows of `input` (`rows × inputs`), into `out`
     /// (`rows × outputs`, resized), through a ReLU if `relu`.
     pub fn apply(&self, input: &[f32], relu: bool, out: &mut Vec<f32>) {

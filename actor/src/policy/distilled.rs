@@ -5,14 +5,15 @@
 //! classifier over "keep shield's movement" and the planner's candidates. Each bodyguard keeps
 //! shield's movement unless the network puts more than the threshold on leaving it, and then
 //! takes the candidate it rates highest. The network is read from the script's safetensors file
-//! (`mean`, `std`, then layers `l0`, `l1`, … with ReLU between) and applied in plain Rust, a
-//! world's team at a time (`dense`), so actors run it without libtorch.
+//! (`mean`, `std`, then the layers of either form `chooser_net` plays: flat, or reading the
+//! crowd as a set, hypothesis 46) and applied in plain Rust, a world's team at a time
+//! (`dense`), so actors run it without libtorch.
 //!
 //! `distilled:NET@T+NET2@T2` is one chooser of two networks: the second (`fallback`, e.g.
 //! `planner_regress.py`'s regression of the candidates' gains) decides where the first keeps
 //! shield's movement (hypothesis 44).
 
-use super::dense::Dense;
+use super::chooser_net::{ChooserNet, CrowdLayout, CrowdScratch};
 use super::planner::{shield_movements, write_team, CANDIDATES};
 use super::shield::movement_of;
 use super::Policy;
@@ -35,11 +36,12 @@ pub struct Scratch {
     output: Vec<f32>,
     shields: Vec<[f32; 2]>,
     chosen: Vec<Option<usize>>,
+    crowd: CrowdScratch,
     /// The fallback network's, where there is one.
     fallback: Option<Box<Scratch>>,
 }
 
-/// The fitted classifier: standardisation, then ReLU layers; logit 0 is "keep shield's
+/// The fitted classifier: standardisation, then its network (`chooser_net`); logit 0 is "keep shield's
 /// movement", logit `1 + k` is `CANDIDATES[k]`.
 pub struct Distilled {
     /// What the network reads: the observation's first `paper_len` values (the paper's part),
@@ -49,7 +51,7 @@ pub struct Distilled {
     advised: bool,
     mean: Vec<f32>,
     std: Vec<f32>,
-    layers: Vec<Dense>,
+    net: ChooserNet,
     pub threshold: f32,
     /// The network that decides where this one keeps shield's movement, if any.
     pub fallback: Option<Box<Distilled>>,
@@ -62,9 +64,8 @@ pub struct Distilled {
 /// The network's shape, not its 80,000 weights (a `World` that holds one is `Debug`).
 impl std::fmt::Debug for Distilled {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let widths: Vec<usize> = self.layers.iter().map(Dense::outputs).collect();
         f.debug_struct("Distilled")
-            .field("layers", &widths)
+            .field("layers", &self.net.widths())
             .field("threshold", &self.threshold)
             .field("fallback", &self.fallback)
             .finish()
@@ -86,34 +87,17 @@ impl Distilled {
         };
         let mean = floats(&file, "mean", &[obs_dim]).with_context(other_size)?.into_owned();
         let std = floats(&file, "std", &[obs_dim]).with_context(other_size)?.into_owned();
-        let mut layers = Vec::new();
-        let mut inputs = obs_dim;
-        // Layers l0, l1, … for as long as the file has them; a layer that is there but wrong is
-        // an error, not the end of the network.
-        while let Ok(weight) = file.tensor(&format!("l{}.weight", layers.len())) {
-            let (name, outputs) =
-                (format!("l{}", layers.len()), weight.shape().first().copied().unwrap_or(0));
-            let layer = || format!("{}: layer {name}", path.display());
-            let read = |key: String, shape: &[usize]| -> anyhow::Result<Vec<f32>> {
-                Ok(floats(&file, &key, shape).with_context(layer)?.into_owned())
-            };
-            let bias = read(format!("{name}.bias"), &[outputs])?;
-            let weight = read(format!("{name}.weight"), &[outputs, inputs])?;
-            inputs = outputs;
-            layers.push(Dense::new(weight, bias));
-        }
-        anyhow::ensure!(
-            inputs == 1 + CANDIDATES.len(),
-            "{}: {inputs} outputs, expected {}",
-            path.display(),
-            1 + CANDIDATES.len()
-        );
+        let crowd = CrowdLayout {
+            at: crate::world::observe::crowd_at(scenario.bodyguards),
+            count: scenario.observation.nearest_bystanders,
+        };
+        let net = ChooserNet::read(&file, path, obs_dim, crowd, 1 + CANDIDATES.len())?;
         Ok(Distilled {
             paper_len,
             advised,
             mean,
             std,
-            layers,
+            net,
             threshold,
             fallback: None,
             decisions: 0,
@@ -152,17 +136,14 @@ impl Distilled {
         shields: &[[f32; 2]],
         scratch: &'s mut Scratch,
     ) -> &'s [Option<usize>] {
-        let Scratch { input: x, output, chosen, fallback, .. } = scratch;
+        let Scratch { input: x, output, chosen, crowd, fallback, .. } = scratch;
         x.clear();
         for (obs, shield) in observations.chunks_exact(obs_dim).zip(shields) {
             let advice: &[f32] = if self.advised { shield } else { &[] };
             let read = obs[..self.paper_len].iter().chain(advice);
             x.extend(read.zip(&self.mean).zip(&self.std).map(|((o, m), s)| (o - m) / s));
         }
-        for (i, layer) in self.layers.iter().enumerate() {
-            layer.apply(x, i + 1 < self.layers.len(), output);
-            std::mem::swap(x, output);
-        }
+        self.net.forward(x, output, crowd);
         chosen.clear();
         chosen.extend(x.chunks_exact(1 + CANDIDATES.len()).map(|logits| {
             let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);

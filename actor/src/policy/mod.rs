@@ -3,6 +3,7 @@
 //! the chooser distilled from the planner (`distilled`).
 
 pub mod advice;
+mod chooser_net;
 mod dense;
 pub mod distilled;
 pub mod frame;
@@ -175,9 +176,8 @@ fn parse_network(text: &str) -> Result<(PathBuf, f32), String> {
         return Err(format!("distilled:{text}: the threshold must be in [0, 1), not {threshold}"));
     }
     if !std::path::Path::new(net).is_file() {
-        return Err(format!(
-            "distilled:{text}: no network file {net:?} (planner_distil.py --out writes one)"
-        ));
+        let hint = proto::config::missing_network_hint(net);
+        return Err(format!("distilled:{text}: no network file {net:?} ({hint})"));
     }
     Ok((net.into(), threshold))
 }

@@ -23,7 +23,12 @@ pub const OWN_MINUS_VIP: usize = 2;
 pub const GOAL_MINUS_VIP: usize = 6;
 
 pub fn obs_dim(guards: usize, nearest: usize, dim_c: usize) -> usize {
-    8 + 2 * (guards - 1) + 4 * nearest + dim_c * (guards - 1)
+    crowd_at(guards) + 4 * nearest + dim_c * (guards - 1)
+}
+
+/// Where the observed bystanders start, in a team of `guards`.
+pub fn crowd_at(guards: usize) -> usize {
+    8 + 2 * (guards - 1)
 }
 
 /// The bystanders in order of distance to the VIP, kept from step to step: the crowd moves
