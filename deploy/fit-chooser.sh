@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # Remakes the advice choosers configs/mall.toml plays (docs/results/notes.md, hypotheses 23, 40,
-# 42, 43 and 44): 180,000 episodes of the planner's decisions in shield's states (60,000 of seed
-# 100,000 and 120,000 of seed 300,000, dumped side by side), the first four fifths of each
+# 42, 43, 44 and 46): 180,000 episodes of the planner's decisions in shield's states (60,000 of
+# seed 100,000 and 120,000 of seed 300,000, dumped side by side), the first four fifths of each
 # (144,000) fitted under the square's eight symmetries twice: as a classifier over "keep
-# shield's movement" and the planner's nine candidates (configs/shield-chooser.safetensors),
-# and as a regression of each candidate's gain (configs/shield-gain-chooser.safetensors), which
-# decides where the classifier keeps shield's. About 15 minutes of the dumps, 8 of the first fit
-# and 21 of the second on this 2-core machine (on the one thread the committed file was fitted
-# with: libtorch's sums depend on the thread count); the dumps are 3.6 GB and the fits, one after
-# the other, need 15 and 18 GB of memory. Then choose the thresholds on validation episodes with the
-# commands printed at the end (hypotheses 42 and 44 chose 0.7 and 0.98, the config's).
+# shield's movement" and the planner's nine candidates that reads the crowd as a set
+# (configs/shield-chooser.safetensors, hypothesis 46), and as a regression of each candidate's
+# gain by the flat network (configs/shield-gain-chooser.safetensors), which decides where the
+# classifier keeps shield's. About 15 minutes of the dumps, 22 of the first fit and 21 of the
+# second on this 2-core machine, each on the one thread its committed file was fitted with
+# (libtorch's sums depend on the thread count); the dumps are 3.6 GB and the fits, one after
+# the other, need 14 and 18 GB of memory. Then choose the thresholds on validation episodes with
+# the commands printed at the end (hypotheses 44 and 46 chose 0.7 and 0.98, the config's).
 #   ./deploy/fit-chooser.sh [CLASSIFIER [REGRESSION]]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,10 +32,10 @@ wait "$first"
 PYTHON="$LIBTORCH/../../../../bin/python"
 DUMPED=("$DUMPS/a/planner.safetensors" "$DUMPS/b/planner.safetensors")
 # Both are fitted before either replaces its file, so a failed second fit leaves the pair as it was.
-"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --out "$OUT.new" --threads 2
+"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --sets --out "$OUT.new" --threads 1
 "$PYTHON" learner/analysis/planner_regress.py "${DUMPED[@]}" --out "$GAINS.new" --threads 1
 mv "$OUT.new" "$OUT"
 mv "$GAINS.new" "$GAINS"
 echo "fit-chooser: wrote $OUT and $GAINS; choose their thresholds and score them with:" \
-    "learner distil-eval --net $OUT --threshold 0.6,0.7,0.8 --episodes 10000, then" \
+    "learner distil-eval --net $OUT --threshold 0.5,0.6,0.7,0.8 --episodes 10000, then" \
     "learner distil-eval --after $OUT@T --net $GAINS --threshold 0.9,0.95,0.98,0.99 --episodes 10000"
