@@ -61,7 +61,7 @@ pub struct Distilled {
     scratch: Scratch,
 }
 
-/// The network's shape, not its 80,000 weights (a `World` that holds one is `Debug`).
+/// The network's shape, not its tens of thousands of weights (a `World` that holds one is `Debug`).
 impl std::fmt::Debug for Distilled {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Distilled")
