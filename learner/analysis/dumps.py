@@ -74,7 +74,7 @@ class SetChooser(torch.nn.Module):
     The same network for every bystander learns what one at a given place means once, where
     the flat network learns it for each of the K slots of the sorted crowd.
 
-    actor/src/policy/distilled.rs plays it from the tensors `set_tensors` names: phi0, phi1
+    actor/src/policy/chooser_net.rs plays it from the tensors `set_tensors` names: phi0, phi1
     ([bystander, context] in), rho0 ([context, sum, max] in), rho1."""
 
     def __init__(self, obs_dim, phi_hidden, hidden, outputs):
@@ -92,6 +92,14 @@ class SetChooser(torch.nn.Module):
         pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
         return self.rho1(self.rho0(pooled).relu())
 
+    @classmethod
+    def from_tensors(cls, tensors):
+        """The network whose tensors `set_tensors` wrote (e.g. read back by `load`)."""
+        phi_hidden, hidden, outputs = (tensors[f'{name}.weight'].shape[0] for name in ('phi0', 'rho0', 'rho1'))
+        net = cls(tensors['mean'].shape[0], phi_hidden, hidden, outputs)
+        net.load_state_dict({k: v for k, v in tensors.items() if k not in ('mean', 'std')})
+        return net
+
     def set_tensors(self):
         return {f'{name}.{part}': getattr(getattr(self, name), part).detach()
                 for name in ('phi0', 'phi1', 'rho0', 'rho1') for part in ('weight', 'bias')}
@@ -103,8 +111,8 @@ def crowd_shared_standardisation(x):
     of the sorted crowd it sits in."""
     mean, std = x.mean(0), x.std(0)
     k = bystander_count(x.shape[1])
-    crowd = x[:, BYSTANDERS_AT:BYSTANDERS_AT + BYSTANDER_LEN * k].reshape(-1, BYSTANDER_LEN)
     end = BYSTANDERS_AT + BYSTANDER_LEN * k
+    crowd = x[:, BYSTANDERS_AT:end].reshape(-1, BYSTANDER_LEN)
     mean[BYSTANDERS_AT:end] = crowd.mean(0).repeat(k)
     std[BYSTANDERS_AT:end] = crowd.std(0).repeat(k)
     return mean, std + 1e-6
@@ -150,7 +158,7 @@ def transformed(obs, g):
     The observation is relative and unrotated (actor/src/world/observe.rs), so a symmetry
     moves every vector in it and leaves the utterances be. Layout: 3 bodyguards, 4 symbols,
     shield's advice last, K bystanders."""
-    k = (obs.shape[1] - 8 - 4 - 8 - 2) // 4
+    k = bystander_count(obs.shape[1])
     vectors = [0, 2, 4, 6, 8, 10] + [12 + 2 * i for i in range(2 * k)] + [obs.shape[1] - 2]
     x = obs.clone()
     for c in vectors:
@@ -260,13 +268,8 @@ def chooser_logits(net, obs):
     """The logits of a network planner_distil.py wrote (a dict of its tensors) on `obs`."""
     x = (obs - net['mean']) / net['std']
     if 'phi0.weight' in net:
-        context, crowd = context_and_crowd(x)
-        each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
-        for name in ('phi0', 'phi1'):
-            each = (each @ net[f'{name}.weight'].T + net[f'{name}.bias']).clamp_min(0)
-        pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
-        hidden = (pooled @ net['rho0.weight'].T + net['rho0.bias']).clamp_min(0)
-        return hidden @ net['rho1.weight'].T + net['rho1.bias']
+        with torch.no_grad():
+            return SetChooser.from_tensors(net)(x)
     # l0, l1, … in the order the Rust loader reads them (by number: 'l10' after 'l9').
     layers = sorted({k.split('.')[0] for k in net if k.startswith('l')}, key=lambda name: int(name[1:]))
     for i, name in enumerate(layers):
