@@ -7,7 +7,7 @@
 //! The context is everything in the row but the bystanders (own state, the VIP, teammates,
 //! utterances, and shield's advice); a bystander is its position minus own and its velocity.
 
-use super::dense::Dense;
+use super::dense::{Columns, Dense};
 use crate::tensor_file::floats;
 use anyhow::Context as _;
 use safetensors::SafeTensors;
@@ -18,7 +18,7 @@ const BYSTANDER_LEN: usize = 4;
 
 pub(crate) enum ChooserNet {
     Flat(Vec<Dense>),
-    Crowd(Crowd),
+    Crowd(Box<Crowd>),
 }
 
 /// Where a row's bystanders are: `count` of them from `at`.
@@ -30,13 +30,21 @@ pub(crate) struct CrowdLayout {
 
 pub(crate) struct Crowd {
     layout: CrowdLayout,
-    phi: [Dense; 2],
+    /// φ's first layer, split by what it reads: its context part is the same for every
+    /// bystander of a row, so it is computed once a row, and only the bystander's four values'
+    /// columns once a bystander. Computed once a bystander, the context was a quarter of φ's
+    /// arithmetic; split, the pair plays 14% more env steps/s (`actor bench`).
+    phi0_bystander: Columns,
+    phi0_context: Dense,
+    phi1: Dense,
     rho: [Dense; 2],
 }
 
 /// A set network's intermediate rows, kept between calls.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct CrowdScratch {
+    context: Vec<f32>,
+    bystanders: Vec<f32>,
     each: Vec<f32>,
     hidden: Vec<f32>,
 }
@@ -72,7 +80,14 @@ impl ChooserNet {
             let phi1 = layer("phi1", phi0.outputs())?;
             let rho0 = layer("rho0", context + 2 * phi1.outputs())?;
             let rho1 = layer("rho1", rho0.outputs())?;
-            ChooserNet::Crowd(Crowd { layout: crowd, phi: [phi0, phi1], rho: [rho0, rho1] })
+            let (phi0_bystander, phi0_context) = phi0.split_first_inputs(BYSTANDER_LEN);
+            ChooserNet::Crowd(Box::new(Crowd {
+                layout: crowd,
+                phi0_bystander,
+                phi0_context,
+                phi1,
+                rho: [rho0, rho1],
+            }))
         } else {
             // Layers l0, l1, … for as long as the file has them; a layer that is there but
             // wrong is an error, not the end of the network.
@@ -99,7 +114,9 @@ impl ChooserNet {
     pub fn widths(&self) -> Vec<usize> {
         match self {
             ChooserNet::Flat(layers) => layers.iter().map(Dense::outputs).collect(),
-            ChooserNet::Crowd(crowd) => crowd.phi.iter().chain(&crowd.rho).map(Dense::outputs).collect(),
+            ChooserNet::Crowd(crowd) => {
+                [&crowd.phi0_context, &crowd.phi1].into_iter().chain(&crowd.rho).map(Dense::outputs).collect()
+            }
         }
     }
 
@@ -122,23 +139,31 @@ impl Crowd {
     fn forward(&self, x: &mut Vec<f32>, output: &mut Vec<f32>, scratch: &mut CrowdScratch) {
         let CrowdLayout { at, count } = self.layout;
         let end = at + BYSTANDER_LEN * count;
-        let row_len = self.phi[0].inputs() - BYSTANDER_LEN + BYSTANDER_LEN * count;
-        let CrowdScratch { each, hidden } = scratch;
-        each.clear();
+        let row_len = self.phi0_context.inputs() + BYSTANDER_LEN * count;
+        let width = self.phi1.outputs();
+        let CrowdScratch { context, bystanders, each, hidden } = scratch;
+        context.clear();
+        bystanders.clear();
         for row in x.chunks_exact(row_len) {
-            for bystander in row[at..end].chunks_exact(BYSTANDER_LEN) {
-                each.extend_from_slice(bystander);
-                each.extend_from_slice(&row[..at]);
-                each.extend_from_slice(&row[end..]);
+            context.extend_from_slice(&row[..at]);
+            context.extend_from_slice(&row[end..]);
+            bystanders.extend_from_slice(&row[at..end]);
+        }
+        // φ0 of the context, once a row, copied to each of the row's bystanders, which then
+        // add their own part.
+        self.phi0_context.apply(context, false, hidden);
+        each.clear();
+        for one in hidden.chunks_exact(self.phi0_context.outputs()) {
+            for _ in 0..count {
+                each.extend_from_slice(one);
             }
         }
-        self.phi[0].apply(each, true, hidden);
-        self.phi[1].apply(hidden, true, each);
-        let width = self.phi[1].outputs();
+        self.phi0_bystander.add_to(bystanders, each, true);
+        self.phi1.apply(each, true, hidden);
         output.clear();
-        for (row, crowd) in x.chunks_exact(row_len).zip(each.chunks_exact(width * count)) {
-            output.extend_from_slice(&row[..at]);
-            output.extend_from_slice(&row[end..]);
+        let context_len = self.phi0_context.inputs();
+        for (context, crowd) in context.chunks_exact(context_len).zip(hidden.chunks_exact(width * count)) {
+            output.extend_from_slice(context);
             let start = output.len();
             output.resize(start + 2 * width, 0.0);
             let (sum, max) = output[start..].split_at_mut(width);

@@ -58,6 +58,58 @@ impl Dense {
     }
 }
 
+/// The first few inputs' columns of a dense layer, split off so that the rest of the layer can
+/// be computed once for many rows that share it (the set chooser's φ: each bystander's four
+/// values beside its row's context, `chooser_net`). Stored input-major, so that one input value
+/// scales a whole run of outputs, the vector direction when the inputs are this few.
+pub(crate) struct Columns {
+    by_input: Vec<f32>,
+    outputs: usize,
+}
+
+impl Dense {
+    /// This layer as the columns of its first `first` inputs, and a layer of the others that
+    /// keeps the bias.
+    pub fn split_first_inputs(self, first: usize) -> (Columns, Dense) {
+        let (outputs, inputs) = (self.outputs(), self.inputs());
+        assert!(first < inputs, "{first} inputs split off a layer of {inputs}");
+        let mut by_input = vec![0.0; first * outputs];
+        let mut rest = Vec::with_capacity((inputs - first) * outputs);
+        for (o, row) in self.weight.chunks_exact(inputs).enumerate() {
+            for (i, &w) in row[..first].iter().enumerate() {
+                by_input[i * outputs + o] = w;
+            }
+            rest.extend_from_slice(&row[first..]);
+        }
+        (Columns { by_input, outputs }, Dense { weight: rest, bias: self.bias })
+    }
+}
+
+impl Columns {
+    pub fn inputs(&self) -> usize {
+        self.by_input.len() / self.outputs
+    }
+
+    /// The whole layer's outputs into `out`, which holds the split-off layer's outputs for each
+    /// row of `x` (`rows × inputs`) and gets the columns' products added, in input order, then
+    /// the ReLU if `relu`.
+    pub fn add_to(&self, x: &[f32], out: &mut [f32], relu: bool) {
+        debug_assert_eq!(x.len() / self.inputs() * self.outputs, out.len());
+        crate::subnormals::flushed(|| {
+            for (x, y) in x.chunks_exact(self.inputs()).zip(out.chunks_exact_mut(self.outputs)) {
+                for (&v, column) in x.iter().zip(self.by_input.chunks_exact(self.outputs)) {
+                    for (y, &w) in y.iter_mut().zip(column) {
+                        *y += w * v;
+                    }
+                }
+                for y in y.iter_mut() {
+                    *y = finish(*y, relu);
+                }
+            }
+        })
+    }
+}
+
 /// One row and one output at a time: the order every kernel keeps, and the kernel where there
 /// is no faster one.
 fn apply_portable(layer: &Dense, input: &[f32], relu: bool, out: &mut [f32]) {
@@ -190,6 +242,28 @@ mod tests {
     fn random(n: usize, seed: u64) -> Vec<f32> {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
         (0..n).map(|_| rng.random_range(-1.0f32..1.0) * 10f32.powi(rng.random_range(-3..2))).collect()
+    }
+
+    #[test]
+    fn a_layer_split_by_its_inputs_computes_the_whole_layer() {
+        let (outputs, inputs, first, rows) = (64, 26, 4, 5);
+        let layer = Dense::new(random(outputs * inputs, 4), random(outputs, 5));
+        let input = random(rows * inputs, 6);
+        for relu in [false, true] {
+            let mut whole = Vec::new();
+            layer.apply(&input, relu, &mut whole);
+            let (columns, rest) =
+                Dense::new(layer.weight.clone(), layer.bias.clone()).split_first_inputs(first);
+            let (firsts, others): (Vec<_>, Vec<_>) =
+                input.chunks_exact(inputs).map(|row| row.split_at(first)).unzip();
+            let mut split = Vec::new();
+            rest.apply(&others.concat(), false, &mut split);
+            columns.add_to(&firsts.concat(), &mut split, relu);
+            for (a, b) in split.iter().zip(&whole) {
+                // The sums run in another order, so the last bits may differ.
+                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{a} against {b}");
+            }
+        }
     }
 
     #[test]
