@@ -5,7 +5,8 @@
 //! running sums over the input and then the eight added up, whichever kernel runs it: the
 //! batched and the AVX2 kernels only do several outputs at once, so a team's decisions, and
 //! every figure measured with them, do not depend on the machine or on how many rows share a
-//! call.
+//! call. `Columns` adds its few inputs' products in input order, in plain arithmetic that the
+//! compiler may vectorise across outputs but never reorders or fuses, so it keeps that too.
 
 /// Lanes of running sums per output: a single sum is a chain of dependent additions that the
 /// compiler may not reorder into vector lanes.
