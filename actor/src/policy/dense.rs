@@ -40,6 +40,22 @@ impl Dense {
         self.weight.len() / self.bias.len()
     }
 
+    /// This layer as the columns of its first `first` inputs, and a layer of the others that
+    /// keeps the bias.
+    pub fn split_first_inputs(self, first: usize) -> (Columns, Dense) {
+        let (outputs, inputs) = (self.outputs(), self.inputs());
+        assert!(first < inputs, "{first} inputs split off a layer of {inputs}");
+        let mut by_input = vec![0.0; first * outputs];
+        let mut rest = Vec::with_capacity((inputs - first) * outputs);
+        for (o, row) in self.weight.chunks_exact(inputs).enumerate() {
+            for (i, &w) in row[..first].iter().enumerate() {
+                by_input[i * outputs + o] = w;
+            }
+            rest.extend_from_slice(&row[first..]);
+        }
+        (Columns { by_input, outputs }, Dense { weight: rest, bias: self.bias })
+    }
+
     /// The layer's outputs for each of the rows of `input` (`rows × inputs`), into `out`
     /// (`rows × outputs`, resized), through a ReLU if `relu`.
     pub fn apply(&self, input: &[f32], relu: bool, out: &mut Vec<f32>) {
@@ -66,24 +82,6 @@ impl Dense {
 pub(crate) struct Columns {
     by_input: Vec<f32>,
     outputs: usize,
-}
-
-impl Dense {
-    /// This layer as the columns of its first `first` inputs, and a layer of the others that
-    /// keeps the bias.
-    pub fn split_first_inputs(self, first: usize) -> (Columns, Dense) {
-        let (outputs, inputs) = (self.outputs(), self.inputs());
-        assert!(first < inputs, "{first} inputs split off a layer of {inputs}");
-        let mut by_input = vec![0.0; first * outputs];
-        let mut rest = Vec::with_capacity((inputs - first) * outputs);
-        for (o, row) in self.weight.chunks_exact(inputs).enumerate() {
-            for (i, &w) in row[..first].iter().enumerate() {
-                by_input[i * outputs + o] = w;
-            }
-            rest.extend_from_slice(&row[first..]);
-        }
-        (Columns { by_input, outputs }, Dense { weight: rest, bias: self.bias })
-    }
 }
 
 impl Columns {
