@@ -1,16 +1,17 @@
 #!/usr/bin/env bash
 # Remakes the advice choosers configs/mall.toml plays (docs/results/notes.md, hypotheses 23, 40,
-# 42, 43, 44 and 46): 180,000 episodes of the planner's decisions in shield's states (60,000 of
+# 42, 43, 44, 46 and 49): 180,000 episodes of the planner's decisions in shield's states (60,000 of
 # seed 100,000 and 120,000 of seed 300,000, dumped side by side), the first four fifths of each
 # (144,000) fitted under the square's eight symmetries twice: as a classifier over "keep
-# shield's movement" and the planner's nine candidates that reads the crowd as a set
-# (configs/shield-chooser.safetensors, hypothesis 46), and as a regression of each candidate's
-# gain by the flat network (configs/shield-gain-chooser.safetensors), which decides where the
-# classifier keeps shield's. About 15 minutes of the dumps, 22 of the first fit and 21 of the
-# second on this 2-core machine, each on the one thread its committed file was fitted with
-# (libtorch's sums depend on the thread count); the dumps are 3.6 GB and the fits, one after
-# the other, need 14 and 18 GB of memory. Then choose the thresholds on validation episodes with
-# the commands printed at the end (hypotheses 44 and 46 chose 0.7 and 0.98, the config's).
+# shield's movement" and the planner's nine candidates that reads the crowd as a set whose
+# bystanders attend to one another (configs/shield-chooser.safetensors, hypotheses 46 and 49),
+# and as a regression of each candidate's gain by the flat network
+# (configs/shield-gain-chooser.safetensors), which decides where the classifier keeps shield's.
+# About 15 minutes of the dumps, 49 of the first fit and 21 of the second on this 2-core
+# machine, each on the one thread its committed file was fitted with (libtorch's sums depend on
+# the thread count); the dumps are 3.6 GB and the fits, one after the other, need 14 and 18 GB
+# of memory. Then choose the thresholds on validation episodes with the commands printed at the
+# end (hypothesis 49 chose 0.6 and 0.98, the config's).
 #   ./deploy/fit-chooser.sh [CLASSIFIER [REGRESSION]]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,7 +33,7 @@ wait "$first"
 PYTHON="$LIBTORCH/../../../../bin/python"
 DUMPED=("$DUMPS/a/planner.safetensors" "$DUMPS/b/planner.safetensors")
 # Both are fitted before either replaces its file, so a failed second fit leaves the pair as it was.
-"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --sets --out "$OUT.new" --threads 1
+"$PYTHON" learner/analysis/planner_distil.py "${DUMPED[@]}" --sets --attention --out "$OUT.new" --threads 1
 "$PYTHON" learner/analysis/planner_regress.py "${DUMPED[@]}" --out "$GAINS.new" --threads 1
 mv "$OUT.new" "$OUT"
 mv "$GAINS.new" "$GAINS"

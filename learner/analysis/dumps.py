@@ -105,6 +105,42 @@ class SetChooser(torch.nn.Module):
                 for name in ('phi0', 'phi1', 'rho0', 'rho1') for part in ('weight', 'bias')}
 
 
+class AttentionChooser(SetChooser):
+    """A set chooser whose bystanders see one another (hypothesis 49): after φ's first layer,
+    each bystander attends over the row's bystanders (scaled dot-product scores of `att_q`
+    and `att_k`, one head) and φ's second layer reads its own units beside the attended mean
+    of everyone's. Sum and max pooling alone let `rho` see the crowd only after each
+    bystander was read on its own; with attention, "this one is behind that one" can shape
+    what each bystander contributes."""
+
+    def __init__(self, obs_dim, phi_hidden, hidden, outputs, key_len=32):
+        super().__init__(obs_dim, phi_hidden, hidden, outputs)
+        self.att_q = torch.nn.Linear(phi_hidden, key_len)
+        self.att_k = torch.nn.Linear(phi_hidden, key_len)
+        self.phi1 = torch.nn.Linear(2 * phi_hidden, phi_hidden)
+
+    def forward(self, x):
+        context, crowd = context_and_crowd(x)
+        each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
+        each = self.phi0(each).relu()
+        scores = self.att_q(each) @ self.att_k(each).transpose(1, 2) / math.sqrt(self.att_q.out_features)
+        attended = scores.softmax(2) @ each
+        each = self.phi1(torch.cat([each, attended], 2)).relu()
+        pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
+        return self.rho1(self.rho0(pooled).relu())
+
+    @classmethod
+    def from_tensors(cls, tensors):
+        phi_hidden, hidden, outputs = (tensors[f'{name}.weight'].shape[0] for name in ('phi0', 'rho0', 'rho1'))
+        net = cls(tensors['mean'].shape[0], phi_hidden, hidden, outputs, tensors['att_q.weight'].shape[0])
+        net.load_state_dict({k: v for k, v in tensors.items() if k not in ('mean', 'std')})
+        return net
+
+    def set_tensors(self):
+        return {f'{name}.{part}': getattr(getattr(self, name), part).detach()
+                for name in ('phi0', 'att_q', 'att_k', 'phi1', 'rho0', 'rho1') for part in ('weight', 'bias')}
+
+
 def crowd_shared_standardisation(x):
     """Per-feature mean and spread of `x`, with each bystander feature's pooled over the K
     slots: a set network's `phi` must see a bystander at a given place the same whichever slot
@@ -269,7 +305,7 @@ def chooser_logits(net, obs):
     x = (obs - net['mean']) / net['std']
     if 'phi0.weight' in net:
         with torch.no_grad():
-            return SetChooser.from_tensors(net)(x)
+            return (AttentionChooser if 'att_q.weight' in net else SetChooser).from_tensors(net)(x)
     # l0, l1, … in the order the Rust loader reads them (by number: 'l10' after 'l9').
     layers = sorted({k.split('.')[0] for k in net if k.startswith('l')}, key=lambda name: int(name[1:]))
     for i, name in enumerate(layers):

@@ -13,8 +13,10 @@ Writes NET.safetensors for `learner distil-eval --net NET.safetensors`, which pl
 network in closed loop: the observation is standardised by `mean` and `std`, then
 `l0`, ReLU, `l1`, ReLU, `l2` give the logits (index 0: shield's movement, then
 planner.rs's CANDIDATES in order). With `--sets` the network reads the crowd as a set
-(dumps.SetChooser: each bystander through one shared network, summed and maxed; hypothesis 46,
-the classifier configs/mall.toml plays), and every bystander slot shares one standardisation.
+(dumps.SetChooser: each bystander through one shared network, summed and maxed; hypothesis 46),
+and every bystander slot shares one standardisation; `--sets --attention` lets the bystanders
+attend to one another between that network's layers (dumps.AttentionChooser, hypothesis 49, the
+classifier configs/mall.toml plays).
 
     ~/.cache/bodyguard/torch-*/bin/python learner/analysis/planner_distil.py D/planner.safetensors [MORE] --out NET.safetensors
 """
@@ -23,7 +25,7 @@ import math
 
 import torch
 
-from dumps import (CANDIDATES, SetChooser, chooser_tensors, crowd_shared_standardisation, fit_arguments, mlp,
+from dumps import (CANDIDATES, AttentionChooser, SetChooser, chooser_tensors, crowd_shared_standardisation, fit_arguments, mlp,
                    parse_fit_arguments, planner_states, report_choices, save, symmetric, train)
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
@@ -34,6 +36,9 @@ parser.add_argument('--gain-weighted', action='store_true',
                          "such gain (hypothesis 42: does the fit gain from knowing how much a decision is worth?)")
 parser.add_argument('--sets', action='store_true',
                     help="read the crowd as a set (dumps.SetChooser, hypothesis 46) instead of the flat network")
+parser.add_argument('--attention', action='store_true',
+                    help="with --sets: bystanders attend over one another before φ's second layer "
+                         "(dumps.AttentionChooser, hypothesis 49)")
 parser.add_argument('--phi-hidden', type=int, default=64, help="with --sets: the units of each bystander's network")
 args = parse_fit_arguments(parser)
 
@@ -56,7 +61,11 @@ x.sub_(mean).div_(std)
 print(f"{len(obs)} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
-if args.sets:
+if args.attention and not args.sets:
+    parser.error('--attention needs --sets')
+if args.attention:
+    net = AttentionChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES))
+elif args.sets:
     net = SetChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES))
 else:
     net = mlp(x.shape[1], args.hidden, 1 + len(CANDIDATES))

@@ -2,7 +2,10 @@
 //! fits: flat (`l0`, `l1`, … with ReLU between, over the whole standardised row), or reading the
 //! crowd as a set (`--sets`, `dumps.SetChooser`, docs/results/notes.md hypothesis 46): one
 //! network `phi0`, `phi1` sees each observed bystander beside the row's context, its outputs are
-//! summed and maxed over the bystanders, and `rho0`, `rho1` read the context with both.
+//! summed and maxed over the bystanders, and `rho0`, `rho1` read the context with both. A set
+//! network fitted with `--attention` (`dumps.AttentionChooser`, hypothesis 49) also has `att_q`
+//! and `att_k`: between φ's layers each bystander attends over its row's bystanders, and `phi1`
+//! reads its own units beside the attended mean.
 //!
 //! The context is everything in the row but the bystanders (own state, the VIP, teammates,
 //! utterances, and shield's advice); a bystander is its position minus own and its velocity.
@@ -36,8 +39,19 @@ pub(crate) struct Crowd {
     /// arithmetic; split, the pair plays 14% more env steps/s (`actor bench`).
     phi0_bystander: Columns,
     phi0_context: Dense,
+    /// Present where the fit had `--attention`; φ1 then reads each bystander's units beside
+    /// what it attended to.
+    attention: Option<Attention>,
     phi1: Dense,
     rho: [Dense; 2],
+}
+
+/// The bystanders of a row attending over one another between φ's layers
+/// (`dumps.AttentionChooser`, docs/results/notes.md hypothesis 49): one head of scaled
+/// dot-product scores, softmaxed over the row's bystanders, weighing their φ0 units.
+struct Attention {
+    query: Dense,
+    key: Dense,
 }
 
 /// A set network's intermediate rows, kept between calls.
@@ -47,6 +61,10 @@ pub(crate) struct CrowdScratch {
     bystanders: Vec<f32>,
     each: Vec<f32>,
     hidden: Vec<f32>,
+    queries: Vec<f32>,
+    keys: Vec<f32>,
+    weights: Vec<f32>,
+    mixed: Vec<f32>,
 }
 
 impl ChooserNet {
@@ -77,7 +95,21 @@ impl ChooserNet {
             anyhow::ensure!(crowd.count > 0, no_crowd());
             let context = inputs.checked_sub(BYSTANDER_LEN * crowd.count).with_context(no_crowd)?;
             let phi0 = layer("phi0", BYSTANDER_LEN + context)?;
-            let phi1 = layer("phi1", phi0.outputs())?;
+            let attention = if file.tensor("att_q.weight").is_ok() {
+                let (query, key) = (layer("att_q", phi0.outputs())?, layer("att_k", phi0.outputs())?);
+                anyhow::ensure!(
+                    query.outputs() == key.outputs(),
+                    "{}: att_q gives {} values and att_k {}; scores need the same",
+                    path.display(),
+                    query.outputs(),
+                    key.outputs()
+                );
+                Some(Attention { query, key })
+            } else {
+                None
+            };
+            let phi1_inputs = if attention.is_some() { 2 * phi0.outputs() } else { phi0.outputs() };
+            let phi1 = layer("phi1", phi1_inputs)?;
             let rho0 = layer("rho0", context + 2 * phi1.outputs())?;
             let rho1 = layer("rho1", rho0.outputs())?;
             let (phi0_bystander, phi0_context) = phi0.split_first_inputs(BYSTANDER_LEN);
@@ -85,6 +117,7 @@ impl ChooserNet {
                 layout: crowd,
                 phi0_bystander,
                 phi0_context,
+                attention,
                 phi1,
                 rho: [rho0, rho1],
             }))
@@ -141,7 +174,7 @@ impl Crowd {
         let end = at + BYSTANDER_LEN * count;
         let row_len = self.phi0_context.inputs() + BYSTANDER_LEN * count;
         let width = self.phi1.outputs();
-        let CrowdScratch { context, bystanders, each, hidden } = scratch;
+        let CrowdScratch { context, bystanders, each, hidden, queries, keys, weights, mixed } = scratch;
         context.clear();
         bystanders.clear();
         for row in x.chunks_exact(row_len) {
@@ -159,7 +192,13 @@ impl Crowd {
             }
         }
         self.phi0_bystander.add_to(bystanders, each, true);
-        self.phi1.apply(each, true, hidden);
+        match &self.attention {
+            Some(attention) => {
+                attention.mix(each, count, [queries, keys, weights], mixed);
+                self.phi1.apply(mixed, true, hidden);
+            }
+            None => self.phi1.apply(each, true, hidden),
+        }
         output.clear();
         let context_len = self.phi0_context.inputs();
         for (context, crowd) in context.chunks_exact(context_len).zip(hidden.chunks_exact(width * count)) {
@@ -181,6 +220,51 @@ impl Crowd {
     }
 }
 
+impl Attention {
+    /// Each bystander's units in `each` (`count` bystanders a row) followed by the mean of its
+    /// row's bystanders' units weighted by the softmax of its scores, into `mixed`.
+    fn mix(
+        &self,
+        each: &[f32],
+        count: usize,
+        [queries, keys, weights]: [&mut Vec<f32>; 3],
+        mixed: &mut Vec<f32>,
+    ) {
+        let (width, key_len) = (self.query.inputs(), self.query.outputs());
+        self.query.apply(each, false, queries);
+        self.key.apply(each, false, keys);
+        let scale = (key_len as f32).sqrt();
+        mixed.clear();
+        crate::subnormals::flushed(|| {
+            let rows = each.chunks_exact(width * count).zip(queries.chunks_exact(key_len * count));
+            for ((row, row_queries), row_keys) in rows.zip(keys.chunks_exact(key_len * count)) {
+                for (own, query) in row.chunks_exact(width).zip(row_queries.chunks_exact(key_len)) {
+                    weights.clear();
+                    weights.extend(
+                        row_keys
+                            .chunks_exact(key_len)
+                            .map(|key| query.iter().zip(key).map(|(q, k)| q * k).sum::<f32>() / scale),
+                    );
+                    // The softmax's exp is the platform's, as the leave probability's is
+                    // (`distilled`); the sums keep one order.
+                    let top = weights.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    weights.iter_mut().for_each(|w| *w = (*w - top).exp());
+                    let total: f32 = weights.iter().sum();
+                    mixed.extend_from_slice(own);
+                    let start = mixed.len();
+                    mixed.resize(start + width, 0.0);
+                    for (&w, other) in weights.iter().zip(row.chunks_exact(width)) {
+                        let w = w / total;
+                        for (m, &v) in mixed[start..].iter_mut().zip(other) {
+                            *m += w * v;
+                        }
+                    }
+                }
+            }
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -194,6 +278,7 @@ mod tests {
     const PHI: usize = 6;
     const HIDDEN: usize = 7;
     const OUTPUTS: usize = 3;
+    const KEY: usize = 2;
 
     fn random(n: usize, rng: &mut impl Rng) -> Vec<f32> {
         (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
@@ -201,14 +286,21 @@ mod tests {
 
     /// A set network with random weights on a small layout: its tensors, by name.
     fn crowd_tensors(seed: u64) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
+        tensors(seed, &[("phi1", PHI, PHI)])
+    }
+
+    /// The same with its bystanders attending over one another.
+    fn attention_tensors(seed: u64) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
+        tensors(seed, &[("att_q", KEY, PHI), ("att_k", KEY, PHI), ("phi1", PHI, 2 * PHI)])
+    }
+
+    /// φ0, then the `middle` layers (name, outputs, inputs), then ρ, with random weights.
+    fn tensors(seed: u64, middle: &[(&str, usize, usize)]) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
         let mut columns = Vec::new();
-        for (name, outputs, inputs) in [
-            ("phi0", PHI, BYSTANDER_LEN + CONTEXT),
-            ("phi1", PHI, PHI),
-            ("rho0", HIDDEN, CONTEXT + 2 * PHI),
-            ("rho1", OUTPUTS, HIDDEN),
-        ] {
+        let first = [("phi0", PHI, BYSTANDER_LEN + CONTEXT)];
+        let last = [("rho0", HIDDEN, CONTEXT + 2 * PHI), ("rho1", OUTPUTS, HIDDEN)];
+        for &(name, outputs, inputs) in first.iter().chain(middle).chain(&last) {
             let weight: &'static str = format!("{name}.weight").leak();
             let bias: &'static str = format!("{name}.bias").leak();
             columns.push((weight, random(outputs * inputs, &mut rng), vec![outputs, inputs]));
@@ -233,9 +325,11 @@ mod tests {
         x
     }
 
-    /// `dumps.SetChooser.forward`, written out one row, bystander and unit at a time.
+    /// `dumps.SetChooser.forward`, or `AttentionChooser`'s where the tensors have `att_q`,
+    /// written out one row, bystander and unit at a time.
     fn by_hand(columns: &[(&str, Vec<f32>, Vec<usize>)], row: &[f32]) -> Vec<f32> {
         let tensor = |key: &str| &columns.iter().find(|(k, ..)| *k == key).unwrap().1;
+        let attends = columns.iter().any(|(k, ..)| *k == "att_q.weight");
         let layer = |name: &str, x: &[f32], relu: bool| -> Vec<f32> {
             let (w, b) = (tensor(&format!("{name}.weight")), tensor(&format!("{name}.bias")));
             (0..b.len())
@@ -251,10 +345,31 @@ mod tests {
         };
         let end = AT + BYSTANDER_LEN * COUNT;
         let context: Vec<f32> = row[..AT].iter().chain(&row[end..]).copied().collect();
+        let first: Vec<Vec<f32>> = row[AT..end]
+            .chunks_exact(BYSTANDER_LEN)
+            .map(|bystander| {
+                let input: Vec<f32> = bystander.iter().chain(&context).copied().collect();
+                layer("phi0", &input, true)
+            })
+            .collect();
         let (mut sum, mut max) = (vec![0.0; PHI], vec![f32::NEG_INFINITY; PHI]);
-        for bystander in row[AT..end].chunks_exact(BYSTANDER_LEN) {
-            let input: Vec<f32> = bystander.iter().chain(&context).copied().collect();
-            let each = layer("phi1", &layer("phi0", &input, true), true);
+        for own in &first {
+            let mut input = own.clone();
+            if attends {
+                let query = layer("att_q", own, false);
+                let scores: Vec<f32> = first
+                    .iter()
+                    .map(|other| {
+                        let key = layer("att_k", other, false);
+                        (0..KEY).map(|i| query[i] * key[i]).sum::<f32>() / (KEY as f32).sqrt()
+                    })
+                    .collect();
+                let total: f32 = scores.iter().map(|s| s.exp()).sum();
+                input.extend(
+                    (0..PHI).map(|u| (0..COUNT).map(|j| scores[j].exp() / total * first[j][u]).sum::<f32>()),
+                );
+            }
+            let each = layer("phi1", &input, true);
             for u in 0..PHI {
                 sum[u] += each[u];
                 max[u] = max[u].max(each[u]);
@@ -264,23 +379,46 @@ mod tests {
         layer("rho1", &layer("rho0", &pooled, true), false)
     }
 
-    #[test]
-    fn a_set_network_computes_what_its_fit_does() {
-        let columns = crowd_tensors(1);
-        let net = read(&columns, "same").unwrap();
+    fn assert_computes_what_its_fit_does(columns: &[(&str, Vec<f32>, Vec<usize>)], name: &str) {
+        let net = read(columns, name).unwrap();
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(2);
         let rows = random(3 * INPUTS, &mut rng);
         let got = logits(&net, &rows);
         for (row, got) in rows.chunks_exact(INPUTS).zip(got.chunks_exact(OUTPUTS)) {
-            for (a, b) in got.iter().zip(by_hand(&columns, row)) {
+            for (a, b) in got.iter().zip(by_hand(columns, row)) {
                 assert!((a - b).abs() < 1e-5, "{a} against {b}");
             }
         }
     }
 
     #[test]
+    fn a_set_network_computes_what_its_fit_does() {
+        assert_computes_what_its_fit_does(&crowd_tensors(1), "same");
+    }
+
+    #[test]
+    fn a_set_network_with_attention_computes_what_its_fit_does() {
+        assert_computes_what_its_fit_does(&attention_tensors(1), "same-attending");
+    }
+
+    #[test]
+    fn attention_changes_what_the_network_computes() {
+        // The same φ0 and ρ with and without attention: the attended units must reach the logits.
+        let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(6);
+        let row = random(INPUTS, &mut rng);
+        let plain = logits(&read(&crowd_tensors(7), "plain").unwrap(), &row);
+        let attending = logits(&read(&attention_tensors(7), "attending").unwrap(), &row);
+        assert_ne!(plain, attending);
+    }
+
+    #[test]
     fn a_set_network_does_not_care_which_slot_a_bystander_is_in() {
-        let net = read(&crowd_tensors(3), "order").unwrap();
+        for (tensors, name) in [(crowd_tensors(3), "order"), (attention_tensors(3), "order-attending")] {
+            assert_slot_does_not_matter(&read(&tensors, name).unwrap());
+        }
+    }
+
+    fn assert_slot_does_not_matter(net: &ChooserNet) {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(4);
         let row = random(INPUTS, &mut rng);
         let mut swapped = row.clone();
@@ -289,7 +427,7 @@ mod tests {
             swapped.swap(first + i, last + i);
         }
         assert_ne!(row, swapped);
-        for (a, b) in logits(&net, &row).iter().zip(logits(&net, &swapped)) {
+        for (a, b) in logits(net, &row).iter().zip(logits(net, &swapped)) {
             // The sum's order differs, so the last bit may.
             assert!((a - b).abs() < 1e-5, "{a} against {b}");
         }
@@ -307,5 +445,13 @@ mod tests {
             crowd_tensors(5).into_iter().filter(|(k, ..)| !k.starts_with("rho1")).collect();
         let error = format!("{:#}", read(&without_rho1, "short").err().unwrap());
         assert!(error.contains("rho1"), "{error}");
+        let mut wide_keys = attention_tensors(5);
+        for (_, values, shape) in wide_keys.iter_mut().filter(|(k, ..)| k.starts_with("att_k")) {
+            let per_output = values.len() / KEY;
+            values.extend(vec![0.5; per_output]);
+            shape[0] = KEY + 1;
+        }
+        let error = format!("{:#}", read(&wide_keys, "keys").err().unwrap());
+        assert!(error.contains("att_k"), "{error}");
     }
 }
