@@ -85,24 +85,34 @@ class SetChooser(torch.nn.Module):
         self.rho0 = torch.nn.Linear(context + 2 * phi_hidden, hidden)
         self.rho1 = torch.nn.Linear(hidden, outputs)
 
+    LAYERS = ('phi0', 'phi1', 'rho0', 'rho1')
+
     def forward(self, x):
         context, crowd = context_and_crowd(x)
         each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
-        each = self.phi1(self.phi0(each).relu()).relu()
+        each = self.phi1(self.between(self.phi0(each).relu())).relu()
         pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
         return self.rho1(self.rho0(pooled).relu())
+
+    def between(self, each):
+        """What φ1 reads of φ0's units (rows, K, units): here, the units themselves."""
+        return each
 
     @classmethod
     def from_tensors(cls, tensors):
         """The network whose tensors `set_tensors` wrote (e.g. read back by `load`)."""
         phi_hidden, hidden, outputs = (tensors[f'{name}.weight'].shape[0] for name in ('phi0', 'rho0', 'rho1'))
-        net = cls(tensors['mean'].shape[0], phi_hidden, hidden, outputs)
+        net = cls(tensors['mean'].shape[0], phi_hidden, hidden, outputs, *cls.extra_widths(tensors))
         net.load_state_dict({k: v for k, v in tensors.items() if k not in ('mean', 'std')})
         return net
 
+    @staticmethod
+    def extra_widths(tensors):
+        return ()
+
     def set_tensors(self):
         return {f'{name}.{part}': getattr(getattr(self, name), part).detach()
-                for name in ('phi0', 'phi1', 'rho0', 'rho1') for part in ('weight', 'bias')}
+                for name in self.LAYERS for part in ('weight', 'bias')}
 
 
 class AttentionChooser(SetChooser):
@@ -119,26 +129,16 @@ class AttentionChooser(SetChooser):
         self.att_k = torch.nn.Linear(phi_hidden, key_len)
         self.phi1 = torch.nn.Linear(2 * phi_hidden, phi_hidden)
 
-    def forward(self, x):
-        context, crowd = context_and_crowd(x)
-        each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
-        each = self.phi0(each).relu()
+    LAYERS = ('phi0', 'att_q', 'att_k', 'phi1', 'rho0', 'rho1')
+
+    def between(self, each):
+        """Each bystander's units beside the mean of its row's, weighted by its attention."""
         scores = self.att_q(each) @ self.att_k(each).transpose(1, 2) / math.sqrt(self.att_q.out_features)
-        attended = scores.softmax(2) @ each
-        each = self.phi1(torch.cat([each, attended], 2)).relu()
-        pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
-        return self.rho1(self.rho0(pooled).relu())
+        return torch.cat([each, scores.softmax(2) @ each], 2)
 
-    @classmethod
-    def from_tensors(cls, tensors):
-        phi_hidden, hidden, outputs = (tensors[f'{name}.weight'].shape[0] for name in ('phi0', 'rho0', 'rho1'))
-        net = cls(tensors['mean'].shape[0], phi_hidden, hidden, outputs, tensors['att_q.weight'].shape[0])
-        net.load_state_dict({k: v for k, v in tensors.items() if k not in ('mean', 'std')})
-        return net
-
-    def set_tensors(self):
-        return {f'{name}.{part}': getattr(getattr(self, name), part).detach()
-                for name in ('phi0', 'att_q', 'att_k', 'phi1', 'rho0', 'rho1') for part in ('weight', 'bias')}
+    @staticmethod
+    def extra_widths(tensors):
+        return (tensors['att_q.weight'].shape[0],)
 
 
 def crowd_shared_standardisation(x):
