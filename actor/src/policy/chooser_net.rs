@@ -247,14 +247,11 @@ impl Attention {
                     );
                     // The softmax's exp is the platform's, as the leave probability's is
                     // (`distilled`); the sums keep one order.
-                    let top = weights.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    weights.iter_mut().for_each(|w| *w = (*w - top).exp());
-                    let total: f32 = weights.iter().sum();
+                    super::softmax_in_place(weights);
                     mixed.extend_from_slice(own);
                     let start = mixed.len();
                     mixed.resize(start + width, 0.0);
                     for (&w, other) in weights.iter().zip(row.chunks_exact(width)) {
-                        let w = w / total;
                         for (m, &v) in mixed[start..].iter_mut().zip(other) {
                             *m += w * v;
                         }

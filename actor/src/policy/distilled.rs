@@ -6,8 +6,9 @@
 //! shield's movement unless the network puts more than the threshold on leaving it, and then
 //! takes the candidate it rates highest. The network is read from the script's safetensors file
 //! (`mean`, `std`, then the layers of either form `chooser_net` plays: flat, or reading the
-//! crowd as a set, hypothesis 46, with or without attention between bystanders, 49) and applied in plain Rust, a world's team at a time
-//! (`dense`), so actors run it without libtorch.
+//! crowd as a set, hypothesis 46, with or without attention between bystanders, 49) and
+//! applied in plain Rust, a world's team at a time (`dense`), so actors run it without
+//! libtorch.
 //!
 //! `distilled:NET@T+NET2@T2` is one chooser of two networks: the second (`fallback`, e.g.
 //! `planner_regress.py`'s regression of the candidates' gains) decides where the first keeps
