@@ -9,9 +9,9 @@
 # (configs/shield-gain-chooser.safetensors), which decides where the classifier keeps shield's.
 # About 15 minutes of the dumps, 49 of the first fit and 21 of the second on this 2-core
 # machine, each on the one thread its committed file was fitted with (libtorch's sums depend on
-# the thread count); the dumps are 3.6 GB and the fits, one after the other, need 14 and 18 GB
-# of memory. Then choose the thresholds on validation episodes with the commands printed at the
-# end (hypothesis 49 chose 0.6 and 0.98, the config's).
+# the thread count); the dumps are 3.6 GB and the fits, one after the other, peak at 8.6 and
+# 7.5 GB of memory. Then choose the thresholds on validation episodes with the commands printed
+# at the end (hypothesis 49 chose 0.6 and 0.98, the config's).
 #   ./deploy/fit-chooser.sh [CLASSIFIER [REGRESSION]]
 set -euo pipefail
 cd "$(dirname "$0")/.."

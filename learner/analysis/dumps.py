@@ -26,6 +26,45 @@ def load(path):
     return out
 
 
+def read_header(path):
+    """A safetensors file's header (name → dtype, shape, data offsets) and where its data starts."""
+    with open(path, 'rb') as f:
+        length = struct.unpack('<Q', f.read(8))[0]
+        return 8 + length, json.loads(f.read(length))
+
+
+def load_stacked(paths, names):
+    """Each of the tensors `names` of the safetensors files at `paths`, concatenated over the
+    files along its first dimension, as a dict of name → tensor. Read straight into place:
+    loading each file and then concatenating needs the room twice, and the planner's dumps are
+    gigabytes (docs/results/notes.md, after hypothesis 50: 450,000 episodes of them, 9 GB,
+    peak at 20.4 GB in planner_distil.py this way)."""
+    headers = [read_header(path) for path in paths]
+    out = {}
+    for name in names:
+        shapes = [header[name]['shape'] for _, header in headers]
+        if any(header[name]['dtype'] != 'F32' for _, header in headers):
+            raise ValueError(f"{name}: not f32 in every file")
+        if any(shape[1:] != shapes[0][1:] for shape in shapes):
+            raise ValueError(f"{name}: the files' shapes {shapes} differ past the first dimension")
+        rows, row_len = sum(shape[0] for shape in shapes), math.prod(shapes[0][1:])
+        data = bytearray(4 * rows * row_len)
+        at = 0
+        for path, (start, header) in zip(paths, headers):
+            a, b = header[name]['data_offsets']
+            with open(path, 'rb') as f:
+                f.seek(start + a)
+                view = memoryview(data)[at:at + b - a]
+                while view:  # one read may return less than asked (2 GB at most on Linux)
+                    got = f.readinto(view)
+                    if not got:
+                        raise ValueError(f"{path}: {name} ends early")
+                    view = view[got:]
+            at += b - a
+        out[name] = torch.frombuffer(data, dtype=torch.float32).view(rows, *shapes[0][1:])
+    return out
+
+
 def save(path, tensors):
     """Writes a dict of name → tensor as a safetensors file of f32 tensors."""
     header, blobs, offset = {}, [], 0
@@ -118,27 +157,38 @@ class SetChooser(torch.nn.Module):
 class AttentionChooser(SetChooser):
     """A set chooser whose bystanders see one another (hypothesis 49): after φ's first layer,
     each bystander attends over the row's bystanders (scaled dot-product scores of `att_q`
-    and `att_k`, one head) and φ's second layer reads its own units beside the attended mean
-    of everyone's. Sum and max pooling alone let `rho` see the crowd only after each
-    bystander was read on its own; with attention, "this one is behind that one" can shape
-    what each bystander contributes."""
+    and `att_k`, one set of `key_len` rows of each per head) and φ's second layer reads its
+    own units beside each head's attended mean of everyone's. Sum and max pooling alone let
+    `rho` see the crowd only after each bystander was read on its own; with attention, "this
+    one is behind that one" can shape what each bystander contributes. More heads (hypothesis
+    50) let it weigh the others by more than one such relation at once."""
 
-    def __init__(self, obs_dim, phi_hidden, hidden, outputs, key_len=32):
+    def __init__(self, obs_dim, phi_hidden, hidden, outputs, key_len=32, heads=1):
         super().__init__(obs_dim, phi_hidden, hidden, outputs)
-        self.att_q = torch.nn.Linear(phi_hidden, key_len)
-        self.att_k = torch.nn.Linear(phi_hidden, key_len)
-        self.phi1 = torch.nn.Linear(2 * phi_hidden, phi_hidden)
+        self.heads = heads
+        self.att_q = torch.nn.Linear(phi_hidden, heads * key_len)
+        self.att_k = torch.nn.Linear(phi_hidden, heads * key_len)
+        self.phi1 = torch.nn.Linear((1 + heads) * phi_hidden, phi_hidden)
 
     LAYERS = ('phi0', 'att_q', 'att_k', 'phi1', 'rho0', 'rho1')
 
     def between(self, each):
-        """Each bystander's units beside the mean of its row's, weighted by its attention."""
-        scores = self.att_q(each) @ self.att_k(each).transpose(1, 2) / math.sqrt(self.att_q.out_features)
-        return torch.cat([each, scores.softmax(2) @ each], 2)
+        """Each bystander's units beside the mean of its row's, weighted by each head's attention
+        (rows, K, (1 + heads) * units)."""
+        key_len = self.att_q.out_features // self.heads
+        queries, keys = self.att_q(each), self.att_k(each)
+        mixed = [each]
+        for head in range(self.heads):
+            part = slice(head * key_len, (head + 1) * key_len)
+            scores = queries[..., part] @ keys[..., part].transpose(1, 2) / math.sqrt(key_len)
+            mixed.append(scores.softmax(2) @ each)
+        return torch.cat(mixed, 2)
 
     @staticmethod
     def extra_widths(tensors):
-        return (tensors['att_q.weight'].shape[0],)
+        """(key_len, heads): φ1 reads (1 + heads) blocks of φ0's units."""
+        heads = tensors['phi1.weight'].shape[1] // tensors['phi0.weight'].shape[0] - 1
+        return (tensors['att_q.weight'].shape[0] // heads, heads)
 
 
 def crowd_shared_standardisation(x):
@@ -188,15 +238,15 @@ SQUARE = [torch.tensor(m, dtype=torch.float32) for m in
            [[1, 0], [0, -1]], [[-1, 0], [0, 1]], [[0, 1], [1, 0]], [[0, -1], [-1, 0]])]
 
 
-def transformed(obs, g):
-    """Observations under the symmetry `g`.
+def transformed(obs, g, out=None):
+    """Observations under the symmetry `g` (written into `out` where given).
 
     The observation is relative and unrotated (actor/src/world/observe.rs), so a symmetry
     moves every vector in it and leaves the utterances be. Layout: 3 bodyguards, 4 symbols,
     shield's advice last, K bystanders."""
     k = bystander_count(obs.shape[1])
     vectors = [0, 2, 4, 6, 8, 10] + [12 + 2 * i for i in range(2 * k)] + [obs.shape[1] - 2]
-    x = obs.clone()
+    x = obs.clone() if out is None else out.copy_(obs)
     for c in vectors:
         x[:, c:c + 2] = obs[:, c:c + 2] @ g.T
     return x
@@ -212,11 +262,20 @@ def symmetric(obs, label, fixed=0):
     """`obs` and `label` under each of the square's symmetries, stacked. Classes below `fixed`
     stay as they are (e.g. "keep shield's movement"); class `fixed + k` is candidate k, which
     each symmetry moves."""
-    pairs = []
+    labels = []
     for g in SQUARE:
         image = torch.cat([torch.arange(fixed), fixed + candidate_image(g)])
-        pairs.append((transformed(obs, g), image[label]))
-    return torch.cat([x for x, _ in pairs]), torch.cat([y for _, y in pairs])
+        labels.append(image[label])
+    return images(obs), torch.cat(labels)
+
+
+def images(obs):
+    """`obs` under each of the square's symmetries, stacked in SQUARE's order, each written
+    into its place: stacking copies would need the room twice."""
+    out = torch.empty(len(SQUARE) * len(obs), obs.shape[1])
+    for g, part in zip(SQUARE, out.split(len(obs))):
+        transformed(obs, g, out=part)
+    return out
 
 
 def fit_arguments(parser):
@@ -249,13 +308,17 @@ def planner_states(paths, margin, keep_share):
     (planner_labels) and `fitted` (the states fitted: every departure outside the held-out
     fifths, and `keep_share` of the states where the planner keeps shield's movement, drawn
     from torch's generator)."""
-    dumps = [load(path) for path in paths]
-    obs, gain = torch.cat([d['obs'] for d in dumps]), torch.cat([d['gain'] for d in dumps])
-    held_out = torch.cat([torch.arange(len(d['obs'])) >= int(0.8 * len(d['obs'])) for d in dumps])
-    del dumps  # a tripled dump's rows are gigabytes; the fitted copies need the room
+    dumps = load_stacked(paths, ('obs', 'gain'))
+    obs, gain = dumps['obs'], dumps['gain']
+    held_out = torch.cat([torch.arange(rows) >= int(0.8 * rows) for rows in dump_rows(paths)])
     label = planner_labels(gain, margin)
     keep = torch.rand(len(obs)) < keep_share
     return obs, gain, held_out, label, ~held_out & ((label > 0) | keep)
+
+
+def dump_rows(paths):
+    """The bodyguard-steps in each planner dump at `paths`, from its header alone."""
+    return [read_header(path)[1]['obs']['shape'][0] for path in paths]
 
 
 def planner_labels(gain, margin):

@@ -40,7 +40,13 @@ parser.add_argument('--attention', action='store_true',
                     help="with --sets: bystanders attend over one another before φ's second layer "
                          "(dumps.AttentionChooser, hypothesis 49)")
 parser.add_argument('--phi-hidden', type=int, default=64, help="with --sets: the units of each bystander's network")
+parser.add_argument('--heads', type=int, default=1,
+                    help="with --attention: attention heads, each with keys of 32 (hypothesis 50)")
 args = parse_fit_arguments(parser)
+if args.attention and not args.sets:
+    parser.error('--attention needs --sets')
+if args.heads < 1 or (args.heads > 1 and not args.attention):
+    parser.error('--heads takes a count of at least 1, and more than 1 needs --attention')
 
 obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
 x, y = obs[fitted], label[fitted]
@@ -49,6 +55,9 @@ if args.gain_weighted:
     best_gain = gain[fitted].max(1).values
     weight = torch.ones(len(y))
     weight[y > 0] = best_gain[y > 0] / best_gain[y > 0].mean()
+steps, leaves = len(obs), (label > 0).double().mean()
+held_obs, held_gain, held_label = obs[held_out], gain[held_out], label[held_out]
+del obs, gain, label  # the fitted rows' images need the room
 if not args.no_symmetries:
     x, y = symmetric(x, y, fixed=1)
     if weight is not None:
@@ -58,13 +67,11 @@ if args.sets:
 else:
     mean, std = x.mean(0), x.std(0) + 1e-6
 x.sub_(mean).div_(std)
-print(f"{len(obs)} bodyguard-steps, the planner leaves shield on {100 * (label > 0).double().mean():.1f}%; "
+print(f"{steps} bodyguard-steps, the planner leaves shield on {100 * leaves:.1f}%; "
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
-if args.attention and not args.sets:
-    parser.error('--attention needs --sets')
 if args.attention:
-    net = AttentionChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES))
+    net = AttentionChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES), heads=args.heads)
 elif args.sets:
     net = SetChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES))
 else:
@@ -85,9 +92,9 @@ train(net, len(x), loss_of, args.epochs, args.batch)
 # number: adding log(1 / keep_share) to that logit restores their prior.
 with torch.no_grad():
     (net.rho1 if args.sets else net[-1]).bias[0] += math.log(1 / args.keep_share)
-    logits = torch.cat([net((part - mean) / std) for part in obs[held_out].split(1 << 16)])
+    logits = torch.cat([net((part - mean) / std) for part in held_obs.split(1 << 16)])
 print("held out: ", end='')
-report_choices(logits, gain[held_out], label[held_out])
+report_choices(logits, held_gain, held_label)
 
 save(args.out, chooser_tensors(net, mean, std))
 print(f"wrote {args.out}")

@@ -18,7 +18,7 @@ import argparse
 import torch
 
 from dumps import (CANDIDATES, SQUARE, SetChooser, candidate_image, chooser_tensors, crowd_shared_standardisation,
-                   fit_arguments, mlp, parse_fit_arguments, planner_states, report_choices, save, train, transformed)
+                   fit_arguments, images, mlp, parse_fit_arguments, planner_states, report_choices, save, train)
 
 parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
 fit_arguments(parser)
@@ -31,20 +31,22 @@ args = parse_fit_arguments(parser)
 obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
 x0, g0 = obs[fitted], gain[fitted]
 w0 = torch.where(label[fitted] > 0, 1.0, 1.0 / args.keep_share)
-xs, gs = [], []
+steps = len(obs)
+held_obs, held_gain, held_label = obs[held_out], gain[held_out], label[held_out]
+del obs, gain, label  # the fitted rows' images need the room
+gs = []
 for g in SQUARE:
     moved = torch.empty_like(g0)
     moved[:, candidate_image(g)] = g0  # candidate k's gain is g · k's under the symmetry
-    xs.append(transformed(x0, g))
     gs.append(moved)
-x, target, weight = torch.cat(xs), torch.cat(gs), w0.repeat(len(SQUARE))
-del xs, gs
+x, target, weight = images(x0), torch.cat(gs), w0.repeat(len(SQUARE))
+del x0, gs
 if args.sets:
     mean, std = crowd_shared_standardisation(x)
 else:
     mean, std = x.mean(0), x.std(0) + 1e-6
 x.sub_(mean).div_(std)
-print(f"{len(obs)} bodyguard-steps; fitting {len(x)} rows ({len(x) // len(SQUARE)} states)")
+print(f"{steps} bodyguard-steps; fitting {len(x)} rows ({len(x) // len(SQUARE)} states)")
 
 if args.sets:
     net = SetChooser(x.shape[1], args.phi_hidden, args.hidden, len(CANDIDATES))
@@ -63,12 +65,12 @@ with torch.no_grad():
         net.rho1 = classifier
     else:
         net[-1] = classifier
-    logits = torch.cat([net((part - mean) / std) for part in obs[held_out].split(1 << 16)])
+    logits = torch.cat([net((part - mean) / std) for part in held_obs.split(1 << 16)])
     predicted = logits[:, 1:] / args.sharpness
-    print(f"held out: squared error {((predicted - gain[held_out]) ** 2).mean():.5f} "
-          f"(predicting zero: {(gain[held_out] ** 2).mean():.5f})")
+    print(f"held out: squared error {((predicted - held_gain) ** 2).mean():.5f} "
+          f"(predicting zero: {(held_gain ** 2).mean():.5f})")
 print("held out: ", end='')
-report_choices(logits, gain[held_out], label[held_out], thresholds=(0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99))
+report_choices(logits, held_gain, held_label, thresholds=(0.5, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99))
 
 save(args.out, chooser_tensors(net, mean, std))
 print(f"wrote {args.out}")

@@ -5,7 +5,8 @@
 //! summed and maxed over the bystanders, and `rho0`, `rho1` read the context with both. A set
 //! network fitted with `--attention` (`dumps.AttentionChooser`, hypothesis 49) also has `att_q`
 //! and `att_k`: between φ's layers each bystander attends over its row's bystanders, and `phi1`
-//! reads its own units beside the attended mean.
+//! reads its own units beside each head's attended mean (one head, or `--heads` of them,
+//! hypothesis 50).
 //!
 //! The context is everything in the row but the bystanders (own state, the VIP, teammates,
 //! utterances, and shield's advice); a bystander is its position minus own and its velocity.
@@ -47,11 +48,13 @@ pub(crate) struct Crowd {
 }
 
 /// The bystanders of a row attending over one another between φ's layers
-/// (`dumps.AttentionChooser`, docs/results/notes.md hypothesis 49): one head of scaled
-/// dot-product scores, softmaxed over the row's bystanders, weighing their φ0 units.
+/// (`dumps.AttentionChooser`, docs/results/notes.md hypotheses 49 and 50): each head's scaled
+/// dot-product scores, softmaxed over the row's bystanders, weigh their φ0 units. Head h reads
+/// the h-th block of `query`'s and `key`'s outputs.
 struct Attention {
     query: Dense,
     key: Dense,
+    heads: usize,
 }
 
 /// A set network's intermediate rows, kept between calls.
@@ -104,11 +107,23 @@ impl ChooserNet {
                     query.outputs(),
                     key.outputs()
                 );
-                Some(Attention { query, key })
+                // The file says its head count only through what φ1 reads: its own units and
+                // one attended block per head.
+                let phi1_reads = file.tensor("phi1.weight").ok().and_then(|t| t.shape().get(1).copied());
+                let heads = phi1_reads.map_or(0, |n| (n / phi0.outputs()).saturating_sub(1));
+                anyhow::ensure!(
+                    heads > 0 && query.outputs() % heads == 0,
+                    "{}: layer phi1 reads {} values, which is not φ0's {} units and whole heads of att_q's {}",
+                    path.display(),
+                    phi1_reads.unwrap_or(0),
+                    phi0.outputs(),
+                    query.outputs()
+                );
+                Some(Attention { query, key, heads })
             } else {
                 None
             };
-            let phi1_inputs = if attention.is_some() { 2 * phi0.outputs() } else { phi0.outputs() };
+            let phi1_inputs = phi0.outputs() * (1 + attention.as_ref().map_or(0, |a| a.heads));
             let phi1 = layer("phi1", phi1_inputs)?;
             let rho0 = layer("rho0", context + 2 * phi1.outputs())?;
             let rho1 = layer("rho1", rho0.outputs())?;
@@ -221,8 +236,8 @@ impl Crowd {
 }
 
 impl Attention {
-    /// Each bystander's units in `each` (`count` bystanders a row) followed by the mean of its
-    /// row's bystanders' units weighted by the softmax of its scores, into `mixed`.
+    /// Each bystander's units in `each` (`count` bystanders a row) followed, for each head, by
+    /// the mean of its row's bystanders' units weighted by the softmax of its scores, into `mixed`.
     fn mix(
         &self,
         each: &[f32],
@@ -230,30 +245,34 @@ impl Attention {
         [queries, keys, weights]: [&mut Vec<f32>; 3],
         mixed: &mut Vec<f32>,
     ) {
-        let (width, key_len) = (self.query.inputs(), self.query.outputs());
+        let (width, all_keys) = (self.query.inputs(), self.query.outputs());
+        let key_len = all_keys / self.heads;
         self.query.apply(each, false, queries);
         self.key.apply(each, false, keys);
         let scale = (key_len as f32).sqrt();
         mixed.clear();
         crate::subnormals::flushed(|| {
-            let rows = each.chunks_exact(width * count).zip(queries.chunks_exact(key_len * count));
-            for ((row, row_queries), row_keys) in rows.zip(keys.chunks_exact(key_len * count)) {
-                for (own, query) in row.chunks_exact(width).zip(row_queries.chunks_exact(key_len)) {
-                    weights.clear();
-                    weights.extend(
-                        row_keys
-                            .chunks_exact(key_len)
-                            .map(|key| query.iter().zip(key).map(|(q, k)| q * k).sum::<f32>() / scale),
-                    );
-                    // The softmax's exp is the platform's, as the leave probability's is
-                    // (`distilled`); the sums keep one order.
-                    super::softmax_in_place(weights);
+            let rows = each.chunks_exact(width * count).zip(queries.chunks_exact(all_keys * count));
+            for ((row, row_queries), row_keys) in rows.zip(keys.chunks_exact(all_keys * count)) {
+                for (own, own_queries) in row.chunks_exact(width).zip(row_queries.chunks_exact(all_keys)) {
                     mixed.extend_from_slice(own);
-                    let start = mixed.len();
-                    mixed.resize(start + width, 0.0);
-                    for (&w, other) in weights.iter().zip(row.chunks_exact(width)) {
-                        for (m, &v) in mixed[start..].iter_mut().zip(other) {
-                            *m += w * v;
+                    for (head, query) in own_queries.chunks_exact(key_len).enumerate() {
+                        let head_keys =
+                            row_keys.chunks_exact(all_keys).map(|keys| &keys[head * key_len..][..key_len]);
+                        weights.clear();
+                        weights.extend(
+                            head_keys
+                                .map(|key| query.iter().zip(key).map(|(q, k)| q * k).sum::<f32>() / scale),
+                        );
+                        // The softmax's exp is the platform's, as the leave probability's is
+                        // (`distilled`); the sums keep one order.
+                        super::softmax_in_place(weights);
+                        let start = mixed.len();
+                        mixed.resize(start + width, 0.0);
+                        for (&w, other) in weights.iter().zip(row.chunks_exact(width)) {
+                            for (m, &v) in mixed[start..].iter_mut().zip(other) {
+                                *m += w * v;
+                            }
                         }
                     }
                 }
@@ -286,9 +305,12 @@ mod tests {
         tensors(seed, &[("phi1", PHI, PHI)])
     }
 
-    /// The same with its bystanders attending over one another.
-    fn attention_tensors(seed: u64) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
-        tensors(seed, &[("att_q", KEY, PHI), ("att_k", KEY, PHI), ("phi1", PHI, 2 * PHI)])
+    /// The same with its bystanders attending over one another, by `heads` heads.
+    fn attention_tensors(seed: u64, heads: usize) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
+        tensors(
+            seed,
+            &[("att_q", heads * KEY, PHI), ("att_k", heads * KEY, PHI), ("phi1", PHI, (1 + heads) * PHI)],
+        )
     }
 
     /// φ0, then the `middle` layers (name, outputs, inputs), then ρ, with random weights.
@@ -322,11 +344,13 @@ mod tests {
         x
     }
 
-    /// `dumps.SetChooser.forward`, or `AttentionChooser`'s where the tensors have `att_q`,
-    /// written out one row, bystander and unit at a time.
+    /// `dumps.SetChooser.forward`, or `AttentionChooser`'s (with as many heads as `att_q` has
+    /// blocks of `KEY`) where the tensors have `att_q`, written out one row, bystander and unit
+    /// at a time.
     fn by_hand(columns: &[(&str, Vec<f32>, Vec<usize>)], row: &[f32]) -> Vec<f32> {
         let tensor = |key: &str| &columns.iter().find(|(k, ..)| *k == key).unwrap().1;
-        let attends = columns.iter().any(|(k, ..)| *k == "att_q.weight");
+        let heads =
+            columns.iter().find(|(k, ..)| *k == "att_q.weight").map_or(0, |(_, _, shape)| shape[0] / KEY);
         let layer = |name: &str, x: &[f32], relu: bool| -> Vec<f32> {
             let (w, b) = (tensor(&format!("{name}.weight")), tensor(&format!("{name}.bias")));
             (0..b.len())
@@ -352,13 +376,14 @@ mod tests {
         let (mut sum, mut max) = (vec![0.0; PHI], vec![f32::NEG_INFINITY; PHI]);
         for own in &first {
             let mut input = own.clone();
-            if attends {
-                let query = layer("att_q", own, false);
+            let query = if heads > 0 { layer("att_q", own, false) } else { Vec::new() };
+            for head in 0..heads {
                 let scores: Vec<f32> = first
                     .iter()
                     .map(|other| {
                         let key = layer("att_k", other, false);
-                        (0..KEY).map(|i| query[i] * key[i]).sum::<f32>() / (KEY as f32).sqrt()
+                        (head * KEY..(head + 1) * KEY).map(|i| query[i] * key[i]).sum::<f32>()
+                            / (KEY as f32).sqrt()
                     })
                     .collect();
                 let total: f32 = scores.iter().map(|s| s.exp()).sum();
@@ -395,7 +420,8 @@ mod tests {
 
     #[test]
     fn a_set_network_with_attention_computes_what_its_fit_does() {
-        assert_computes_what_its_fit_does(&attention_tensors(1), "same-attending");
+        assert_computes_what_its_fit_does(&attention_tensors(1, 1), "same-attending");
+        assert_computes_what_its_fit_does(&attention_tensors(1, 2), "same-attending-twice");
     }
 
     #[test]
@@ -404,13 +430,15 @@ mod tests {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(6);
         let row = random(INPUTS, &mut rng);
         let plain = logits(&read(&crowd_tensors(7), "plain").unwrap(), &row);
-        let attending = logits(&read(&attention_tensors(7), "attending").unwrap(), &row);
+        let attending = logits(&read(&attention_tensors(7, 1), "attending").unwrap(), &row);
         assert_ne!(plain, attending);
     }
 
     #[test]
     fn a_set_network_does_not_care_which_slot_a_bystander_is_in() {
-        for (tensors, name) in [(crowd_tensors(3), "order"), (attention_tensors(3), "order-attending")] {
+        let attending =
+            [(attention_tensors(3, 1), "order-attending"), (attention_tensors(3, 2), "order-heads")];
+        for (tensors, name) in [(crowd_tensors(3), "order")].into_iter().chain(attending) {
             assert_slot_does_not_matter(&read(&tensors, name).unwrap());
         }
     }
@@ -442,7 +470,7 @@ mod tests {
             crowd_tensors(5).into_iter().filter(|(k, ..)| !k.starts_with("rho1")).collect();
         let error = format!("{:#}", read(&without_rho1, "short").err().unwrap());
         assert!(error.contains("rho1"), "{error}");
-        let mut wide_keys = attention_tensors(5);
+        let mut wide_keys = attention_tensors(5, 1);
         for (_, values, shape) in wide_keys.iter_mut().filter(|(k, ..)| k.starts_with("att_k")) {
             let per_output = values.len() / KEY;
             values.extend(vec![0.5; per_output]);
@@ -450,5 +478,14 @@ mod tests {
         }
         let error = format!("{:#}", read(&wide_keys, "keys").err().unwrap());
         assert!(error.contains("att_k"), "{error}");
+        // Two heads by φ1, but queries and keys that do not split into two.
+        let mut odd_keys = attention_tensors(5, 2);
+        for (_, values, shape) in odd_keys.iter_mut().filter(|(k, ..)| k.starts_with("att_")) {
+            let per_output = values.len() / shape[0];
+            values.truncate(per_output * (2 * KEY - 1));
+            shape[0] = 2 * KEY - 1;
+        }
+        let error = format!("{:#}", read(&odd_keys, "odd").err().unwrap());
+        assert!(error.contains("phi1") && error.contains("whole heads"), "{error}");
     }
 }
