@@ -13,17 +13,29 @@ import torch
 
 
 def load(path):
-    """A safetensors file of f32 tensors, as a dict of name → tensor."""
-    raw = open(path, 'rb').read()
-    n = struct.unpack('<Q', raw[:8])[0]
-    header = json.loads(raw[8:8 + n])
+    """A safetensors file of f32 tensors, as a dict of name → tensor, each read straight into
+    its own buffer (reading the file whole first would need the room twice)."""
+    start, header = read_header(path)
     out = {}
-    for name, t in header.items():
-        if name != '__metadata__':
-            a, b = t['data_offsets']
-            data = bytearray(raw[8 + n + a:8 + n + b])
-            out[name] = torch.frombuffer(data, dtype=torch.float32).view(t['shape'])
+    with open(path, 'rb') as f:
+        for name, t in header.items():
+            if name != '__metadata__':
+                a, b = t['data_offsets']
+                data = bytearray(b - a)
+                read_into(f, start + a, memoryview(data), f"{path}: {name}")
+                out[name] = torch.frombuffer(data, dtype=torch.float32).view(t['shape'])
     return out
+
+
+def read_into(f, offset, view, what):
+    """Fills `view` from the open file `f` at `offset`; one read may return less than asked
+    (about 2 GB at most on Linux)."""
+    f.seek(offset)
+    while view:
+        got = f.readinto(view)
+        if not got:
+            raise ValueError(f"{what} ends early")
+        view = view[got:]
 
 
 def read_header(path):
@@ -53,13 +65,7 @@ def load_stacked(paths, names):
         for path, (start, header) in zip(paths, headers):
             a, b = header[name]['data_offsets']
             with open(path, 'rb') as f:
-                f.seek(start + a)
-                view = memoryview(data)[at:at + b - a]
-                while view:  # one read may return less than asked (2 GB at most on Linux)
-                    got = f.readinto(view)
-                    if not got:
-                        raise ValueError(f"{path}: {name} ends early")
-                    view = view[got:]
+                read_into(f, start + a, memoryview(data)[at:at + b - a], f"{path}: {name}")
             at += b - a
         out[name] = torch.frombuffer(data, dtype=torch.float32).view(rows, *shapes[0][1:])
     return out
