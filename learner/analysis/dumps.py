@@ -8,6 +8,7 @@ chooser's logits take them."""
 import json
 import math
 import struct
+import time
 
 import torch
 
@@ -216,8 +217,9 @@ def train(net, rows, loss_of, epochs, batch, what='loss'):
     batch's loss. Prints each pass's mean loss."""
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, epochs * math.ceil(rows / batch))
+    progress = Progress(epochs * rows)
     for epoch in range(epochs):
-        total = 0.0
+        total, seen = 0.0, 0
         for indices in torch.randperm(rows).split(batch):
             loss = loss_of(indices)
             optimiser.zero_grad()
@@ -225,7 +227,29 @@ def train(net, rows, loss_of, epochs, batch, what='loss'):
             optimiser.step()
             schedule.step()
             total += loss.item() * len(indices)
+            seen += len(indices)
+            progress.advance(len(indices), f"epoch {epoch + 1}/{epochs}: {what} so far {total / seen:.5f}")
         print(f"epoch {epoch + 1}/{epochs}: {what} {total / rows:.5f}", flush=True)
+
+
+class Progress:
+    """A line every `every` seconds with how far a long fit is, its rate and the time left:
+    an epoch over the four dumps takes a quarter of an hour on two threads."""
+
+    def __init__(self, rows, every=60.0):
+        self.rows, self.every, self.done = rows, every, 0
+        self.start = self.last = time.monotonic()
+
+    def advance(self, rows, what):
+        self.done += rows
+        now = time.monotonic()
+        if now - self.last < self.every:
+            return
+        self.last = now
+        rate = self.done / (now - self.start)
+        left = (self.rows - self.done) / rate
+        print(f"  {what}; {100 * self.done / self.rows:.0f}% of the fit, {rate:,.0f} rows/s, "
+              f"{left // 60:.0f} min {left % 60:02.0f} s left", flush=True)
 
 
 def standardise(x, like):
