@@ -214,7 +214,7 @@ def crowd_shared_standardisation(x):
 def train(net, rows, loss_of, epochs, batch, what='loss'):
     """Fits `net` by Adam (learning rate 2e-3, weight decay 1e-4) on a cosine schedule, over
     `epochs` passes of `rows` rows in random batches of `batch`; `loss_of(indices)` is a
-    batch's loss. Prints each pass's mean loss."""
+    batch's loss. Prints each pass's mean loss, and a `Progress` line a minute within it."""
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3, weight_decay=1e-4)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, epochs * math.ceil(rows / batch))
     progress = Progress(epochs * rows)
@@ -247,9 +247,9 @@ class Progress:
             return
         self.last = now
         rate = self.done / (now - self.start)
-        left = (self.rows - self.done) / rate
+        minutes, seconds = divmod(round((self.rows - self.done) / rate), 60)
         print(f"  {what}; {100 * self.done / self.rows:.0f}% of the fit, {rate:,.0f} rows/s, "
-              f"{left // 60:.0f} min {left % 60:02.0f} s left", flush=True)
+              f"{minutes} min {seconds:02} s left", flush=True)
 
 
 def standardise(x, like):
