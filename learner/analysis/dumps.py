@@ -136,9 +136,13 @@ class SetChooser(torch.nn.Module):
     def forward(self, x):
         context, crowd = context_and_crowd(x)
         each = torch.cat([crowd, context.unsqueeze(1).expand(-1, crowd.shape[1], -1)], 2)
-        each = self.phi1(self.between(self.phi0(each).relu())).relu()
+        each = self.each_bystander(self.phi0(each).relu())
         pooled = torch.cat([context, each.sum(1), each.max(1).values], 1)
         return self.rho1(self.rho0(pooled).relu())
+
+    def each_bystander(self, each):
+        """φ's layers after the first, on its units (rows, K, units)."""
+        return self.phi1(self.between(each)).relu()
 
     def between(self, each):
         """What φ1 reads of φ0's units (rows, K, units): here, the units themselves."""
@@ -168,22 +172,33 @@ class AttentionChooser(SetChooser):
     own units beside each head's attended mean of everyone's. Sum and max pooling alone let
     `rho` see the crowd only after each bystander was read on its own; with attention, "this
     one is behind that one" can shape what each bystander contributes. More heads (hypothesis
-    50) let it weigh the others by more than one such relation at once."""
+    50) let it weigh the others by more than one such relation at once, and more layers
+    (hypothesis 53) let what a bystander contributes depend on what the others made of theirs:
+    layer 2 attends over φ1's units (`att2_q`, `att2_k`) and `phi2` reads them, and so on."""
 
-    def __init__(self, obs_dim, phi_hidden, hidden, outputs, key_len=32, heads=1):
+    def __init__(self, obs_dim, phi_hidden, hidden, outputs, key_len=32, heads=1, layers=1):
         super().__init__(obs_dim, phi_hidden, hidden, outputs)
-        self.heads = heads
-        self.att_q = torch.nn.Linear(phi_hidden, heads * key_len)
-        self.att_k = torch.nn.Linear(phi_hidden, heads * key_len)
-        self.phi1 = torch.nn.Linear((1 + heads) * phi_hidden, phi_hidden)
+        self.heads, self.layers = heads, layers
+        for layer in range(1, layers + 1):
+            prefix = attention_prefix(layer)
+            setattr(self, f'{prefix}_q', torch.nn.Linear(phi_hidden, heads * key_len))
+            setattr(self, f'{prefix}_k', torch.nn.Linear(phi_hidden, heads * key_len))
+            setattr(self, f'phi{layer}', torch.nn.Linear((1 + heads) * phi_hidden, phi_hidden))
+        self.LAYERS = ('phi0',) + sum(((f'{attention_prefix(layer)}_q', f'{attention_prefix(layer)}_k', f'phi{layer}')
+                                       for layer in range(1, layers + 1)), ()) + ('rho0', 'rho1')
 
-    LAYERS = ('phi0', 'att_q', 'att_k', 'phi1', 'rho0', 'rho1')
+    def each_bystander(self, each):
+        for layer in range(1, self.layers + 1):
+            each = getattr(self, f'phi{layer}')(self.between(each, attention_prefix(layer))).relu()
+        return each
 
-    def between(self, each):
+    def between(self, each, prefix='att'):
         """Each bystander's units beside the mean of its row's, weighted by each head's attention
-        (rows, K, (1 + heads) * units)."""
-        key_len = self.att_q.out_features // self.heads
-        queries, keys = self.att_q(each), self.att_k(each)
+        of the layer whose queries and keys are `{prefix}_q` and `{prefix}_k` (rows, K,
+        (1 + heads) * units)."""
+        att_q, att_k = getattr(self, f'{prefix}_q'), getattr(self, f'{prefix}_k')
+        key_len = att_q.out_features // self.heads
+        queries, keys = att_q(each), att_k(each)
         mixed = [each]
         for head in range(self.heads):
             part = slice(head * key_len, (head + 1) * key_len)
@@ -193,9 +208,18 @@ class AttentionChooser(SetChooser):
 
     @staticmethod
     def extra_widths(tensors):
-        """(key_len, heads): φ1 reads (1 + heads) blocks of φ0's units."""
+        """(key_len, heads, layers): φ1 reads (1 + heads) blocks of φ0's units."""
         heads = tensors['phi1.weight'].shape[1] // tensors['phi0.weight'].shape[0] - 1
-        return (tensors['att_q.weight'].shape[0] // heads, heads)
+        layers = 1
+        while f'phi{layers + 1}.weight' in tensors:
+            layers += 1
+        return (tensors['att_q.weight'].shape[0] // heads, heads, layers)
+
+
+def attention_prefix(layer):
+    """The name of attention layer `layer`'s queries and keys: `att` for the first (the name
+    the committed classifier was written with), `att2`, `att3`, … after it."""
+    return 'att' if layer == 1 else f'att{layer}'
 
 
 def crowd_shared_standardisation(x):

@@ -42,11 +42,15 @@ parser.add_argument('--attention', action='store_true',
 parser.add_argument('--phi-hidden', type=int, default=64, help="with --sets: the units of each bystander's network")
 parser.add_argument('--heads', type=int, default=1,
                     help="with --attention: attention heads, each with keys of 32 (hypothesis 50)")
+parser.add_argument('--attention-layers', type=int, default=1,
+                    help="with --attention: layers of φ, each after an attention over the last one's units (hypothesis 53)")
 args = parse_fit_arguments(parser)
 if args.attention and not args.sets:
     parser.error('--attention needs --sets')
 if args.heads < 1 or (args.heads > 1 and not args.attention):
     parser.error('--heads takes a count of at least 1, and more than 1 needs --attention')
+if args.attention_layers < 1 or (args.attention_layers > 1 and not args.attention):
+    parser.error('--attention-layers takes a count of at least 1, and more than 1 needs --attention')
 
 obs, gain, held_out, label, fitted = planner_states(args.dumps, args.margin, args.keep_share)
 x, y = obs[fitted], label[fitted]
@@ -71,7 +75,8 @@ print(f"{steps} bodyguard-steps, the planner leaves shield on {100 * leaves:.1f}
       f"fitting {len(x)} rows ({len(x) // (1 if args.no_symmetries else 8)} states)")
 
 if args.attention:
-    net = AttentionChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES), heads=args.heads)
+    net = AttentionChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES), heads=args.heads,
+                           layers=args.attention_layers)
 elif args.sets:
     net = SetChooser(x.shape[1], args.phi_hidden, args.hidden, 1 + len(CANDIDATES))
 else:

@@ -6,7 +6,8 @@
 //! network fitted with `--attention` (`dumps.AttentionChooser`, hypothesis 49) also has `att_q`
 //! and `att_k`: between φ's layers each bystander attends over its row's bystanders, and `phi1`
 //! reads its own units beside each head's attended mean (one head, or `--heads` of them,
-//! hypothesis 50).
+//! hypothesis 50). With `--attention-layers N` (hypothesis 53) φ has N such layers: `phi2`
+//! reads φ1's units beside what `att2_q` and `att2_k` attend to of them, and so on.
 //!
 //! The context is everything in the row but the bystanders (own state, the VIP, teammates,
 //! utterances, and shield's advice); a bystander is its position minus own and its velocity.
@@ -40,17 +41,23 @@ pub(crate) struct Crowd {
     /// arithmetic; split, the pair plays 14% more env steps/s (`actor bench`).
     phi0_bystander: Columns,
     phi0_context: Dense,
-    /// Present where the fit had `--attention`; φ1 then reads each bystander's units beside
-    /// what it attended to.
-    attention: Option<Attention>,
-    phi1: Dense,
+    /// φ1, φ2, …: at least one.
+    phi: Vec<PhiLayer>,
     rho: [Dense; 2],
 }
 
+/// One of φ's layers after the first.
+struct PhiLayer {
+    /// Present where the fit had `--attention`; the layer then reads each bystander's units
+    /// beside what it attended to.
+    attention: Option<Attention>,
+    dense: Dense,
+}
+
 /// The bystanders of a row attending over one another between φ's layers
-/// (`dumps.AttentionChooser`, docs/results/notes.md hypotheses 49 and 50): each head's scaled
-/// dot-product scores, softmaxed over the row's bystanders, weigh their φ0 units. Head h reads
-/// the h-th block of `query`'s and `key`'s outputs.
+/// (`dumps.AttentionChooser`, docs/results/notes.md hypotheses 49, 50 and 53): each head's
+/// scaled dot-product scores, softmaxed over the row's bystanders, weigh their units from the
+/// layer before. Head h reads the h-th block of `query`'s and `key`'s outputs.
 struct Attention {
     query: Dense,
     key: Dense,
@@ -98,42 +105,51 @@ impl ChooserNet {
             anyhow::ensure!(crowd.count > 0, no_crowd());
             let context = inputs.checked_sub(BYSTANDER_LEN * crowd.count).with_context(no_crowd)?;
             let phi0 = layer("phi0", BYSTANDER_LEN + context)?;
-            let attention = if file.tensor("att_q.weight").is_ok() {
-                let (query, key) = (layer("att_q", phi0.outputs())?, layer("att_k", phi0.outputs())?);
-                anyhow::ensure!(
-                    query.outputs() == key.outputs(),
-                    "{}: att_q gives {} values and att_k {}; scores need the same",
-                    path.display(),
-                    query.outputs(),
-                    key.outputs()
-                );
-                // The file says its head count only through what φ1 reads: its own units and
-                // one attended block per head.
-                let phi1_reads = file.tensor("phi1.weight").ok().and_then(|t| t.shape().get(1).copied());
-                let heads = phi1_reads.map_or(0, |n| (n / phi0.outputs()).saturating_sub(1));
-                anyhow::ensure!(
-                    heads > 0 && query.outputs() % heads == 0,
-                    "{}: layer phi1 reads {} values, which is not φ0's {} units and whole heads of att_q's {}",
-                    path.display(),
-                    phi1_reads.unwrap_or(0),
-                    phi0.outputs(),
-                    query.outputs()
-                );
-                Some(Attention { query, key, heads })
-            } else {
-                None
-            };
-            let phi1_inputs = phi0.outputs() * (1 + attention.as_ref().map_or(0, |a| a.heads));
-            let phi1 = layer("phi1", phi1_inputs)?;
-            let rho0 = layer("rho0", context + 2 * phi1.outputs())?;
+            // φ1 always; φ2, … for as long as the file has them.
+            let mut phi: Vec<PhiLayer> = Vec::new();
+            while phi.is_empty() || file.tensor(&format!("phi{}.weight", phi.len() + 1)).is_ok() {
+                let number = phi.len() + 1;
+                let units = phi.last().map_or(phi0.outputs(), |last| last.dense.outputs());
+                let (name, prefix) = (format!("phi{number}"), attention_prefix(number));
+                let attention = if file.tensor(&format!("{prefix}_q.weight")).is_ok() {
+                    let query = layer(&format!("{prefix}_q"), units)?;
+                    let key = layer(&format!("{prefix}_k"), units)?;
+                    anyhow::ensure!(
+                        query.outputs() == key.outputs(),
+                        "{}: {prefix}_q gives {} values and {prefix}_k {}; scores need the same",
+                        path.display(),
+                        query.outputs(),
+                        key.outputs()
+                    );
+                    // The file says its head count only through what the layer reads: its own
+                    // units and one attended block per head.
+                    let reads =
+                        file.tensor(&format!("{name}.weight")).ok().and_then(|t| t.shape().get(1).copied());
+                    let heads = reads.map_or(0, |n| (n / units).saturating_sub(1));
+                    anyhow::ensure!(
+                        heads > 0 && query.outputs() % heads == 0,
+                        "{}: layer {name} reads {} values, which is not the last layer's {units} units and \
+                         whole heads of {prefix}_q's {}",
+                        path.display(),
+                        reads.unwrap_or(0),
+                        query.outputs()
+                    );
+                    Some(Attention { query, key, heads })
+                } else {
+                    None
+                };
+                let dense = layer(&name, units * (1 + attention.as_ref().map_or(0, |a| a.heads)))?;
+                phi.push(PhiLayer { attention, dense });
+            }
+            let units = phi.last().map_or(0, |last| last.dense.outputs());
+            let rho0 = layer("rho0", context + 2 * units)?;
             let rho1 = layer("rho1", rho0.outputs())?;
             let (phi0_bystander, phi0_context) = phi0.split_first_inputs(BYSTANDER_LEN);
             ChooserNet::Crowd(Box::new(Crowd {
                 layout: crowd,
                 phi0_bystander,
                 phi0_context,
-                attention,
-                phi1,
+                phi,
                 rho: [rho0, rho1],
             }))
         } else {
@@ -162,9 +178,11 @@ impl ChooserNet {
     pub fn widths(&self) -> Vec<usize> {
         match self {
             ChooserNet::Flat(layers) => layers.iter().map(Dense::outputs).collect(),
-            ChooserNet::Crowd(crowd) => {
-                [&crowd.phi0_context, &crowd.phi1].into_iter().chain(&crowd.rho).map(Dense::outputs).collect()
-            }
+            ChooserNet::Crowd(crowd) => std::iter::once(&crowd.phi0_context)
+                .chain(crowd.phi.iter().map(|layer| &layer.dense))
+                .chain(&crowd.rho)
+                .map(Dense::outputs)
+                .collect(),
         }
     }
 
@@ -188,7 +206,6 @@ impl Crowd {
         let CrowdLayout { at, count } = self.layout;
         let end = at + BYSTANDER_LEN * count;
         let row_len = self.phi0_context.inputs() + BYSTANDER_LEN * count;
-        let width = self.phi1.outputs();
         let CrowdScratch { context, bystanders, each, hidden, queries, keys, weights, mixed } = scratch;
         context.clear();
         bystanders.clear();
@@ -207,16 +224,20 @@ impl Crowd {
             }
         }
         self.phi0_bystander.add_to(bystanders, each, true);
-        match &self.attention {
-            Some(attention) => {
-                attention.mix(each, count, [queries, keys, weights], mixed);
-                self.phi1.apply(mixed, true, hidden);
+        for layer in &self.phi {
+            match &layer.attention {
+                Some(attention) => {
+                    attention.mix(each, count, [queries, keys, weights], mixed);
+                    layer.dense.apply(mixed, true, hidden);
+                }
+                None => layer.dense.apply(each, true, hidden),
             }
-            None => self.phi1.apply(each, true, hidden),
+            std::mem::swap(each, hidden);
         }
+        let width = self.phi.last().map_or(0, |last| last.dense.outputs());
         output.clear();
         let context_len = self.phi0_context.inputs();
-        for (context, crowd) in context.chunks_exact(context_len).zip(hidden.chunks_exact(width * count)) {
+        for (context, crowd) in context.chunks_exact(context_len).zip(each.chunks_exact(width * count)) {
             output.extend_from_slice(context);
             let start = output.len();
             output.resize(start + 2 * width, 0.0);
@@ -232,6 +253,16 @@ impl Crowd {
         }
         self.rho[0].apply(output, true, hidden);
         self.rho[1].apply(hidden, false, x);
+    }
+}
+
+/// The name of φ layer `number`'s attention queries and keys: `att` for φ1 (the name the
+/// committed classifier was written with), `att2` for φ2, and so on (`dumps.attention_prefix`).
+fn attention_prefix(number: usize) -> String {
+    if number == 1 {
+        "att".to_string()
+    } else {
+        format!("att{number}")
     }
 }
 
@@ -305,12 +336,23 @@ mod tests {
         tensors(seed, &[("phi1", PHI, PHI)])
     }
 
-    /// The same with its bystanders attending over one another, by `heads` heads.
-    fn attention_tensors(seed: u64, heads: usize) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
-        tensors(
-            seed,
-            &[("att_q", heads * KEY, PHI), ("att_k", heads * KEY, PHI), ("phi1", PHI, (1 + heads) * PHI)],
-        )
+    /// The same with its bystanders attending over one another, by `heads` heads, before each
+    /// of φ's `layers` layers after the first.
+    fn attention_tensors(
+        seed: u64,
+        heads: usize,
+        layers: usize,
+    ) -> Vec<(&'static str, Vec<f32>, Vec<usize>)> {
+        let mut middle = Vec::new();
+        for number in 1..=layers {
+            let prefix = attention_prefix(number);
+            middle.push((format!("{prefix}_q"), heads * KEY, PHI));
+            middle.push((format!("{prefix}_k"), heads * KEY, PHI));
+            middle.push((format!("phi{number}"), PHI, (1 + heads) * PHI));
+        }
+        let middle: Vec<(&str, usize, usize)> =
+            middle.iter().map(|(name, outputs, inputs)| (name.as_str(), *outputs, *inputs)).collect();
+        tensors(seed, &middle)
     }
 
     /// φ0, then the `middle` layers (name, outputs, inputs), then ρ, with random weights.
@@ -345,9 +387,10 @@ mod tests {
     }
 
     /// `dumps.SetChooser.forward`, or `AttentionChooser`'s (with as many heads as `att_q` has
-    /// blocks of `KEY`) where the tensors have `att_q`, written out one row, bystander and unit
-    /// at a time.
+    /// blocks of `KEY`, and as many layers as there are `phiN`) where the tensors have
+    /// `att_q`, written out one row, bystander and unit at a time.
     fn by_hand(columns: &[(&str, Vec<f32>, Vec<usize>)], row: &[f32]) -> Vec<f32> {
+        let has = |key: &str| columns.iter().any(|(k, ..)| *k == key);
         let tensor = |key: &str| &columns.iter().find(|(k, ..)| *k == key).unwrap().1;
         let heads =
             columns.iter().find(|(k, ..)| *k == "att_q.weight").map_or(0, |(_, _, shape)| shape[0] / KEY);
@@ -366,32 +409,43 @@ mod tests {
         };
         let end = AT + BYSTANDER_LEN * COUNT;
         let context: Vec<f32> = row[..AT].iter().chain(&row[end..]).copied().collect();
-        let first: Vec<Vec<f32>> = row[AT..end]
+        let mut units: Vec<Vec<f32>> = row[AT..end]
             .chunks_exact(BYSTANDER_LEN)
             .map(|bystander| {
                 let input: Vec<f32> = bystander.iter().chain(&context).copied().collect();
                 layer("phi0", &input, true)
             })
             .collect();
-        let (mut sum, mut max) = (vec![0.0; PHI], vec![f32::NEG_INFINITY; PHI]);
-        for own in &first {
-            let mut input = own.clone();
-            let query = if heads > 0 { layer("att_q", own, false) } else { Vec::new() };
-            for head in 0..heads {
-                let scores: Vec<f32> = first
-                    .iter()
-                    .map(|other| {
-                        let key = layer("att_k", other, false);
-                        (head * KEY..(head + 1) * KEY).map(|i| query[i] * key[i]).sum::<f32>()
-                            / (KEY as f32).sqrt()
-                    })
-                    .collect();
-                let total: f32 = scores.iter().map(|s| s.exp()).sum();
-                input.extend(
-                    (0..PHI).map(|u| (0..COUNT).map(|j| scores[j].exp() / total * first[j][u]).sum::<f32>()),
-                );
+        let mut number = 1;
+        while has(&format!("phi{number}.weight")) {
+            let prefix = attention_prefix(number);
+            let heads = if has(&format!("{prefix}_q.weight")) { heads } else { 0 };
+            let mut next = Vec::new();
+            for own in &units {
+                let mut input = own.clone();
+                let query = if heads > 0 { layer(&format!("{prefix}_q"), own, false) } else { Vec::new() };
+                for head in 0..heads {
+                    let scores: Vec<f32> = units
+                        .iter()
+                        .map(|other| {
+                            let key = layer(&format!("{prefix}_k"), other, false);
+                            (head * KEY..(head + 1) * KEY).map(|i| query[i] * key[i]).sum::<f32>()
+                                / (KEY as f32).sqrt()
+                        })
+                        .collect();
+                    let total: f32 = scores.iter().map(|s| s.exp()).sum();
+                    input.extend(
+                        (0..PHI)
+                            .map(|u| (0..COUNT).map(|j| scores[j].exp() / total * units[j][u]).sum::<f32>()),
+                    );
+                }
+                next.push(layer(&format!("phi{number}"), &input, true));
             }
-            let each = layer("phi1", &input, true);
+            units = next;
+            number += 1;
+        }
+        let (mut sum, mut max) = (vec![0.0; PHI], vec![f32::NEG_INFINITY; PHI]);
+        for each in &units {
             for u in 0..PHI {
                 sum[u] += each[u];
                 max[u] = max[u].max(each[u]);
@@ -420,8 +474,10 @@ mod tests {
 
     #[test]
     fn a_set_network_with_attention_computes_what_its_fit_does() {
-        assert_computes_what_its_fit_does(&attention_tensors(1, 1), "same-attending");
-        assert_computes_what_its_fit_does(&attention_tensors(1, 2), "same-attending-twice");
+        assert_computes_what_its_fit_does(&attention_tensors(1, 1, 1), "same-attending");
+        assert_computes_what_its_fit_does(&attention_tensors(1, 2, 1), "same-attending-twice");
+        assert_computes_what_its_fit_does(&attention_tensors(1, 1, 2), "same-attending-two-layers");
+        assert_computes_what_its_fit_does(&attention_tensors(1, 2, 3), "same-heads-three-layers");
     }
 
     #[test]
@@ -430,14 +486,17 @@ mod tests {
         let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(6);
         let row = random(INPUTS, &mut rng);
         let plain = logits(&read(&crowd_tensors(7), "plain").unwrap(), &row);
-        let attending = logits(&read(&attention_tensors(7, 1), "attending").unwrap(), &row);
+        let attending = logits(&read(&attention_tensors(7, 1, 1), "attending").unwrap(), &row);
         assert_ne!(plain, attending);
     }
 
     #[test]
     fn a_set_network_does_not_care_which_slot_a_bystander_is_in() {
-        let attending =
-            [(attention_tensors(3, 1), "order-attending"), (attention_tensors(3, 2), "order-heads")];
+        let attending = [
+            (attention_tensors(3, 1, 1), "order-attending"),
+            (attention_tensors(3, 2, 1), "order-heads"),
+            (attention_tensors(3, 1, 2), "order-layers"),
+        ];
         for (tensors, name) in [(crowd_tensors(3), "order")].into_iter().chain(attending) {
             assert_slot_does_not_matter(&read(&tensors, name).unwrap());
         }
@@ -470,7 +529,7 @@ mod tests {
             crowd_tensors(5).into_iter().filter(|(k, ..)| !k.starts_with("rho1")).collect();
         let error = format!("{:#}", read(&without_rho1, "short").err().unwrap());
         assert!(error.contains("rho1"), "{error}");
-        let mut wide_keys = attention_tensors(5, 1);
+        let mut wide_keys = attention_tensors(5, 1, 1);
         for (_, values, shape) in wide_keys.iter_mut().filter(|(k, ..)| k.starts_with("att_k")) {
             let per_output = values.len() / KEY;
             values.extend(vec![0.5; per_output]);
@@ -479,7 +538,7 @@ mod tests {
         let error = format!("{:#}", read(&wide_keys, "keys").err().unwrap());
         assert!(error.contains("att_k"), "{error}");
         // Two heads by φ1, but queries and keys that do not split into two.
-        let mut odd_keys = attention_tensors(5, 2);
+        let mut odd_keys = attention_tensors(5, 2, 1);
         for (_, values, shape) in odd_keys.iter_mut().filter(|(k, ..)| k.starts_with("att_")) {
             let per_output = values.len() / shape[0];
             values.truncate(per_output * (2 * KEY - 1));
@@ -487,5 +546,10 @@ mod tests {
         }
         let error = format!("{:#}", read(&odd_keys, "odd").err().unwrap());
         assert!(error.contains("phi1") && error.contains("whole heads"), "{error}");
+        // A second layer whose attention is there but whose keys are missing.
+        let without_keys: Vec<_> =
+            attention_tensors(5, 1, 2).into_iter().filter(|(k, ..)| !k.starts_with("att2_k")).collect();
+        let error = format!("{:#}", read(&without_keys, "no-keys").err().unwrap());
+        assert!(error.contains("att2_k"), "{error}");
     }
 }
