@@ -179,13 +179,14 @@ class AttentionChooser(SetChooser):
     def __init__(self, obs_dim, phi_hidden, hidden, outputs, key_len=32, heads=1, layers=1):
         super().__init__(obs_dim, phi_hidden, hidden, outputs)
         self.heads, self.layers = heads, layers
+        names = ['phi0']
         for layer in range(1, layers + 1):
             prefix = attention_prefix(layer)
             setattr(self, f'{prefix}_q', torch.nn.Linear(phi_hidden, heads * key_len))
             setattr(self, f'{prefix}_k', torch.nn.Linear(phi_hidden, heads * key_len))
             setattr(self, f'phi{layer}', torch.nn.Linear((1 + heads) * phi_hidden, phi_hidden))
-        self.LAYERS = ('phi0',) + sum(((f'{attention_prefix(layer)}_q', f'{attention_prefix(layer)}_k', f'phi{layer}')
-                                       for layer in range(1, layers + 1)), ()) + ('rho0', 'rho1')
+            names += [f'{prefix}_q', f'{prefix}_k', f'phi{layer}']
+        self.LAYERS = tuple(names) + ('rho0', 'rho1')
 
     def each_bystander(self, each):
         for layer in range(1, self.layers + 1):
