@@ -142,11 +142,7 @@ class SetChooser(torch.nn.Module):
 
     def each_bystander(self, each):
         """φ's layers after the first, on its units (rows, K, units)."""
-        return self.phi1(self.between(each)).relu()
-
-    def between(self, each):
-        """What φ1 reads of φ0's units (rows, K, units): here, the units themselves."""
-        return each
+        return self.phi1(each).relu()
 
     @classmethod
     def from_tensors(cls, tensors):
@@ -193,7 +189,7 @@ class AttentionChooser(SetChooser):
             each = getattr(self, f'phi{layer}')(self.between(each, attention_prefix(layer))).relu()
         return each
 
-    def between(self, each, prefix='att'):
+    def between(self, each, prefix):
         """Each bystander's units beside the mean of its row's, weighted by each head's attention
         of the layer whose queries and keys are `{prefix}_q` and `{prefix}_k` (rows, K,
         (1 + heads) * units)."""
