@@ -17,7 +17,8 @@ planner.rs's CANDIDATES in order). With `--sets` the network reads the crowd as 
 and every bystander slot shares one standardisation; `--sets --attention` lets the bystanders
 attend to one another between that network's layers (dumps.AttentionChooser, hypothesis 49, the
 classifier configs/mall.toml plays); `--attention-layers 2` attends again before a third layer
-of that network (hypothesis 53: better on the same labels, on the ring, at 1.8 times the cost).
+of that network (hypothesis 53: better on the same labels, on the ring, at 1.8 times the cost;
+hypothesis 56: on the four dumps, the best fit held out and no better in closed loop).
 
     ~/.cache/bodyguard/torch-*/bin/python learner/analysis/planner_distil.py D/planner.safetensors [MORE] --out NET.safetensors
 """
