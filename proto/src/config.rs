@@ -259,6 +259,14 @@ impl Default for Bodyguard {
 pub struct Observation {
     /// K: bystanders in the observation, nearest the VIP first. (default: 10, all of them)
     pub nearest_bystanders: usize,
+    /// false: a bodyguard does not see its teammates: their positions' slots stay in the
+    /// layout and read 0 (the authors' code observes no teammate without communication). The
+    /// global critic still reads every bodyguard's own position in the team's observations, so
+    /// this is where it knows what a local critic cannot (docs/results/notes.md, hypothesis
+    /// 57). The advice chooser reads those slots and refuses it. (default: true, the paper's
+    /// "physical state of all the entities")
+    #[serde(skip_serializing_if = "is_true")]
+    pub teammates: bool,
     /// Ours, not the paper's: also give each observed bystander's threat level and whether a
     /// bodyguard blocks it (2 per bystander, at the end), instead of leaving the networks to
     /// infer them from positions. (default: false)
@@ -362,12 +370,19 @@ impl Default for Observation {
     fn default() -> Self {
         Self {
             nearest_bystanders: 10,
+            teammates: true,
             threat_features: false,
             closing_speeds: false,
             shield_advice: false,
             advice_chooser: String::new(),
         }
     }
+}
+
+/// For `skip_serializing_if` on a flag that defaults to true: a file that leaves it at the
+/// default serialises (and fingerprints) as it did before the flag existed.
+fn is_true(flag: &bool) -> bool {
+    *flag
 }
 
 /// Bhatia et al.'s threat level (SPEC §3.5).
@@ -568,6 +583,11 @@ impl Scenario {
                 "scenario.observation.nearest_bystanders ({}) is larger than scenario.bystanders ({})",
                 self.observation.nearest_bystanders, self.bystanders
             )));
+        }
+        if !self.observation.teammates && !self.observation.advice_chooser.is_empty() {
+            return Err(invalid(
+                "scenario.observation.advice_chooser reads the teammates' positions: keep teammates = true",
+            ));
         }
         if self.bodyguard.dim_c == 0 {
             return Err(invalid("scenario.bodyguard.dim_c must be at least 1 (symbol 0 is silence)"));
@@ -809,6 +829,19 @@ mod tests {
             "[scenario.observation]\nshield_advice = true\nadvice_chooser = \"/no/such.safetensors@0.8\"\n";
         let e = Config::parse(text).unwrap_err();
         assert!(e.0.contains("no network file \"/no/such.safetensors\""), "{e}");
+    }
+
+    #[test]
+    fn bodyguards_blind_to_their_teammates_are_another_scenario_of_the_same_size() {
+        let blind = Config::parse("[scenario.observation]\nteammates = false\n").unwrap();
+        assert_eq!(blind.scenario.obs_dim(), Config::default().scenario.obs_dim());
+        assert_ne!(blind.fingerprint(), Config::default().fingerprint());
+        // Left at its default, the flag is not written: older files keep their fingerprints.
+        let default = serde_json::to_string(&Config::default().scenario.observation).unwrap();
+        assert!(!default.contains("teammates"), "{default}");
+        let text = "[scenario.observation]\nteammates = false\nshield_advice = true\nadvice_chooser = \"x.safetensors\"\n";
+        let e = Config::parse(text).unwrap_err();
+        assert!(e.0.contains("keep teammates = true"), "{e}");
     }
 
     #[test]

@@ -533,6 +533,7 @@ impl World {
             vip_goal: self.stores[self.vip_goal],
             guard_pos: &self.pos[guards.clone()],
             guard_vel: &self.vel[guards],
+            teammates: s.observation.teammates,
             utterances: &self.utterance,
             dim_c: s.bodyguard.dim_c,
             crowd: &self.crowd,

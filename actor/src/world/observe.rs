@@ -8,7 +8,7 @@
 //! | 2 | own position − VIP position | 2 |
 //! | 4 | VIP velocity | 2 |
 //! | 6 | VIP goal − VIP position | 2 |
-//! | 8 | each other bodyguard's position − own, in index order | 2·(N−1) [4] |
+//! | 8 | each other bodyguard's position − own, in index order (0 with `teammates = false`) | 2·(N−1) [4] |
 //! | … | the K bystanders nearest the VIP, nearest first: position − own, then velocity | 4·K [40] |
 //! | … | each other bodyguard's last utterance, in index order | dim_c·(N−1) [8] |
 //! | … | with `threat_features` only: per observed bystander, its threat level and 1 if a bodyguard blocks it | 2·K [0] |
@@ -73,6 +73,8 @@ pub struct ObservationInputs<'a> {
     pub vip_goal: Vec2,
     pub guard_pos: &'a [Vec2],
     pub guard_vel: &'a [Vec2],
+    /// Whether a bodyguard sees the others' positions (`[scenario.observation] teammates`).
+    pub teammates: bool,
     /// `guards × dim_c`.
     pub utterances: &'a [f32],
     pub dim_c: usize,
@@ -132,8 +134,12 @@ pub fn observe(inputs: &ObservationInputs, me: usize, out: &mut [f32]) {
     let others = inputs.guard_pos.len() - 1;
     let (teammates, rest) = rest.split_at_mut(2 * others);
     let (before, after) = (&inputs.guard_pos[..me], &inputs.guard_pos[me + 1..]);
-    for (slot, p) in teammates.as_chunks_mut::<2>().0.iter_mut().zip(before.iter().chain(after)) {
-        *slot = [p.x - own.x, p.y - own.y];
+    if inputs.teammates {
+        for (slot, p) in teammates.as_chunks_mut::<2>().0.iter_mut().zip(before.iter().chain(after)) {
+            *slot = [p.x - own.x, p.y - own.y];
+        }
+    } else {
+        teammates.fill(0.0);
     }
 
     let (crowd, rest) = rest.split_at_mut(4 * inputs.crowd.len());
@@ -192,6 +198,7 @@ mod tests {
             vip_goal: Vec2::new(0.9, -0.5),
             guard_pos: &guard_pos,
             guard_vel: &guard_vel,
+            teammates: true,
             utterances: &utterances,
             dim_c: 4,
             crowd: &crowd,
@@ -234,6 +241,14 @@ mod tests {
         ];
         for (i, (got, want)) in out.iter().zip(want).enumerate() {
             assert!((got - want).abs() < 1e-6, "index {i}: got {got}, want {want}");
+        }
+
+        // Blind to the teammates: their four slots read 0, and nothing else moves.
+        let mut blind = vec![f32::NAN; dim];
+        observe(&ObservationInputs { teammates: false, ..inputs }, 0, &mut blind);
+        for (i, (got, seen)) in blind.iter().zip(&out).enumerate() {
+            let want = if (8..12).contains(&i) { 0.0 } else { *seen };
+            assert_eq!(*got, want, "index {i}");
         }
     }
 
