@@ -209,6 +209,11 @@ enum Command {
         /// printed are the pair's (its departures and its gain on shield).
         #[arg(long)]
         after: Option<String>,
+        /// What the network is scored against, paired by episode (an `actor eval --policy`
+        /// spec): another chooser, e.g. `distilled:configs/shield-chooser.safetensors@0.7`,
+        /// gives the two networks' head-to-head difference.
+        #[arg(long, default_value = "shield")]
+        against: String,
         /// Episodes of the validation (seed 77,000) and of the evaluation; default 1,000.
         #[arg(long)]
         episodes: Option<u64>,
@@ -485,9 +490,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             let player = actor::policy::PolicySpec::parse(&policy).map_err(anyhow::Error::msg)?;
             planner_dump::dump(&config, &planner, &player, episodes, seed, &out)?;
         }
-        Command::DistilEval { config, net, threshold, after, episodes, eval_seed } => {
+        Command::DistilEval { config, net, threshold, after, against, episodes, eval_seed } => {
             let config = cli::load_config(&config)?;
-            planner_distil::eval(&config, &net, &threshold, after.as_deref(), episodes, eval_seed)?
+            planner_distil::eval(&config, &net, &threshold, after.as_deref(), &against, episodes, eval_seed)?
         }
         Command::CriticChoose { run_dir, margin, episodes, eval_seed } => {
             critic_choose::eval(&run_dir, &margin, episodes, eval_seed)?

@@ -16,17 +16,21 @@ use std::path::Path;
 
 /// Plays the network at each threshold on validation episodes, and the threshold that scores
 /// best there on the evaluation's episodes (seed 1000 unless `eval_seed` says otherwise);
-/// prints each against `shield`, paired by episode. With `after` (`NET@THRESHOLD`), that
-/// chooser's departures come first and the swept network is its fallback (hypothesis 44).
+/// prints each against `against` (an `actor eval --policy` spec, `shield` on the command
+/// line's default), paired by episode: against another chooser, that is the two networks'
+/// head-to-head difference with its interval. With `after` (`NET@THRESHOLD`), that chooser's
+/// departures come first and the swept network is its fallback (hypothesis 44).
 pub fn eval(
     config: &Config,
     net: &Path,
     thresholds: &[f32],
     after: Option<&str>,
+    against: &str,
     episodes: Option<u64>,
     eval_seed: Option<u64>,
 ) -> anyhow::Result<()> {
     anyhow::ensure!(!thresholds.is_empty(), "--threshold: give at least one");
+    let baseline = PolicySpec::parse(against).map_err(|e| anyhow::anyhow!("--against {e}"))?;
     anyhow::ensure!(
         thresholds.iter().all(|t| (0.0..1.0).contains(t)),
         "--threshold must be in [0, 1), not {thresholds:?}"
@@ -54,14 +58,14 @@ pub fn eval(
         let clock = std::time::Instant::now();
         let now = actor::eval::play_built(config, &mut policy, episodes, seed)?;
         println!(
-            "{what}, threshold {threshold}: leaves shield on {:.2}% of decisions; {} against shield ({:.0} episodes/s)",
+            "{what}, threshold {threshold}: leaves shield on {:.2}% of decisions; {} against {against} ({:.0} episodes/s)",
             100.0 * policy.departure_share(),
             paired(&now, base),
             episodes as f64 / clock.elapsed().as_secs_f64().max(1e-9)
         );
         Ok(now.iter().map(|e| e.return_mean).sum::<f64>() / now.len() as f64)
     };
-    let shield_on =
-        |seed| actor::eval::play_built(config, PolicySpec::Shield.build(config, 0)?.as_mut(), episodes, seed);
-    validate_then_evaluate(thresholds, eval_seed.unwrap_or(EVAL_SEED), shield_on, play)
+    let baseline_on =
+        |seed| actor::eval::play_built(config, baseline.build(config, 0)?.as_mut(), episodes, seed);
+    validate_then_evaluate(thresholds, eval_seed.unwrap_or(EVAL_SEED), baseline_on, play)
 }
