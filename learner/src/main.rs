@@ -193,7 +193,7 @@ enum Command {
         out: PathBuf,
     },
     /// Play a network fitted to the planner's decisions (learner/analysis/planner_distil.py)
-    /// against shield (docs/results/notes.md, hypothesis 23).
+    /// against shield, or against `--against` (docs/results/notes.md, hypothesis 23).
     DistilEval {
         #[arg(long, default_value = "configs/mall.toml")]
         config: PathBuf,

@@ -4,8 +4,9 @@
 //! `learner/analysis/planner_distil.py` fits, from `learner planner-dump`'s states, a classifier
 //! over "keep shield's movement" and the planner's candidates (docs/results/notes.md,
 //! hypothesis 23), and `actor::policy::distilled` plays it (`distilled:NET@THRESHOLD`). This
-//! chooses its threshold on validation episodes and scores it against `shield`, paired by
-//! episode, on more episodes than `actor eval`'s 1,000 can resolve a gain this small with.
+//! chooses its threshold on validation episodes and scores it against `shield` (or another
+//! chooser, `--against`), paired by episode, on more episodes than `actor eval`'s 1,000 can
+//! resolve a gain this small with.
 
 use crate::closed_loop::{paired, validate_then_evaluate, EVAL_EPISODES, EVAL_SEED};
 use actor::policy::distilled::Distilled;

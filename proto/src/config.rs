@@ -263,8 +263,9 @@ pub struct Observation {
     /// layout and read 0 (the authors' code observes no teammate without communication). The
     /// global critic still reads every bodyguard's own position in the team's observations, so
     /// this is where it knows what a local critic cannot (docs/results/notes.md, hypothesis
-    /// 57). The advice chooser reads those slots and refuses it. (default: true, the paper's
-    /// "physical state of all the entities")
+    /// 57). `shield_advice` is made from every bodyguard's position and still carries some of
+    /// them; the advice chooser reads those slots and refuses the flag. (default: true, the
+    /// paper's "physical state of all the entities")
     #[serde(skip_serializing_if = "is_true")]
     pub teammates: bool,
     /// Ours, not the paper's: also give each observed bystander's threat level and whether a
