@@ -579,6 +579,28 @@ pub(crate) fn mean_log(runs: &[Run]) -> Vec<LogRow> {
 mod tests {
     use super::*;
 
+    /// A user trains any file of `configs/` as it ships: each one loads, validates, and has a
+    /// `[maddpg]` table the learner accepts for its scenario. `small.toml` is the tests' own.
+    #[test]
+    fn every_shipped_config_is_one_the_learner_accepts() {
+        let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs"));
+        let mut names = Vec::new();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let name = path.file_name().unwrap().to_string_lossy().into_owned();
+                let config = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
+                config.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+                let hp = MaddpgConfig::from_config(&config).unwrap_or_else(|e| panic!("{name}: {e}"));
+                hp.validate_for(&config.scenario).unwrap_or_else(|e| panic!("{name}: {e}"));
+                names.push(name);
+            }
+        }
+        names.sort();
+        let want = ["mall-authors.toml", "mall-reference.toml", "mall-six.toml", "mall.toml", "small.toml"];
+        assert_eq!(names, want);
+    }
+
     /// Every lever of `configs/mall.toml` that it sets comes off as a config the learner
     /// accepts, nested keys included: without shield's advice the scenario no longer observes it
     /// and the policy is no longer residual.
