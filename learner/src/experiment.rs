@@ -589,8 +589,8 @@ mod tests {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
                 let name = path.file_name().unwrap().to_string_lossy().into_owned();
+                // `load` validates the config as well as reading it.
                 let config = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
-                config.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
                 let hp = MaddpgConfig::from_config(&config).unwrap_or_else(|e| panic!("{name}: {e}"));
                 hp.validate_for(&config.scenario).unwrap_or_else(|e| panic!("{name}: {e}"));
                 names.push(name);
