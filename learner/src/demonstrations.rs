@@ -10,14 +10,31 @@
 //! A resumed run plays its demonstrations again (the same seed gives the same episodes) to
 //! refill this buffer only; labels refill it as actors send them.
 
+use crate::settings::LearnerSettings;
 use crate::trainer::Trainer;
 use actor::experience::BatchBuilder;
-use actor::policy::PolicySpec;
+use actor::policy::{Policy, PolicySpec};
 use actor::rng::mix;
 use actor::rollout::Rollout;
 use actor::vec_env::VecEnv;
+use proto::config::Config;
 use proto::wire::TransitionBatch;
 use std::sync::Arc;
+
+/// The team `[learner] demonstration_policy` names, built for `config`.
+pub(crate) fn demonstrating_team(
+    config: &Config,
+    settings: &LearnerSettings,
+    seed: u64,
+) -> anyhow::Result<Box<dyn Policy>> {
+    let name = &settings.demonstration_policy;
+    let spec = PolicySpec::parse(name).map_err(|e| anyhow::anyhow!("[learner] demonstration_policy: {e}"))?;
+    anyhow::ensure!(
+        spec.guards_present(),
+        "[learner] demonstration_policy must be a team of bodyguards, got {name:?}"
+    );
+    spec.build(config, seed)
+}
 
 /// Plays `demonstration_episodes` with the demonstrating team, into the trainer's
 /// demonstrations (`[learner] demonstration_capacity`, which labels share). On a fresh run
@@ -28,15 +45,8 @@ pub fn play(trainer: &mut Trainer) -> anyhow::Result<()> {
         return Ok(());
     }
     let config = trainer.config.clone();
-    let spec = PolicySpec::parse(&trainer.settings.demonstration_policy)
-        .map_err(|e| anyhow::anyhow!("[learner] demonstration_policy: {e}"))?;
-    anyhow::ensure!(
-        spec.guards_present(),
-        "[learner] demonstration_policy must be a team of bodyguards, got {:?}",
-        trainer.settings.demonstration_policy
-    );
     let seed = mix(config.run.seed, 0xde_70);
-    let mut team = spec.build(&config, seed)?;
+    let mut team = demonstrating_team(&config, &trainer.settings, seed)?;
     let mut rollout =
         Rollout::new(VecEnv::new(Arc::new(config.scenario.clone()), config.actor.envs, seed, true));
     let mut builder = BatchBuilder::new("demonstrations", &rollout);
@@ -54,7 +64,7 @@ pub fn play(trainer: &mut Trainer) -> anyhow::Result<()> {
             trainer.ingest(&batch)?;
         }
     }
-    tracing::info!(episodes = played, transitions = demonstrations.len(), team = %spec.name(), "demonstrations played");
+    tracing::info!(episodes = played, transitions = demonstrations.len(), team = %trainer.settings.demonstration_policy, "demonstrations played");
     trainer.demonstrations = Some(demonstrations);
     Ok(())
 }

@@ -578,9 +578,14 @@ pub(crate) fn mean_log(runs: &[Run]) -> Vec<LogRow> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use actor::experience::Labeller;
+    use actor::vec_env::VecEnv;
+    use std::sync::Arc;
 
-    /// A user trains any file of `configs/` as it ships: each one loads, validates, and has a
-    /// `[maddpg]` table the learner accepts for its scenario. `small.toml` is the tests' own.
+    /// A user trains any file of `configs/` as it ships: each one loads, validates, has
+    /// `[maddpg]` and `[learner]` tables the learner accepts for its scenario, and the teams it
+    /// names (the demonstrating one, the actors' labeller, the advice its world observes, with
+    /// the chooser files beside it) build. `small.toml` is the tests' own.
     #[test]
     fn every_shipped_config_is_one_the_learner_accepts() {
         let dir = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs"));
@@ -593,6 +598,14 @@ mod tests {
                 let config = Config::load(&path).unwrap_or_else(|e| panic!("{name}: {e}"));
                 let hp = MaddpgConfig::from_config(&config).unwrap_or_else(|e| panic!("{name}: {e}"));
                 hp.validate_for(&config.scenario).unwrap_or_else(|e| panic!("{name}: {e}"));
+                let settings =
+                    LearnerSettings::from_config(&config).unwrap_or_else(|e| panic!("{name}: {e}"));
+                if settings.demonstration_episodes > 0 {
+                    crate::demonstrations::demonstrating_team(&config, &settings, 0)
+                        .unwrap_or_else(|e| panic!("{name}: {e}"));
+                }
+                let envs = VecEnv::new(Arc::new(config.scenario.clone()), 1, 0, true);
+                Labeller::from_config(&config, &envs, 0).unwrap_or_else(|e| panic!("{name}: {e}"));
                 names.push(name);
             }
         }

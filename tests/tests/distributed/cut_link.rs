@@ -4,11 +4,10 @@
 //! actor is declared gone within 15 s of the cut and is back within 15 s of the link's return;
 //! the run finishes. Needs root and `ip`; elsewhere it prints `SKIPPED` and checks nothing.
 
-use crate::{arg, Setup, RUN, SHORT};
+use crate::{Setup, CREDENTIALS, RUN, SHORT};
 use bodyguard_tests::hosts::{reports, wait_learner, Hosts};
 use bodyguard_tests::*;
 use proto::metrics::LearnerMetrics;
-use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::time::Duration;
 
 const EPISODES: u64 = 40_000;
@@ -24,33 +23,12 @@ fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
     // Enough to outlast the cut and the rejoin: 60 s where this config trains 650 episodes a
     // second, 160 s on a two-core machine where it trains 250.
     let setup = Setup::new("cut-link", &small_config(run, EPISODES));
-    let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
-    let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
-    let ep = format!("tcp/{}:7447", hosts.address("learner"));
-    let config = arg(&setup.config);
-    let run_dir = arg(&setup.run_dir);
-    let learner_args = [
-        "train",
-        "--config",
-        config,
-        "--run-dir",
-        run_dir,
-        "--listen",
-        &ep,
-        "--auth-dictionary",
-        arg(&dictionary),
-    ];
-    let mut learner = hosts.spawn("learner", "learner", &bins().learner, &learner_args, &[]);
-    learner.wait_for_line("learner ready", SHORT);
-    let tap = hosts.spawn("learner", "metrics tap", &bins().metrics_tap, &[run, &ep], &credentials);
+    let (ep, mut learner, tap) = setup.start_authenticated_learner_on(&hosts, run);
     let ids = [format!("{run}-a"), format!("{run}-b")];
     let mut actors: Vec<Proc> = ["a", "b"]
         .iter()
         .zip(&ids)
-        .map(|(host, id)| {
-            let args = ["run", "--config", config, "--id", id, "--connect", &ep];
-            hosts.spawn(host, &format!("actor {id}"), &bins().actor, &args, &credentials)
-        })
+        .map(|(host, id)| setup.start_actor_on(&hosts, host, id, &ep, &[], &CREDENTIALS))
         .collect();
     let warm = wait_learner(&tap, "both actors training", RUN, |m| m.actors_alive == 2 && m.rounds >= 100);
     // The rate before the cut, over three seconds of training with both actors.

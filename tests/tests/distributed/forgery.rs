@@ -5,10 +5,9 @@
 //! reason once, keep taking the real learner's weights and run to the end. `weights/latest`
 //! answers the welcomed peer and no one else.
 
-use crate::{Setup, RUN, SHORT};
+use crate::{LocalPair, Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use proto::envelope::encode;
-use proto::keys::Keys;
 use proto::wire::{Credit, Hello, WeightsRequest, WeightsUpdate};
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -19,14 +18,10 @@ const COPIES: u64 = 3;
 #[test]
 fn forged_weights_and_credit_change_nothing_and_actors_follow_their_learner() {
     let run = "t-forgery";
-    let toml = small_config(run, 3000);
-    let setup = Setup::new("forgery", &toml);
-    let fp = proto::config::Config::parse(&toml).expect("the test config parses").fingerprint();
+    let setup = Setup::new("forgery", &small_config(run, 3000));
     let ep = &setup.ep;
-    let mut learner = setup.start_learner(&["--local-actors", "2"]);
-    let watcher = Watcher::new(run, ep);
-    let ids = [format!("{run}-local-0"), format!("{run}-local-1")];
-    let keys = Keys::new(run);
+    let LocalPair { mut learner, watcher, ids, fingerprint: fp, keys } =
+        setup.start_learner_with_local_pair(run);
     for id in &ids {
         watcher.wait_actor(id, &format!("{id} to act with trained weights"), SHORT, |s| {
             working(&s.report) && s.report.policy_version > 0

@@ -53,8 +53,11 @@ mod second_learner;
 mod stopping;
 mod training;
 
-use bodyguard_tests::{learner, serial, Proc, TempDir};
+use bodyguard_tests::hosts::Hosts;
+use bodyguard_tests::{bins, learner, serial, Proc, TempDir, Watcher};
+use proto::keys::Keys;
 use proto::metrics::{ActorMetrics, LearnerMetrics};
+use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::path::PathBuf;
 use std::sync::MutexGuard;
 use std::time::Duration;
@@ -99,6 +102,72 @@ impl Setup {
         learner.wait_for_line("learner ready", SHORT);
         learner
     }
+
+    /// [`Setup::start_learner`] with two local actors, the run's metrics watched, and what a
+    /// peer needs to speak the run's protocol (the tests of the learner's defences start here).
+    pub fn start_learner_with_local_pair(&self, run: &str) -> LocalPair {
+        let learner = self.start_learner(&["--local-actors", "2"]);
+        let watcher = Watcher::new(run, &self.ep);
+        let toml = std::fs::read_to_string(&self.config).expect("the test config reads back");
+        let fingerprint = proto::config::Config::parse(&toml).expect("the test config parses").fingerprint();
+        let ids = [format!("{run}-local-0"), format!("{run}-local-1")];
+        LocalPair { learner, watcher, ids, fingerprint, keys: Keys::new(run) }
+    }
+
+    /// `learner train` on namespace host `learner`, listening at its address and admitting only
+    /// [`CREDENTIALS`], once ready; and a metrics tap beside it. Returns the endpoint, the
+    /// learner and the tap.
+    pub fn start_authenticated_learner_on(&self, hosts: &Hosts, run: &str) -> (String, Proc, Proc) {
+        let dictionary = self.dir.write("users.txt", "trainer:s3cret-pass\n");
+        let ep = format!("tcp/{}:7447", hosts.address("learner"));
+        let (config, run_dir) = (arg(&self.config), arg(&self.run_dir));
+        let args = [
+            "train",
+            "--config",
+            config,
+            "--run-dir",
+            run_dir,
+            "--listen",
+            &ep,
+            "--auth-dictionary",
+            arg(&dictionary),
+        ];
+        let learner = hosts.spawn("learner", "learner", &bins().learner, &args, &[]);
+        learner.wait_for_line("learner ready", SHORT);
+        let tap = hosts.spawn("learner", "metrics tap", &bins().metrics_tap, &[run, &ep], &CREDENTIALS);
+        (ep, learner, tap)
+    }
+
+    /// `actor run` on this config as `id` on namespace host `host`, connecting to `ep` (plus
+    /// `extra`), with environment `env`.
+    pub fn start_actor_on(
+        &self,
+        hosts: &Hosts,
+        host: &str,
+        id: &str,
+        ep: &str,
+        extra: &[&str],
+        env: &[(&str, &str)],
+    ) -> Proc {
+        let mut args = vec!["run", "--config", arg(&self.config), "--id", id, "--connect", ep];
+        args.extend_from_slice(extra);
+        hosts.spawn(host, &format!("actor {id}"), &bins().actor, &args, env)
+    }
+}
+
+/// The one user of [`Setup::start_authenticated_learner_on`]'s dictionary, as the environment
+/// of a process that joins its run.
+pub const CREDENTIALS: [(&str, &str); 2] = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
+
+/// A learner training with two local actors (see [`Setup::start_learner_with_local_pair`]).
+pub struct LocalPair {
+    pub learner: Proc,
+    pub watcher: Watcher,
+    /// The two actors' ids.
+    pub ids: [String; 2],
+    /// The config's fingerprint, which every envelope of the run carries.
+    pub fingerprint: u64,
+    pub keys: Keys,
 }
 
 /// What a finished run's reports add up to (see [`assert_accounts`]).

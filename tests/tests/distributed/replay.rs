@@ -3,9 +3,8 @@
 //! counted as `replayed` or `wrong_actor`, each reason logged once), so the buffer, the
 //! episode count and the replay ratio are what the two honest actors alone make of them.
 
-use crate::{Setup, RUN, SHORT};
+use crate::{LocalPair, Setup, RUN, SHORT};
 use bodyguard_tests::*;
-use proto::keys::Keys;
 use proto::wire::TransitionBatch;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -22,14 +21,10 @@ type Capture = Option<(Vec<u8>, TransitionBatch)>;
 #[test]
 fn a_captured_batch_replayed_under_any_key_adds_nothing() {
     let run = "t-replay";
-    let toml = small_config(run, 3000);
-    let setup = Setup::new("replay", &toml);
-    let fp = proto::config::Config::parse(&toml).expect("the test config parses").fingerprint();
+    let setup = Setup::new("replay", &small_config(run, 3000));
     let ep = &setup.ep;
-    let mut learner = setup.start_learner(&["--local-actors", "2"]);
-    let watcher = Watcher::new(run, ep);
-    let ids = [format!("{run}-local-0"), format!("{run}-local-1")];
-    let keys = Keys::new(run);
+    let LocalPair { mut learner, watcher, ids, fingerprint: fp, keys } =
+        setup.start_learner_with_local_pair(run);
 
     // Listen to actor 0's batches as any peer of the network can, and keep one that closes an
     // episode (so that a replay accepted would show in the episode count too).

@@ -61,10 +61,7 @@ fn learner_actors_and_watchers_train_through_a_zenohd_router() {
     let mut actors: Vec<Proc> = ["a", "b"]
         .iter()
         .zip(&ids)
-        .map(|(host, id)| {
-            let args = ["run", "--config", config, "--id", id, "--connect", &ep];
-            hosts.spawn(host, &format!("actor {id}"), &bins().actor, &args, &[])
-        })
+        .map(|(host, id)| setup.start_actor_on(&hosts, host, id, &ep, &[], &[]))
         .collect();
 
     let status = learner.wait_exit(RUN);

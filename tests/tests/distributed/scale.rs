@@ -7,10 +7,9 @@
 //! replay ratio within ±5% of its target from round 200 on). Needs root and `ip`; elsewhere it
 //! prints `SKIPPED` and checks nothing.
 
-use crate::{arg, assert_accounts, Setup, SHORT};
+use crate::{assert_accounts, Setup, CREDENTIALS, SHORT};
 use bodyguard_tests::hosts::{reports, Hosts};
 use bodyguard_tests::*;
-use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::time::{Duration, Instant};
 
 const HOSTS: [&str; 4] = ["h0", "h1", "h2", "h3"];
@@ -29,32 +28,14 @@ fn sixty_four_actors_on_four_hosts_feed_one_learner() {
     names.extend(HOSTS);
     let Some(hosts) = Hosts::new("scale", &names) else { return };
     let setup = Setup::new("scale", &small_config(run, EPISODES));
-    let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
-    let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
-    let ep = format!("tcp/{}:7447", hosts.address("learner"));
-    let (config, run_dir) = (arg(&setup.config), arg(&setup.run_dir));
-    let learner_args = [
-        "train",
-        "--config",
-        config,
-        "--run-dir",
-        run_dir,
-        "--listen",
-        &ep,
-        "--auth-dictionary",
-        arg(&dictionary),
-    ];
     let started = Instant::now();
-    let mut learner = hosts.spawn("learner", "learner", &bins().learner, &learner_args, &[]);
-    learner.wait_for_line("learner ready", SHORT);
-    let tap = hosts.spawn("learner", "metrics tap", &bins().metrics_tap, &[run, &ep], &credentials);
+    let (ep, mut learner, tap) = setup.start_authenticated_learner_on(&hosts, run);
     let mut ids = Vec::new();
     let mut actors = Vec::new();
     for host in HOSTS {
         for k in 0..ACTORS_PER_HOST {
             let id = format!("{run}-{host}-{k}");
-            let args = ["run", "--config", config, "--id", &id, "--connect", &ep, "--envs", "1"];
-            actors.push(hosts.spawn(host, &format!("actor {id}"), &bins().actor, &args, &credentials));
+            actors.push(setup.start_actor_on(&hosts, host, &id, &ep, &["--envs", "1"], &CREDENTIALS));
             ids.push(id);
         }
     }

@@ -4,10 +4,9 @@
 //! first learner's actors, which stay with the learner that welcomed them; the first learner
 //! notices it, logs it once and counts it in its metrics.
 
-use crate::{arg, Setup, RUN, SHORT};
+use crate::{arg, LocalPair, Setup, RUN, SHORT};
 use bodyguard_tests::*;
 use proto::envelope::encode;
-use proto::keys::Keys;
 use proto::wire::{Credit, PolicyWeights, WeightsUpdate};
 use std::time::{Duration, Instant};
 use zenoh::Wait as _;
@@ -17,13 +16,10 @@ fn a_second_learner_of_the_run_is_refused_and_the_first_ones_actors_stay() {
     let run = "t-second";
     // Long enough that the first learner is still training when the stray leaves: at 3,000
     // episodes (under 3 s idle) it once finished before, and the stray's exit went unseen.
-    let toml = small_config(run, 15000);
-    let setup = Setup::new("second-learner", &toml);
-    let fp = proto::config::Config::parse(&toml).expect("the test config parses").fingerprint();
+    let setup = Setup::new("second-learner", &small_config(run, 15000));
     let ep = &setup.ep;
-    let mut first = setup.start_learner(&["--local-actors", "2"]);
-    let watcher = Watcher::new(run, ep);
-    let ids = [format!("{run}-local-0"), format!("{run}-local-1")];
+    let LocalPair { learner: mut first, watcher, ids, fingerprint: fp, keys } =
+        setup.start_learner_with_local_pair(run);
     for id in &ids {
         watcher.wait_actor(id, &format!("{id} to work"), SHORT, |s| {
             working(&s.report) && s.report.transitions_sent > 0
@@ -61,7 +57,6 @@ fn a_second_learner_of_the_run_is_refused_and_the_first_ones_actors_stay() {
 
     // A stray learner token of the run, with weights and credit of another incarnation.
     let peer = open(client_config(ep, None, None)).expect("the peer's session");
-    let keys = Keys::new(run);
     let stray_id = 0x0123_4567_89ab_cdef_u64;
     let stray = peer.liveliness().declare_token(keys.learner_alive(stray_id)).wait().unwrap();
     let joined_at = Instant::now();
