@@ -2,9 +2,8 @@
 //! without them, or with a wrong password, cannot connect, so it can neither publish into the
 //! run nor read its weights, and the learner's counters show nothing from it.
 
-use crate::{arg, Setup, RUN, SHORT};
+use crate::{arg, Setup, CREDENTIALS, RUN, SHORT};
 use bodyguard_tests::*;
-use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::time::{Duration, Instant};
 
 #[test]
@@ -31,7 +30,7 @@ fn peers_without_credentials_reach_nothing_in_an_authenticated_run() {
 
     let watcher = Watcher::with_config(run, client_config(ep, Some(("watcher", "another-pass")), None));
     let id = format!("{run}-member");
-    let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
+    let credentials = CREDENTIALS;
     let mut member = actor(&id, config, ep, &credentials);
 
     let status = learner.wait_exit(RUN);

@@ -118,7 +118,7 @@ impl Setup {
     /// [`CREDENTIALS`], once ready; and a metrics tap beside it. Returns the endpoint, the
     /// learner and the tap.
     pub fn start_authenticated_learner_on(&self, hosts: &Hosts, run: &str) -> (String, Proc, Proc) {
-        let dictionary = self.dir.write("users.txt", "trainer:s3cret-pass\n");
+        let dictionary = self.write_auth_dictionary();
         let ep = format!("tcp/{}:7447", hosts.address("learner"));
         let (config, run_dir) = (arg(&self.config), arg(&self.run_dir));
         let args = [
@@ -138,6 +138,12 @@ impl Setup {
         (ep, learner, tap)
     }
 
+    /// `users.txt` in the scratch directory, for `--auth-dictionary`: it admits the one user
+    /// of [`CREDENTIALS`].
+    pub fn write_auth_dictionary(&self) -> PathBuf {
+        self.dir.write("users.txt", &format!("{USER}:{PASSWORD}\n"))
+    }
+
     /// `actor run` on this config as `id` on namespace host `host`, connecting to `ep` (plus
     /// `extra`), with environment `env`.
     pub fn start_actor_on(
@@ -155,9 +161,12 @@ impl Setup {
     }
 }
 
-/// The one user of [`Setup::start_authenticated_learner_on`]'s dictionary, as the environment
-/// of a process that joins its run.
-pub const CREDENTIALS: [(&str, &str); 2] = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
+/// The one user of [`Setup::write_auth_dictionary`].
+const USER: &str = "trainer";
+const PASSWORD: &str = "s3cret-pass";
+
+/// That user, as the environment of a process that joins an authenticated run.
+pub const CREDENTIALS: [(&str, &str); 2] = [(USER_ENV, USER), (PASSWORD_ENV, PASSWORD)];
 
 /// A learner training with two local actors (see [`Setup::start_learner_with_local_pair`]).
 pub struct LocalPair {

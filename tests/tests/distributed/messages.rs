@@ -4,7 +4,7 @@
 //! handshake lines at every retry, and the learner says once per reason whom it refused; a
 //! learner behind a router says where it connected; a watch ends when the run is done.
 
-use crate::{arg, Setup, RUN, SHORT};
+use crate::{arg, Setup, CREDENTIALS, RUN, SHORT};
 use bodyguard_tests::*;
 use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::time::Duration;
@@ -14,8 +14,7 @@ fn connection_problems_are_told_once_with_their_cause_and_fix() {
     let run = "t-messages";
     let setup = Setup::new("messages", &small_config(run, 1500));
     let (config, ep) = (&setup.config, &setup.ep);
-    let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
-    let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
+    let (dictionary, credentials) = (setup.write_auth_dictionary(), CREDENTIALS);
 
     let id = format!("{run}-early");
     let mut early = actor(&id, config, ep, &credentials);

@@ -2,9 +2,8 @@
 //! router that is not there, one that a router refuses, a learner waiting for actors, one
 //! training (it checkpoints first), actors waiting for a learner or working, and watchers.
 
-use crate::{arg, Setup, SHORT};
+use crate::{arg, Setup, CREDENTIALS, SHORT};
 use bodyguard_tests::*;
-use proto::session::{PASSWORD_ENV, USER_ENV};
 use std::time::{Duration, Instant};
 
 const SIGINT: i32 = 2;
@@ -29,8 +28,7 @@ fn every_process_exits_within_5_s_of_sigterm_or_sigint_whatever_it_waits_for() {
     let run = "t-stopping";
     let setup = Setup::new("stopping", &small_config(run, 1_000_000));
     let (config, ep) = (&setup.config, &setup.ep);
-    let dictionary = setup.dir.write("users.txt", "trainer:s3cret-pass\n");
-    let credentials = [(USER_ENV, "trainer"), (PASSWORD_ENV, "s3cret-pass")];
+    let (dictionary, credentials) = (setup.write_auth_dictionary(), CREDENTIALS);
     // Nothing listens here.
     let nowhere = endpoint(free_port());
     let behind_router =
