@@ -257,8 +257,16 @@ impl Default for Bodyguard {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Observation {
-    /// K: bystanders in the observation, nearest the VIP first. (default: 10, all of them)
+    /// K: bystanders in the observation, nearest first. (default: 10, all of them)
     pub nearest_bystanders: usize,
+    /// Whom those K are nearest: `"vip"`, the paper's, where every bodyguard sees the same K,
+    /// or `"bodyguard"`, where each sees the K nearest itself. With K below
+    /// `scenario.bystanders` the bodyguards then see different parts of the crowd, and the
+    /// global critic, reading every bodyguard's observation, sees more of it than a local
+    /// critic does (docs/results/notes.md, hypothesis 61). The advice chooser was fitted on
+    /// the VIP's order and refuses `"bodyguard"`. (default: "vip")
+    #[serde(skip_serializing_if = "NearestTo::is_vip")]
+    pub nearest_to: NearestTo,
     /// false: a bodyguard does not see its teammates: their positions' slots stay in the
     /// layout and read 0 (the authors' code observes no teammate without communication). The
     /// global critic still reads every bodyguard's own position in the team's observations, so
@@ -367,10 +375,26 @@ fn split_threshold_within<'t>(net: &'t str, within: &Path) -> (&'t str, &'t str)
     }
 }
 
+/// `[scenario.observation] nearest_to`: the point the observed bystanders are sorted around.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NearestTo {
+    #[default]
+    Vip,
+    Bodyguard,
+}
+
+impl NearestTo {
+    fn is_vip(&self) -> bool {
+        *self == NearestTo::Vip
+    }
+}
+
 impl Default for Observation {
     fn default() -> Self {
         Self {
             nearest_bystanders: 10,
+            nearest_to: NearestTo::Vip,
             teammates: true,
             threat_features: false,
             closing_speeds: false,
@@ -584,6 +608,11 @@ impl Scenario {
                 "scenario.observation.nearest_bystanders ({}) is larger than scenario.bystanders ({})",
                 self.observation.nearest_bystanders, self.bystanders
             )));
+        }
+        if self.observation.nearest_to != NearestTo::Vip && !self.observation.advice_chooser.is_empty() {
+            return Err(invalid(
+                "scenario.observation.advice_chooser reads the bystanders nearest the VIP: keep nearest_to = \"vip\"",
+            ));
         }
         if !self.observation.teammates && !self.observation.advice_chooser.is_empty() {
             return Err(invalid(
@@ -843,6 +872,21 @@ mod tests {
         let text = "[scenario.observation]\nteammates = false\nshield_advice = true\nadvice_chooser = \"x.safetensors\"\n";
         let e = Config::parse(text).unwrap_err();
         assert!(e.0.contains("keep teammates = true"), "{e}");
+    }
+
+    #[test]
+    fn bystanders_nearest_each_bodyguard_are_another_scenario_of_the_same_size() {
+        let own = Config::parse("[scenario.observation]\nnearest_to = \"bodyguard\"\n").unwrap();
+        assert_eq!(own.scenario.observation.nearest_to, NearestTo::Bodyguard);
+        assert_eq!(own.scenario.obs_dim(), Config::default().scenario.obs_dim());
+        assert_ne!(own.fingerprint(), Config::default().fingerprint());
+        let default = serde_json::to_string(&Config::default().scenario.observation).unwrap();
+        assert!(!default.contains("nearest_to"), "{default}");
+        let e = Config::parse("[scenario.observation]\nnearest_to = \"guard\"\n").unwrap_err();
+        assert!(e.0.contains("line 2") && e.0.contains("`bodyguard`") && !e.0.contains('\n'), "{e}");
+        let text = "[scenario.observation]\nnearest_to = \"bodyguard\"\nshield_advice = true\nadvice_chooser = \"x.safetensors\"\n";
+        let e = Config::parse(text).unwrap_err();
+        assert!(e.0.contains("keep nearest_to = \"vip\""), "{e}");
     }
 
     #[test]

@@ -17,7 +17,7 @@ pub mod threat;
 pub mod timing;
 
 use crate::rng::{mix, Rng};
-use proto::config::Scenario;
+use proto::config::{NearestTo, Scenario};
 use rand::{Rng as _, SeedableRng};
 use std::sync::Arc;
 use steering::{Encounter, Errand, Intent};
@@ -122,7 +122,8 @@ pub struct World {
     episode_seed: u64,
     rng: Rng,
     stats: EpisodeStats,
-    crowd_order: observe::CrowdOrder,
+    /// Each observer's bystanders in order of distance, kept from step to step (`gather_crowd`).
+    crowd_orders: Vec<observe::CrowdOrder>,
     crowd: Vec<[f32; 4]>,
     crowd_threat: Vec<[f32; 2]>,
     crowd_closing: Vec<f32>,
@@ -176,7 +177,13 @@ impl World {
             episode_seed,
             rng: Rng::seed_from_u64(episode_seed),
             stats: EpisodeStats::default(),
-            crowd_order: observe::CrowdOrder::default(),
+            crowd_orders: vec![
+                observe::CrowdOrder::default();
+                match scenario.observation.nearest_to {
+                    NearestTo::Vip => 1,
+                    NearestTo::Bodyguard => ng,
+                }
+            ],
             crowd: Vec::with_capacity(nb),
             crowd_threat: Vec::with_capacity(nb),
             crowd_closing: Vec::with_capacity(nb),
@@ -499,11 +506,41 @@ impl World {
         } else {
             self.advice_plan.forces.clear();
         }
+        let (guards, dim) = (self.scenario.bodyguards, self.scenario.obs_dim());
+        let each_its_own = self.scenario.observation.nearest_to == NearestTo::Bodyguard;
+        if !each_its_own {
+            self.gather_crowd(0, self.pos[0]);
+        }
+        for (i, row) in out.chunks_exact_mut(dim).take(guards).enumerate() {
+            if each_its_own {
+                self.gather_crowd(i, self.pos[self.guard_index(i)]);
+            }
+            self.observe_row(i, row);
+        }
+        if let (Some(chooser), true) = (&self.advice_chooser, self.guards_present) {
+            let team = &mut out[..guards * dim];
+            let advised = if self.scenario.observation.shield_advice { 2 } else { 0 };
+            crate::policy::distilled::choose_advice(
+                chooser,
+                team,
+                dim,
+                dim - advised,
+                &mut self.chooser_scratch,
+            );
+        }
+    }
+
+    /// Fills the observed crowd (`crowd`, and its threat features and closing speeds where
+    /// the scenario observes them) with the K bystanders nearest `centre`, keeping their order
+    /// from step to step in `crowd_orders[slot]`: slot 0 for the VIP's shared view, one slot
+    /// per bodyguard with `nearest_to = "bodyguard"`.
+    fn gather_crowd(&mut self, slot: usize, centre: Vec2) {
         let s = &self.scenario;
         let nb = s.bystanders;
-        self.crowd_order.update(self.pos[0], &self.pos[1..=nb]);
+        let order = &mut self.crowd_orders[slot];
+        order.update(centre, &self.pos[1..=nb]);
         let k = s.observation.nearest_bystanders;
-        observe::crowd_block(&self.crowd_order, &self.pos[1..=nb], &self.vel[1..=nb], k, &mut self.crowd);
+        observe::crowd_block(order, &self.pos[1..=nb], &self.vel[1..=nb], k, &mut self.crowd);
         self.crowd_threat.clear();
         if s.observation.threat_features {
             let first_guard = self.guard_index(0);
@@ -526,6 +563,11 @@ impl World {
                 }),
             );
         }
+    }
+
+    /// Writes bodyguard `i`'s row: its observation of the gathered crowd, then the advice.
+    fn observe_row(&self, i: usize, row: &mut [f32]) {
+        let s = &self.scenario;
         let guards = self.guard_index(0)..self.pos.len();
         let inputs = observe::ObservationInputs {
             vip_pos: self.pos[0],
@@ -540,25 +582,12 @@ impl World {
             crowd_threat: &self.crowd_threat,
             crowd_closing: &self.crowd_closing,
         };
-        let dim = s.obs_dim();
         let advised = if s.observation.shield_advice { 2 } else { 0 };
-        for (i, row) in out.chunks_exact_mut(dim).take(s.bodyguards).enumerate() {
-            let (seen, advice) = row.split_at_mut(dim - advised);
-            observe::observe(&inputs, i, seen);
-            let force = self.advice_plan.forces.get(i);
-            let movement = force.map_or([0.0; 2], |&f| crate::policy::shield::movement_of(f, s));
-            advice.copy_from_slice(&movement[..advised]);
-        }
-        if let (Some(chooser), true) = (&self.advice_chooser, self.guards_present) {
-            let team = &mut out[..s.bodyguards * dim];
-            crate::policy::distilled::choose_advice(
-                chooser,
-                team,
-                dim,
-                dim - advised,
-                &mut self.chooser_scratch,
-            );
-        }
+        let (seen, advice) = row.split_at_mut(row.len() - advised);
+        observe::observe(&inputs, i, seen);
+        let force = self.advice_plan.forces.get(i);
+        let movement = force.map_or([0.0; 2], |&f| crate::policy::shield::movement_of(f, s));
+        advice.copy_from_slice(&movement[..advised]);
     }
 
     /// Starts counting the time each stage takes (adds two clock reads per stage).

@@ -9,7 +9,7 @@
 //! | 4 | VIP velocity | 2 |
 //! | 6 | VIP goal − VIP position | 2 |
 //! | 8 | each other bodyguard's position − own, in index order (0 with `teammates = false`) | 2·(N−1) [4] |
-//! | … | the K bystanders nearest the VIP, nearest first: position − own, then velocity | 4·K [40] |
+//! | … | the K bystanders nearest the VIP (with `nearest_to = "bodyguard"`, nearest this bodyguard), nearest first: position − own, then velocity | 4·K [40] |
 //! | … | each other bodyguard's last utterance, in index order | dim_c·(N−1) [8] |
 //! | … | with `threat_features` only: per observed bystander, its threat level and 1 if a bodyguard blocks it | 2·K [0] |
 //! | … | with `closing_speeds` only: per observed bystander, how fast its distance to the VIP shrinks | K [0] |
@@ -31,7 +31,7 @@ pub fn crowd_at(guards: usize) -> usize {
     8 + 2 * (guards - 1)
 }
 
-/// The bystanders in order of distance to the VIP, kept from step to step: the crowd moves
+/// The bystanders in order of distance to a point (the VIP, or a bodyguard), kept from step to step: the crowd moves
 /// little in a step, so re-sorting last step's order is a near-no-op insertion sort, where a
 /// fresh sort would pay a mispredicted branch per comparison.
 #[derive(Debug, Clone, Default)]
@@ -42,15 +42,15 @@ pub struct CrowdOrder {
 }
 
 impl CrowdOrder {
-    /// Re-sorts for this step; afterwards `nearest()` lists indices nearest `vip` first.
+    /// Re-sorts for this step; afterwards `nearest()` lists indices nearest `centre` first.
     #[inline]
-    pub fn update(&mut self, vip: Vec2, bystanders: &[Vec2]) {
+    pub fn update(&mut self, centre: Vec2, bystanders: &[Vec2]) {
         if self.keys.len() != bystanders.len() {
             self.keys = (0..bystanders.len() as u64).collect();
         }
         for key in &mut self.keys {
             let i = (*key & 0xffff_ffff) as usize;
-            *key = ((bystanders[i] - vip).norm_squared().to_bits() as u64) << 32 | i as u64;
+            *key = ((bystanders[i] - centre).norm_squared().to_bits() as u64) << 32 | i as u64;
         }
         for i in 1..self.keys.len() {
             let mut j = i;
@@ -78,8 +78,9 @@ pub struct ObservationInputs<'a> {
     /// `guards × dim_c`.
     pub utterances: &'a [f32],
     pub dim_c: usize,
-    /// The observed bystanders, nearest the VIP first, as `[x, y, vx, vy]` in the world frame
-    /// (shared by every bodyguard; each subtracts its own position).
+    /// The observed bystanders, nearest first, as `[x, y, vx, vy]` in the world frame (each
+    /// bodyguard subtracts its own position; `World` gathers them once for the team, or once
+    /// per bodyguard with `nearest_to = "bodyguard"`).
     pub crowd: &'a [[f32; 4]],
     /// Per observed bystander `[threat level, blocked]`, when the scenario observes them; else empty.
     pub crowd_threat: &'a [[f32; 2]],

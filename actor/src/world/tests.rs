@@ -292,6 +292,49 @@ fn observations_have_the_documented_size_and_relative_frame() {
     }
 }
 
+/// With `nearest_to = "bodyguard"` each row's K bystanders are the K nearest that bodyguard,
+/// nearest first, and their threat features travel with them; the rows then see different
+/// parts of the crowd, where with the VIP's order they see the same K.
+#[test]
+fn each_bodyguard_can_observe_the_bystanders_nearest_itself() {
+    let text = "[scenario.observation]\nnearest_to = \"bodyguard\"\nnearest_bystanders = 3\nthreat_features = true\n";
+    let s = Arc::new(Config::parse(text).unwrap().scenario);
+    let (dim, k, at) = (s.obs_dim(), 3, observe::crowd_at(s.bodyguards));
+    let mut world = World::new(Arc::clone(&s), true, 4);
+    let mut rng = Rng::seed_from_u64(9);
+    let (mut obs, mut rewards) = (vec![f32::NAN; s.bodyguards * dim], vec![0.0; s.bodyguards]);
+    let mut rows_that_differ = 0;
+    for _ in 0..100 {
+        if world.step(&random_actions(&mut rng, s.bodyguards * s.act_dim()), &mut rewards).ended() {
+            world.reset(rng.random());
+        }
+        world.observe(&mut obs);
+        let (vip, crowd) = (world.vip_position(), world.bystander_positions().to_vec());
+        let mut seen_sets = Vec::new();
+        for (i, row) in obs.chunks_exact(dim).enumerate() {
+            let g = world.guard_positions()[i];
+            let mut nearest: Vec<usize> = (0..crowd.len()).collect();
+            nearest.sort_by(|&a, &b| (crowd[a] - g).norm().total_cmp(&(crowd[b] - g).norm()));
+            let features = &row[dim - 2 * k..];
+            for (j, &b) in nearest.iter().take(k).enumerate() {
+                let seen = Vec2::new(row[at + 4 * j], row[at + 4 * j + 1]);
+                assert!((seen - (crowd[b] - g)).norm() < 1e-5, "bodyguard {i}, slot {j}");
+                let tl =
+                    threat::threat_level((crowd[b] - vip).norm(), s.vip.size + s.bystander.size, &s.threat);
+                assert!((features[2 * j] - tl).abs() < 1e-5, "bodyguard {i}, slot {j}: threat level");
+            }
+            let mut set: Vec<usize> = nearest[..k].to_vec();
+            set.sort();
+            seen_sets.push(set);
+        }
+        rows_that_differ += seen_sets.windows(2).any(|w| w[0] != w[1]) as usize;
+    }
+    assert!(
+        rows_that_differ > 50,
+        "the bodyguards see different bystanders: {rows_that_differ} of 100 steps"
+    );
+}
+
 #[test]
 fn the_reward_is_the_papers_equation_one() {
     let s = scenario();
