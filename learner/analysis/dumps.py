@@ -94,7 +94,8 @@ def mlp(inputs, hidden, outputs):
 
 
 # Where the observation's bystanders are (actor/src/world/observe.rs, 3 bodyguards, 4 symbols,
-# shield's advice last): each one's position minus own and velocity, nearest the VIP first.
+# shield's advice last): each one's position minus own and velocity, nearest the VIP first
+# (the dumps' scenarios keep [scenario.observation] nearest_to at its default).
 BYSTANDERS_AT = 12
 BYSTANDER_LEN = 4
 

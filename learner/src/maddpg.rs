@@ -20,7 +20,7 @@
 //!   differently).
 
 use anyhow::{anyhow, ensure};
-use proto::config::{Config, Reward, Scenario, MOVE_CHOICES};
+use proto::config::{Config, NearestTo, Reward, Scenario, MOVE_CHOICES};
 use proto::wire::{Layer, MlpWeights, PolicyWeights};
 use rand::{RngCore as _, SeedableRng as _};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -326,6 +326,15 @@ impl MaddpgConfig {
         ensure!(
             self.critic_architecture != CriticArchitecture::DeepSets || !extra_columns,
             "maddpg.critic_architecture = \"deep-sets\" does not read threat_features or closing_speeds: turn them off"
+        );
+        // Both redo the team's threat from each bodyguard's observed crowd, which leaves out
+        // bystanders near the VIP when each observes only the ones nearest itself.
+        let crowd_in_part = scenario.observation.nearest_to == NearestTo::Bodyguard
+            && scenario.observation.nearest_bystanders < scenario.bystanders;
+        ensure!(
+            !(crowd_in_part && (self.train_blocking_weight > 0.0 || self.train_smoothing > 0.0)),
+            "maddpg.train_blocking_weight and train_smoothing read the threat off each bodyguard's observed crowd: \
+             with nearest_to = \"bodyguard\" observe all the bystanders"
         );
         ensure!(
             !(self.cloning_symmetries && self.goal_frame),

@@ -262,9 +262,12 @@ pub struct Observation {
     /// Whom those K are nearest: `"vip"`, the paper's, where every bodyguard sees the same K,
     /// or `"bodyguard"`, where each sees the K nearest itself. With K below
     /// `scenario.bystanders` the bodyguards then see different parts of the crowd, and the
-    /// global critic, reading every bodyguard's observation, sees more of it than a local
-    /// critic does (docs/results/notes.md, hypothesis 61). The advice chooser was fitted on
-    /// the VIP's order and refuses `"bodyguard"`. (default: "vip")
+    /// flat global critic, reading every bodyguard's observation, sees more of it than a local
+    /// critic does (the deep-sets critic reads only its own bodyguard's crowd;
+    /// docs/results/notes.md, hypothesis 61). The advice chooser was fitted on the VIP's order
+    /// and refuses `"bodyguard"`, and so do the learner's levers that redo the threat from the
+    /// observed crowd; a `distilled:` policy fitted on the VIP's order would play it unchecked.
+    /// (default: "vip")
     #[serde(skip_serializing_if = "NearestTo::is_vip")]
     pub nearest_to: NearestTo,
     /// false: a bodyguard does not see its teammates: their positions' slots stay in the

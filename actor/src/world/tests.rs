@@ -293,7 +293,7 @@ fn observations_have_the_documented_size_and_relative_frame() {
 }
 
 /// With `nearest_to = "bodyguard"` each row's K bystanders are the K nearest that bodyguard,
-/// nearest first, and their threat features travel with them; the rows then see different
+/// nearest first, with their velocities and threat features; the rows then see different
 /// parts of the crowd, where with the VIP's order they see the same K.
 #[test]
 fn each_bodyguard_can_observe_the_bystanders_nearest_itself() {
@@ -319,6 +319,11 @@ fn each_bodyguard_can_observe_the_bystanders_nearest_itself() {
             for (j, &b) in nearest.iter().take(k).enumerate() {
                 let seen = Vec2::new(row[at + 4 * j], row[at + 4 * j + 1]);
                 assert!((seen - (crowd[b] - g)).norm() < 1e-5, "bodyguard {i}, slot {j}");
+                let moving = Vec2::new(row[at + 4 * j + 2], row[at + 4 * j + 3]);
+                assert!(
+                    (moving - world.bystander_velocities()[b]).norm() < 1e-6,
+                    "bodyguard {i}, slot {j}: velocity"
+                );
                 let tl =
                     threat::threat_level((crowd[b] - vip).norm(), s.vip.size + s.bystander.size, &s.threat);
                 assert!((features[2 * j] - tl).abs() < 1e-5, "bodyguard {i}, slot {j}: threat level");
@@ -333,6 +338,27 @@ fn each_bodyguard_can_observe_the_bystanders_nearest_itself() {
         rows_that_differ > 50,
         "the bodyguards see different bystanders: {rows_that_differ} of 100 steps"
     );
+    // With the VIP's order every row holds the same bystanders (the same world positions).
+    let shared = Arc::new(Scenario {
+        observation: proto::config::Observation {
+            nearest_to: proto::config::NearestTo::Vip,
+            ..s.observation.clone()
+        },
+        ..(*s).clone()
+    });
+    let mut world = World::new(Arc::clone(&shared), true, 4);
+    world.observe(&mut obs);
+    let absolute = |i: usize| -> Vec<Vec2> {
+        let (row, g) = (&obs[i * dim..(i + 1) * dim], world.guard_positions()[i]);
+        (0..k).map(|j| Vec2::new(row[at + 4 * j] + g.x, row[at + 4 * j + 1] + g.y)).collect()
+    };
+    for i in 1..s.bodyguards {
+        let (first, other) = (absolute(0), absolute(i));
+        assert!(
+            first.iter().zip(&other).all(|(a, b)| (a - b).norm() < 1e-5),
+            "row {i} sees other bystanders"
+        );
+    }
 }
 
 #[test]

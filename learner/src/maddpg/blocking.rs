@@ -7,8 +7,9 @@
 //! The geometry is `actor::world::threat` (TL, line of sight through bodyguard discs) redone
 //! on tensors, from what the observation holds: the VIP, the other bodyguards and the K
 //! nearest bystanders, all relative to the bodyguard. With K below the number of bystanders the
-//! unobserved ones (the farthest from the VIP, or with `nearest_to = "bodyguard"` from the
-//! bodyguard) are left out. A test checks `threat` against the world's own on real rollouts.
+//! unobserved ones (the farthest from the VIP) are left out; with `nearest_to = "bodyguard"`
+//! those could be near the VIP, so `MaddpgConfig::validate_for` then asks for every bystander.
+//! A test checks `threat` against the world's own on real rollouts.
 
 use proto::config::Scenario;
 use tch::{Kind, Tensor};

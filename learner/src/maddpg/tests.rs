@@ -294,6 +294,33 @@ fn rounds_reading_corrections_or_deviations_equal_naive_per_agent_rounds() {
     stacked_matches_naive_with(CriticKind::Global, 2, false, CriticAction::Deviation);
 }
 
+/// The blocking credit and the smoothed threat redo the team's threat from each bodyguard's
+/// observed crowd, so a crowd observed in parts around each bodyguard is refused for them;
+/// all of it, in any order, is not.
+#[test]
+fn threat_read_off_the_observation_needs_the_whole_crowd() {
+    let mut scenario = paper_scenario();
+    scenario.observation.nearest_to = NearestTo::Bodyguard;
+    scenario.observation.nearest_bystanders = 3;
+    for hp in [
+        MaddpgConfig { train_blocking_weight: 1.0, ..MaddpgConfig::default() },
+        MaddpgConfig { train_smoothing: 0.05, ..MaddpgConfig::default() },
+    ] {
+        let err = hp.validate_for(&scenario).expect_err("a crowd seen in parts").to_string();
+        assert!(err.contains("nearest_to") && !err.contains('\n'), "{err}");
+        assert!(hp.validate_for(&paper_scenario()).is_ok());
+        let whole = Scenario {
+            observation: proto::config::Observation {
+                nearest_bystanders: scenario.bystanders,
+                ..scenario.observation.clone()
+            },
+            ..scenario.clone()
+        };
+        assert!(hp.validate_for(&whole).is_ok());
+    }
+    assert!(MaddpgConfig::default().validate_for(&scenario).is_ok());
+}
+
 #[test]
 fn reading_corrections_needs_the_residual_and_no_q_filter() {
     let mut scenario = paper_scenario();
