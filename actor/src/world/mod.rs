@@ -507,6 +507,8 @@ impl World {
             self.advice_plan.forces.clear();
         }
         let (guards, dim) = (self.scenario.bodyguards, self.scenario.obs_dim());
+        // Where the advice starts in a row (the row's end when none is observed).
+        let seen = self.scenario.shield_advice_offset().unwrap_or(dim);
         let each_its_own = self.scenario.observation.nearest_to == NearestTo::Bodyguard;
         if !each_its_own {
             self.gather_crowd(0, self.pos[0]);
@@ -515,18 +517,11 @@ impl World {
             if each_its_own {
                 self.gather_crowd(i, self.pos[self.guard_index(i)]);
             }
-            self.observe_row(i, row);
+            self.observe_row(i, row, seen);
         }
         if let (Some(chooser), true) = (&self.advice_chooser, self.guards_present) {
             let team = &mut out[..guards * dim];
-            let advised = if self.scenario.observation.shield_advice { 2 } else { 0 };
-            crate::policy::distilled::choose_advice(
-                chooser,
-                team,
-                dim,
-                dim - advised,
-                &mut self.chooser_scratch,
-            );
+            crate::policy::distilled::choose_advice(chooser, team, dim, seen, &mut self.chooser_scratch);
         }
     }
 
@@ -565,8 +560,9 @@ impl World {
         }
     }
 
-    /// Writes bodyguard `i`'s row: its observation of the gathered crowd, then the advice.
-    fn observe_row(&self, i: usize, row: &mut [f32]) {
+    /// Writes bodyguard `i`'s row: its observation of the gathered crowd in `row[..seen]`, then
+    /// the advice.
+    fn observe_row(&self, i: usize, row: &mut [f32], seen: usize) {
         let s = &self.scenario;
         let guards = self.guard_index(0)..self.pos.len();
         let inputs = observe::ObservationInputs {
@@ -582,12 +578,11 @@ impl World {
             crowd_threat: &self.crowd_threat,
             crowd_closing: &self.crowd_closing,
         };
-        let advised = if s.observation.shield_advice { 2 } else { 0 };
-        let (seen, advice) = row.split_at_mut(row.len() - advised);
-        observe::observe(&inputs, i, seen);
+        let (observed, advice) = row.split_at_mut(seen);
+        observe::observe(&inputs, i, observed);
         let force = self.advice_plan.forces.get(i);
         let movement = force.map_or([0.0; 2], |&f| crate::policy::shield::movement_of(f, s));
-        advice.copy_from_slice(&movement[..advised]);
+        advice.copy_from_slice(&movement[..advice.len()]);
     }
 
     /// Starts counting the time each stage takes (adds two clock reads per stage).
