@@ -85,6 +85,20 @@ pub enum CriticAction {
     Deviation,
 }
 
+/// Which teammates' actions a global critic is asked about in the policy gradient, where
+/// agent i's own action is the actor's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TeammateActions {
+    /// The replay's: what the teammates did when the transition was recorded, with that step's
+    /// exploration and an older policy's choices (Lowe et al.'s `maddpg.py`).
+    Replayed,
+    /// The current actors' samples in the same states, the ones each teammate's own term of
+    /// this round draws: the slope is taken at the joint action the team now plays (FACMAC's
+    /// centralised policy gradient, Peng et al. 2021).
+    Current,
+}
+
 /// Every learning hyperparameter, with the reference's value as its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -115,6 +129,10 @@ pub struct MaddpgConfig {
     /// "deviation" (less the target actor's own noise-free action: the exploration's part).
     /// Not with `cloning_q_filter`. (default: "whole")
     pub critic_action: CriticAction,
+    /// What a global critic reads of the teammates' actions in the policy gradient
+    /// (`TeammateActions`): "replayed" (the reference's) or "current". A local critic reads
+    /// none, so DDPG is the same under either. (default: "replayed")
+    pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
     /// Adam β1, β2. (default: [0.9, 0.999], TF's and PyTorch's)
@@ -265,6 +283,7 @@ impl Default for MaddpgConfig {
             critic_hidden: vec![64, 64],
             critic_architecture: CriticArchitecture::Mlp,
             critic_action: CriticAction::Whole,
+            teammate_actions: TeammateActions::Replayed,
             lr: 0.01,
             adam_betas: [0.9, 0.999],
             adam_eps: 1e-8,
@@ -797,12 +816,17 @@ impl Maddpg {
         timings.critic_step = lap();
 
         // Actor: a_i = gumbel_softmax(actor_i(o_i)) (plus the advice, residual; a constant, so
-        // the backward below is the same), the other agents' actions from the batch;
+        // the backward below is the same), the other agents' actions from the batch or, with
+        // `teammate_actions = "current"`, their own a_j of this pass, held fixed;
         // minimise −mean(Q_i(o, a_1..a_i..a_N)) + logits_l2·mean(logits_i²), on the updated critic.
         let actor_pass = self.actor_forward(&self.actors.views, &obs, &st);
         let logits = &actor_pass.logits;
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
         let own = self.critic_reads(soft_own.shallow_clone(), &obs, center.as_ref());
+        let (team_act, act) = match hp.teammate_actions {
+            TeammateActions::Replayed => (team_act, act),
+            TeammateActions::Current => (st.sample_major(&own.detach()), own.detach()),
+        };
         let team = (&batch.obs, &team_act);
         let (q_own, d_own) = match &self.crowd {
             Some(crowd) => crowd.own_action_gradient(&self.critics.views, team, &own),

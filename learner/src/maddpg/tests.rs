@@ -173,6 +173,22 @@ fn naive_round(
             })
         })
         .collect();
+    // Each actor's own sample as the round's actor steps begin: the teammates' actions in the
+    // policy gradient with `teammate_actions = "current"`.
+    let current: Vec<Tensor> = (0..n)
+        .map(|j| {
+            tch::no_grad(|| {
+                let obs = batch.obs.select(1, j);
+                let logits = mlp(&agents[j as usize].actor, &obs);
+                let soft = gumbel_softmax(&logits, &g.get(1).get(j).transpose(0, 1), hp.gumbel_temperature);
+                critic_reads(plus_advice(soft, &obs), &obs, &centers[j as usize].0)
+            })
+        })
+        .collect();
+    let teammates = match hp.teammate_actions {
+        TeammateActions::Replayed => &batch_act,
+        TeammateActions::Current => &current,
+    };
     for (i, agent) in agents.iter_mut().enumerate() {
         let i64_ = i as i64;
         agent.step += 1;
@@ -194,7 +210,7 @@ fn naive_round(
         let own = gumbel_softmax(&logits, &g.get(1).get(i64_).transpose(0, 1), hp.gumbel_temperature);
         let obs_i = batch.obs.select(1, i64_);
         let own = critic_reads(plus_advice(own, &obs_i), &obs_i, &centers[i].0);
-        let mut act: Vec<Tensor> = batch_act.iter().map(Tensor::shallow_clone).collect();
+        let mut act: Vec<Tensor> = teammates.iter().map(Tensor::shallow_clone).collect();
         act[i] = own;
         let q = mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act));
         let loss = -q.mean(Kind::Float) + hp.logits_l2 * logits.square().mean(Kind::Float);
@@ -222,10 +238,17 @@ fn stacked_matches_naive(critic: CriticKind, slices: i64) {
 }
 
 fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool, critic_action: CriticAction) {
+    stacked_matches_naive_hp(
+        MaddpgConfig { critic, residual, critic_action, ..MaddpgConfig::default() },
+        slices,
+    );
+}
+
+fn stacked_matches_naive_hp(hp: MaddpgConfig, slices: i64) {
+    let (critic, critic_action, teammates) = (hp.critic, hp.critic_action, hp.teammate_actions);
     let mut scenario = paper_scenario();
-    scenario.observation.shield_advice = residual;
+    scenario.observation.shield_advice = hp.residual;
     let advice_at = scenario.shield_advice_offset().map(|at| at as i64);
-    let hp = MaddpgConfig { critic, residual, critic_action, ..MaddpgConfig::default() };
     let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     learner.slices = Some(slices);
     let mut agents: Vec<Agent> = (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i)).collect();
@@ -252,7 +275,7 @@ fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool, c
             // the step itself, ~1e-2.
             assert!(
                 diff < 1e-4,
-                "{critic:?} critic, {critic_action:?}, {slices} slices: agent {i}'s {what} differs by {diff}"
+                "{critic:?} critic, {critic_action:?}, {teammates:?} teammates, {slices} slices: agent {i}'s {what} differs by {diff}"
             );
         }
         let moved = max_difference(&stacked.actor, &unstack(&initial, i as i64).actor);
@@ -292,6 +315,49 @@ fn rounds_reading_corrections_or_deviations_equal_naive_per_agent_rounds() {
         stacked_matches_naive_with(CriticKind::Local, 2, true, action);
     }
     stacked_matches_naive_with(CriticKind::Global, 2, false, CriticAction::Deviation);
+}
+
+/// With `teammate_actions = "current"` a global critic's policy gradient reads the teammates'
+/// actions as their actors sample them in this round, not as the replay recorded them, with
+/// independent networks (read jointly, whole or sliced, and on a residual's corrections) and
+/// shared ones (read from the bodyguard valued on); a local critic reads none.
+#[test]
+fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
+    let current = |critic, residual, critic_action| MaddpgConfig {
+        critic,
+        residual,
+        critic_action,
+        teammate_actions: TeammateActions::Current,
+        ..MaddpgConfig::default()
+    };
+    stacked_matches_naive_hp(current(CriticKind::Global, false, CriticAction::Whole), 1);
+    stacked_matches_naive_hp(current(CriticKind::Global, false, CriticAction::Whole), 2);
+    stacked_matches_naive_hp(current(CriticKind::Global, true, CriticAction::Correction), 1);
+    stacked_matches_naive_hp(current(CriticKind::Local, false, CriticAction::Whole), 2);
+    shared_matches_naive_with(CriticKind::Global, 1, TeammateActions::Current);
+}
+
+/// The teammates' current actions move a global critic's actors differently from the
+/// replayed ones (the batch's actions are not what the actors sample), and a local critic's
+/// not at all.
+#[test]
+fn only_a_global_critic_reads_the_teammates_current_actions() {
+    let scenario = paper_scenario();
+    let trained = |critic, teammate_actions| {
+        let hp = MaddpgConfig { critic, teammate_actions, ..MaddpgConfig::default() };
+        let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+        let batch = random_batch(64, &scenario, 100);
+        let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * 64, 200);
+        let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
+        (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i).actor).collect::<Vec<_>>()
+    };
+    let apart = |critic| {
+        let (replayed, current) =
+            (trained(critic, TeammateActions::Replayed), trained(critic, TeammateActions::Current));
+        replayed.iter().zip(&current).map(|(r, c)| max_difference(r, c)).fold(0.0, f64::max)
+    };
+    assert!(apart(CriticKind::Global) > 1e-4, "the global critic's actors did not change");
+    assert_eq!(apart(CriticKind::Local), 0.0, "a local critic's actors changed");
 }
 
 /// The blocking credit and the smoothed threat redo the team's threat from each bodyguard's
@@ -419,6 +485,7 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
     for (text, needle) in [
         ("[maddpg]\nlearning_rate = 0.1\n", "learning_rate"),
         ("[maddpg]\ncritic = \"central\"\n", "central"),
+        ("[maddpg]\nteammate_actions = \"sampled\"\n", "sampled"),
         ("[maddpg]\ngamma = 1.5\n", "gamma"),
         ("[maddpg]\nbatch_size = 0\n", "batch_size"),
         ("[maddpg]\nwarmup_transitions = 2000\nreplay_capacity = 1000\n", "warmup_transitions"),
@@ -527,11 +594,19 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
     let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
     adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
     let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
-    let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
-    for i in 0..n {
+    let sample = |i: i64| {
         let logits = mlp(&actor, &batch.obs.select(1, i));
         let own = gumbel_softmax(&logits, &g.get(1).get(i).transpose(0, 1), hp.gumbel_temperature);
-        let mut act: Vec<Tensor> = batch_act.iter().map(Tensor::shallow_clone).collect();
+        (logits, own)
+    };
+    let teammates: Vec<Tensor> = match hp.teammate_actions {
+        TeammateActions::Replayed => batch_act,
+        TeammateActions::Current => (0..n).map(|j| sample(j).1.detach()).collect(),
+    };
+    let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+    for i in 0..n {
+        let (logits, own) = sample(i);
+        let mut act: Vec<Tensor> = teammates.iter().map(Tensor::shallow_clone).collect();
         act[i as usize] = own;
         let q = mlp(&agent.critic, &critic_input(i, &batch.obs, &act)).sum_dim_intlist(
             &[1i64][..],
@@ -555,9 +630,14 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
 }
 
 fn shared_matches_naive(critic: CriticKind, slices: i64) {
+    shared_matches_naive_with(critic, slices, TeammateActions::Replayed);
+}
+
+fn shared_matches_naive_with(critic: CriticKind, slices: i64, teammate_actions: TeammateActions) {
     let scenario = paper_scenario();
     let hp = MaddpgConfig {
         critic,
+        teammate_actions,
         share_parameters: true,
         reward_heads: true,
         train_threat_weight: 2.0,
