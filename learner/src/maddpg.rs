@@ -131,7 +131,9 @@ pub struct MaddpgConfig {
     pub critic_action: CriticAction,
     /// What a global critic reads of the teammates' actions in the policy gradient
     /// (`TeammateActions`): "replayed" (the reference's) or "current". A local critic reads
-    /// none, so DDPG is the same under either. (default: "replayed")
+    /// none, so DDPG is the same under either. Measured with three and six bodyguards and on
+    /// `configs/mall.toml`, it moved no team's residual threat, and with six it narrowed the
+    /// global critic's edge (docs/results/notes.md, hypothesis 62). (default: "replayed")
     pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
