@@ -94,8 +94,10 @@ pub enum TeammateActions {
     /// exploration and an older policy's choices (Lowe et al.'s `maddpg.py`).
     Replayed,
     /// The current actors' samples in the same states, the ones each teammate's own term of
-    /// this round draws: the slope is taken at the joint action the team now plays (FACMAC's
-    /// centralised policy gradient, Peng et al. 2021).
+    /// this round draws, held fixed: the slope in agent i's action is taken at the joint
+    /// action the team now plays, where FACMAC's centralised policy gradient (Peng et al.
+    /// 2021) takes it. FACMAC differentiates one mixed critic through every agent's action;
+    /// here each critic still moves only its own agent's actor.
     Current,
 }
 
@@ -130,10 +132,13 @@ pub struct MaddpgConfig {
     /// Not with `cloning_q_filter`. (default: "whole")
     pub critic_action: CriticAction,
     /// What a global critic reads of the teammates' actions in the policy gradient
-    /// (`TeammateActions`): "replayed" (the reference's) or "current". A local critic reads
-    /// none, so DDPG is the same under either. Measured with three and six bodyguards and on
-    /// `configs/mall.toml`, it moved no team's residual threat, and with six it narrowed the
-    /// global critic's edge (docs/results/notes.md, hypothesis 62). (default: "replayed")
+    /// (`TeammateActions`): "replayed" (the reference's) or "current", the teammates' own
+    /// samples of the same pass, held fixed. A local critic reads none, so DDPG is the same
+    /// under either. The actor loss the learner reports is −Q at whichever joint action it
+    /// reads, so it does not compare across the two. Measured with three and six bodyguards
+    /// and on `configs/mall.toml`, it moved no team's residual threat (with six MADDPG − DDPG
+    /// went from −0.039 to −0.025, unresolved), and with three it gave up some of the ring
+    /// (+0.25 ± 0.23 violations; docs/results/notes.md, hypothesis 62). (default: "replayed")
     pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
@@ -825,16 +830,21 @@ impl Maddpg {
         let logits = &actor_pass.logits;
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
         let own = self.critic_reads(soft_own.shallow_clone(), &obs, center.as_ref());
-        let (team_act, act) = match hp.teammate_actions {
+        // Detached: the teammates' actions are held fixed. The hand-written backward builds no
+        // graph, so this only says so for any pass that might.
+        let (pg_team_act, pg_act) = match hp.teammate_actions {
             TeammateActions::Replayed => (team_act, act),
-            TeammateActions::Current => (st.sample_major(&own.detach()), own.detach()),
+            TeammateActions::Current => {
+                let fixed = own.detach();
+                (st.sample_major(&fixed), fixed)
+            }
         };
-        let team = (&batch.obs, &team_act);
+        let team = (&batch.obs, &pg_team_act);
         let (q_own, d_own) = match &self.crowd {
             Some(crowd) => crowd.own_action_gradient(&self.critics.views, team, &own),
             None => {
                 let (critic_params, inputs, own_input) =
-                    self.critic_with_own_action(&st, team, &obs, &act, &own);
+                    self.critic_with_own_action(&st, team, &obs, &pg_act, &own);
                 let q_pass = forward(&critic_params, inputs, &st);
                 let d_q = q_pass.out.full_like(-1.0 / b as f64);
                 let d_own =
@@ -969,8 +979,9 @@ impl Maddpg {
         (self.actor_backward(&pass, d_logits, st), loss)
     }
 
-    /// The critics' inputs for `Q_i(o, a_1..own_i..a_N)`: the team's observations and actions
-    /// (sample-major `team`, and per agent `obs`, `act`) with agent i's action swapped for
+    /// The critics' inputs for `Q_i(o, a_1..own_i..a_N)`: the given team's observations and
+    /// actions (sample-major `team`, and per agent `obs`, `act`: the replay's, demonstrated, or
+    /// the actors' own with `teammate_actions = "current"`) with agent i's action swapped for
     /// `own_i`. Returns the critics' parameters as that pass reads them, its inputs, and the
     /// index of the input that carries `own` (for `backward`'s input gradient).
     fn critic_with_own_action(
@@ -985,9 +996,11 @@ impl Maddpg {
         let view = self.team_view();
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
         match self.hp.critic {
-            // Q_i's first layer on (…, a_i, …) is its first layer on the batch's joint action
-            // plus W_i·(a_i − a_i^batch), W_i being the columns that read agent i's action
-            // (a rotated critic reads its own agent's action first).
+            // Q_i's first layer on (…, a_i, …) is its first layer on the given joint action
+            // plus W_i·(a_i − a_i^given), W_i being the columns that read agent i's action
+            // (a rotated critic reads its own agent's action first). Where the given action
+            // is `own` itself ("current" teammates) the difference is zero and carries only
+            // the gradient.
             CriticKind::Global => {
                 let inputs = vec![
                     view.input(st, Some(team.0), obs),

@@ -140,7 +140,7 @@ impl CrowdView {
         })
     }
 
-    /// `Q_i(o, a_1..own_i..a_N)` `[A, heads, B]`, the batch's `team` with each agent's own
+    /// `Q_i(o, a_1..own_i..a_N)` `[A, heads, B]`, the given `team` with each agent's own
     /// action from `own` (stack layout `[A, act_dim, B]`), and the policy gradient's
     /// `∂(−mean_b Σ_heads Q_i)/∂own_i` in the same layout as `own`.
     pub(crate) fn own_action_gradient(

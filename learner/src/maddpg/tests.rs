@@ -238,13 +238,13 @@ fn stacked_matches_naive(critic: CriticKind, slices: i64) {
 }
 
 fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool, critic_action: CriticAction) {
-    stacked_matches_naive_hp(
+    stacked_matches_naive_for(
         MaddpgConfig { critic, residual, critic_action, ..MaddpgConfig::default() },
         slices,
     );
 }
 
-fn stacked_matches_naive_hp(hp: MaddpgConfig, slices: i64) {
+fn stacked_matches_naive_for(hp: MaddpgConfig, slices: i64) {
     let (critic, critic_action, teammates) = (hp.critic, hp.critic_action, hp.teammate_actions);
     let mut scenario = paper_scenario();
     scenario.observation.shield_advice = hp.residual;
@@ -330,16 +330,21 @@ fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
         teammate_actions: TeammateActions::Current,
         ..MaddpgConfig::default()
     };
-    stacked_matches_naive_hp(current(CriticKind::Global, false, CriticAction::Whole), 1);
-    stacked_matches_naive_hp(current(CriticKind::Global, false, CriticAction::Whole), 2);
-    stacked_matches_naive_hp(current(CriticKind::Global, true, CriticAction::Correction), 1);
-    stacked_matches_naive_hp(current(CriticKind::Local, false, CriticAction::Whole), 2);
+    stacked_matches_naive_for(current(CriticKind::Global, false, CriticAction::Whole), 1);
+    stacked_matches_naive_for(current(CriticKind::Global, false, CriticAction::Whole), 2);
+    stacked_matches_naive_for(current(CriticKind::Global, true, CriticAction::Correction), 1);
+    // Where the action the critic reads is not the actor's sample alone: plus the advice, and
+    // less the target actor's noise-free action.
+    stacked_matches_naive_for(current(CriticKind::Global, true, CriticAction::Whole), 2);
+    stacked_matches_naive_for(current(CriticKind::Global, true, CriticAction::Deviation), 2);
+    stacked_matches_naive_for(current(CriticKind::Local, false, CriticAction::Whole), 2);
     shared_matches_naive_with(CriticKind::Global, 1, TeammateActions::Current);
+    shared_matches_naive_with(CriticKind::Global, 2, TeammateActions::Current);
 }
 
 /// The teammates' current actions move a global critic's actors differently from the
 /// replayed ones (the batch's actions are not what the actors sample), and a local critic's
-/// not at all.
+/// not at all; the critics, fitted before the actor step, are the same either way.
 #[test]
 fn only_a_global_critic_reads_the_teammates_current_actions() {
     let scenario = paper_scenario();
@@ -349,15 +354,21 @@ fn only_a_global_critic_reads_the_teammates_current_actions() {
         let batch = random_batch(64, &scenario, 100);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * 64, 200);
         let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
-        (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i).actor).collect::<Vec<_>>()
+        (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i)).collect::<Vec<_>>()
     };
+    // The largest difference between the two options' networks, actors and critics.
     let apart = |critic| {
         let (replayed, current) =
             (trained(critic, TeammateActions::Replayed), trained(critic, TeammateActions::Current));
-        replayed.iter().zip(&current).map(|(r, c)| max_difference(r, c)).fold(0.0, f64::max)
+        let most = |of: fn(&Agent) -> &Vec<Tensor>| {
+            replayed.iter().zip(&current).map(|(r, c)| max_difference(of(r), of(c))).fold(0.0, f64::max)
+        };
+        (most(|a| &a.actor), most(|a| &a.critic).max(most(|a| &a.target_critic)))
     };
-    assert!(apart(CriticKind::Global) > 1e-4, "the global critic's actors did not change");
-    assert_eq!(apart(CriticKind::Local), 0.0, "a local critic's actors changed");
+    let (actors, critics) = apart(CriticKind::Global);
+    assert!(actors > 1e-4, "the global critic's actors did not move differently");
+    assert_eq!(critics, 0.0, "the global critic itself changed");
+    assert_eq!(apart(CriticKind::Local), (0.0, 0.0), "a local critic's networks changed");
 }
 
 /// The blocking credit and the smoothed threat redo the team's threat from each bodyguard's
@@ -478,6 +489,8 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
     let parse = |text: &str| MaddpgConfig::from_config(&Config::parse(text).unwrap());
     let hp = parse("[maddpg]\ncritic = \"local\"\nlr = 0.001\n").unwrap();
     assert_eq!((hp.critic, hp.lr, hp.batch_size), (CriticKind::Local, 0.001, 1024));
+    let hp = parse("[maddpg]\nteammate_actions = \"current\"\n").unwrap();
+    assert_eq!((hp.teammate_actions, hp.critic), (TeammateActions::Current, CriticKind::Global));
     assert_eq!(parse("").unwrap(), MaddpgConfig::default());
     // What the actors share comes from `[policy]`, so the learner trains the policy they run.
     let shared = parse("[policy]\nhidden = [32]\ngoal_frame = true\n").unwrap();
@@ -670,7 +683,7 @@ fn shared_matches_naive_with(critic: CriticKind, slices: i64, teammate_actions: 
 
             assert!(
                 diff < 1e-5,
-                "{critic:?} shared critic, {slices} slices: agent {i}'s {what} differs by {diff}"
+                "{critic:?} shared critic, {teammate_actions:?} teammates, {slices} slices: agent {i}'s {what} differs by {diff}"
             );
         }
     }
