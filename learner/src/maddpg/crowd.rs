@@ -220,7 +220,8 @@ mod tests {
     }
 
     /// The policy gradient's own-action gradient, in the stack layout, against a central
-    /// difference of the critics' objective.
+    /// difference of the critics' objective, with the teammates' actions the replay's or the
+    /// actors' own (`teammate_actions = "current"`), held fixed either way.
     #[test]
     fn the_own_action_gradient_is_the_objectives() {
         let scenario = Scenario::default();
@@ -232,24 +233,27 @@ mod tests {
             Device::Cpu,
         );
         let (a, o, u, b) = (view.agents, view.obs_dim, view.act_dim, 6);
-        let (obs, act) =
-            (random(&[b, a, o], 7).to_kind(Kind::Double), random(&[b, a, u], 8).to_kind(Kind::Double));
+        let obs = random(&[b, a, o], 7).to_kind(Kind::Double);
         let own = random(&[a, u, b], 9).to_kind(Kind::Double); // stack layout
         let params: Vec<Tensor> = nets.views.iter().map(|p| p.to_kind(Kind::Double)).collect();
-        let (_, d_own) = view.own_action_gradient(&params, (&obs, &act), &own);
-        let objective = |own: &Tensor| {
-            let (rows, context) = view.inputs(&obs, &act, Some(&own.permute([2, 0, 1])));
-            f64::try_from(forward(&params, (&rows, &context)).sum(Kind::Double)).unwrap() * (-1.0 / b as f64)
-        };
-        for (agent, action, sample) in [(0, 1, 0), (1, 3, 2), (2, 6, 5)] {
-            let step = Tensor::zeros_like(&own);
-            let _ = step.get(agent).get(action).get(sample).fill_(1e-6);
-            let numeric = (objective(&(&own + &step)) - objective(&(&own - &step))) / 2e-6;
-            let analytic = f64::try_from(d_own.get(agent).get(action).get(sample)).unwrap();
-            assert!(
-                (numeric - analytic).abs() < 1e-6,
-                "{agent} {action} {sample}: {numeric} against {analytic}"
-            );
+        let replayed = random(&[b, a, u], 8).to_kind(Kind::Double);
+        for act in [replayed, own.permute([2, 0, 1]).contiguous()] {
+            let (_, d_own) = view.own_action_gradient(&params, (&obs, &act), &own);
+            let objective = |own: &Tensor| {
+                let (rows, context) = view.inputs(&obs, &act, Some(&own.permute([2, 0, 1])));
+                f64::try_from(forward(&params, (&rows, &context)).sum(Kind::Double)).unwrap()
+                    * (-1.0 / b as f64)
+            };
+            for (agent, action, sample) in [(0, 1, 0), (1, 3, 2), (2, 6, 5)] {
+                let step = Tensor::zeros_like(&own);
+                let _ = step.get(agent).get(action).get(sample).fill_(1e-6);
+                let numeric = (objective(&(&own + &step)) - objective(&(&own - &step))) / 2e-6;
+                let analytic = f64::try_from(d_own.get(agent).get(action).get(sample)).unwrap();
+                assert!(
+                    (numeric - analytic).abs() < 1e-6,
+                    "{agent} {action} {sample}: {numeric} against {analytic}"
+                );
+            }
         }
     }
 
