@@ -99,6 +99,12 @@ pub enum TeammateActions {
     /// 2021) takes it. FACMAC differentiates one mixed critic through every agent's action;
     /// here each critic still moves only its own agent's actor.
     Current,
+    /// The current ones, and every critic moves every actor: agent j's actor climbs
+    /// `Σ_i Q_i(o, a_1..a_N)` through its own `a_j`, every critic's slope in it summed, as
+    /// FACMAC's gradient climbs a sum-mixed `Q_tot` (VDN's mixer; here each critic keeps its
+    /// own heads and targets). A team term that every critic values is then climbed once per
+    /// critic, an agent's own term once. Not with the deep-sets critic.
+    Differentiated,
 }
 
 /// Every learning hyperparameter, with the reference's value as its default.
@@ -132,13 +138,16 @@ pub struct MaddpgConfig {
     /// Not with `cloning_q_filter`. (default: "whole")
     pub critic_action: CriticAction,
     /// What a global critic reads of the teammates' actions in the policy gradient
-    /// (`TeammateActions`): "replayed" (the reference's) or "current", the teammates' own
-    /// samples of the same pass, held fixed. A local critic reads none, so DDPG is the same
-    /// under either. The actor loss the learner reports is −Q at whichever joint action it
-    /// reads, so it does not compare across the two. Measured with three and six bodyguards
-    /// and on `configs/mall.toml`, it moved no team's residual threat (with six MADDPG − DDPG
-    /// went from −0.039 to −0.025, unresolved), and with three it gave up some of the ring
-    /// (+0.25 ± 0.23 violations; docs/results/notes.md, hypothesis 62). (default: "replayed")
+    /// (`TeammateActions`): "replayed" (the reference's), "current", the teammates' own
+    /// samples of the same pass, held fixed, or "differentiated", the same samples not held.
+    /// A local critic reads none, so DDPG is the same under each. The actor loss the learner
+    /// reports is −Q at whichever joint action it reads, so it does not compare across them.
+    /// Measured with three and six bodyguards and on `configs/mall.toml` (docs/results/notes.md,
+    /// hypotheses 62 and 63): "current" moved no team's residual threat and with three gave
+    /// up some of the ring (+0.25 ± 0.23 violations); "differentiated" moved none with three
+    /// or on `configs/mall.toml`, and with six it lowered the residual threat below DDPG's
+    /// (−0.057 ± 0.022) at 2 ring violations an episode and −0.27 of return, a weaker form of
+    /// weighing the team's term once per critic in the trained reward. (default: "replayed")
     pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
@@ -402,6 +411,11 @@ impl MaddpgConfig {
             self.critic_architecture == CriticArchitecture::Mlp
                 || !(self.twin_critics || self.cloning_q_filter),
             "maddpg.critic_architecture = \"deep-sets\" has no twin critics and no Q-filter yet"
+        );
+        ensure!(
+            self.critic_architecture == CriticArchitecture::Mlp
+                || self.teammate_actions != TeammateActions::Differentiated,
+            "maddpg.teammate_actions = \"differentiated\" is not written for the deep-sets critic: use \"current\""
         );
         for (key, v) in [
             ("prioritised_replay_alpha", self.prioritised_replay_alpha),
@@ -826,6 +840,7 @@ impl Maddpg {
         // the backward below is the same), the other agents' actions from the batch or, with
         // `teammate_actions = "current"`, their own a_j of this pass, held fixed;
         // minimise −mean(Q_i(o, a_1..a_i..a_N)) + logits_l2·mean(logits_i²), on the updated critic.
+        // With "differentiated" a global critic's a_j are not held: −Σ_i mean(Q_i(o, a_1..a_N)).
         let actor_pass = self.actor_forward(&self.actors.views, &obs, &st);
         let logits = &actor_pass.logits;
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
@@ -834,14 +849,17 @@ impl Maddpg {
         // graph, so this only says so for any pass that might.
         let (pg_team_act, pg_act) = match hp.teammate_actions {
             TeammateActions::Replayed => (team_act, act),
-            TeammateActions::Current => {
+            TeammateActions::Current | TeammateActions::Differentiated => {
                 let fixed = own.detach();
                 (st.sample_major(&fixed), fixed)
             }
         };
         let team = (&batch.obs, &pg_team_act);
+        let differentiated =
+            hp.teammate_actions == TeammateActions::Differentiated && hp.critic == CriticKind::Global;
         let (q_own, d_own) = match &self.crowd {
             Some(crowd) => crowd.own_action_gradient(&self.critics.views, team, &own),
+            None if differentiated => self.team_action_gradient(&st, &obs, &own, b),
             None => {
                 let (critic_params, inputs, own_input) =
                     self.critic_with_own_action(&st, team, &obs, &pg_act, &own);
@@ -1019,6 +1037,31 @@ impl Maddpg {
                 (critic_params, vec![Input::Own(obs.shallow_clone()), Input::Own(own.shallow_clone())], 1)
             }
         }
+    }
+
+    /// A global critic's `Q_i(o, a_1..a_N)` at the team's action `own` (stack layout), and
+    /// each agent j's policy gradient through every critic, `Σ_i ∂(−mean_b Q_i)/∂own_j`, in
+    /// `own`'s layout (`teammate_actions = "differentiated"`).
+    fn team_action_gradient(&self, st: &Stacking, obs: &Tensor, own: &Tensor, b: i64) -> (Tensor, Tensor) {
+        let (a, u) = (self.agents as i64, self.act_dim as i64);
+        let view = self.team_view();
+        let inputs = vec![view.input(st, None, obs), view.input(st, None, own)];
+        let pass = forward(&self.critics.views, inputs, st);
+        let d_q = pass.out.full_like(-1.0 / b as f64);
+        // Every critic's slope in its whole action input, `[S·A, A·u, B/S]`: entry s·A + i
+        // holds ∂/∂(its input) of critic i, whose k-th block is agent k's action (joint view)
+        // or agent (i + k) mod A's (rotated).
+        let d_input = backward(&self.critics.views, &pass, d_q, st, false, Some(1)).1.expect("asked for");
+        let (slices, width) = (d_input.size()[0] / a, d_input.size()[2]);
+        let blocks = d_input.view([slices, a * a, u, width]);
+        let agent_of_block: Vec<i64> = (0..a)
+            .flat_map(|i| (0..a).map(move |k| if view == TeamView::Rotated { (i + k) % a } else { k }))
+            .collect();
+        // Summed over critics i, agent j's blocks: index_add of block (i, k) into agent_of_block.
+        let into = Tensor::from_slice(&agent_of_block).to_device(self.device);
+        let d_own =
+            Tensor::zeros([slices, a, u, width], (Kind::Float, self.device)).index_add(1, &into, &blocks);
+        (pass.out, d_own.view([-1, u, width]))
     }
 
     /// The Q-filter's mask, `[S·A, 1, B/S]`: 1 where critic i values the demonstrated team

@@ -187,8 +187,10 @@ fn naive_round(
         .collect();
     let teammates = match hp.teammate_actions {
         TeammateActions::Replayed => &batch_act,
-        TeammateActions::Current => &current,
+        TeammateActions::Current | TeammateActions::Differentiated => &current,
     };
+    // Every critic steps before any actor does, as in the stacked round: with
+    // "differentiated", actor i climbs every critic.
     for (i, agent) in agents.iter_mut().enumerate() {
         let i64_ = i as i64;
         agent.step += 1;
@@ -202,9 +204,14 @@ fn naive_round(
         let q = mlp(&critic, &critic_input(i64_, &batch.obs, &batch_act)).squeeze_dim(1);
         let loss = (q - y).square().mean(Kind::Float);
         let grads = Tensor::run_backward(&[loss], &critic, false, false);
-        let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
+        let critic_state = &mut agent.adam[agent.actor.len()..];
         adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
-        // Actor, on the updated critic.
+    }
+    let critics: Vec<Vec<Tensor>> =
+        agents.iter().map(|agent| agent.critic.iter().map(Tensor::shallow_clone).collect()).collect();
+    for (i, agent) in agents.iter_mut().enumerate() {
+        let i64_ = i as i64;
+        // Actor, on the updated critics.
         let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
         let logits = mlp(&actor, &batch.obs.select(1, i64_));
         let own = gumbel_softmax(&logits, &g.get(1).get(i64_).transpose(0, 1), hp.gumbel_temperature);
@@ -212,9 +219,17 @@ fn naive_round(
         let own = critic_reads(plus_advice(own, &obs_i), &obs_i, &centers[i].0);
         let mut act: Vec<Tensor> = teammates.iter().map(Tensor::shallow_clone).collect();
         act[i] = own;
-        let q = mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act));
+        let q = match hp.teammate_actions {
+            // Σ_k Q_k, of which only the critics that read a_i carry a gradient.
+            TeammateActions::Differentiated => (0..n)
+                .map(|k| mlp(&critics[k as usize], &critic_input(k, &batch.obs, &act)))
+                .reduce(|x, y| x + y)
+                .expect("agents"),
+            _ => mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act)),
+        };
         let loss = -q.mean(Kind::Float) + hp.logits_l2 * logits.square().mean(Kind::Float);
         let grads = Tensor::run_backward(&[loss], &actor, false, false);
+        let actor_state = &mut agent.adam[..agent.actor.len()];
         adam_step(&mut agent.actor, &grads, actor_state, agent.step, hp);
         tch::no_grad(|| {
             for (t, p) in agent
@@ -342,13 +357,11 @@ fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
     shared_matches_naive_with(CriticKind::Global, 2, TeammateActions::Current);
 }
 
-/// The teammates' current actions move a global critic's actors differently from the
-/// replayed ones (the batch's actions are not what the actors sample), and a local critic's
-/// not at all; the critics, fitted before the actor step, are the same either way.
-#[test]
-fn only_a_global_critic_reads_the_teammates_current_actions() {
+/// One round from the same learner, batch and noise under two `teammate_actions` options:
+/// the largest difference between their actors, and between their critics (online or target).
+fn teammate_options_apart(critic: CriticKind, one: TeammateActions, other: TeammateActions) -> (f64, f64) {
     let scenario = paper_scenario();
-    let trained = |critic, teammate_actions| {
+    let trained = |teammate_actions| {
         let hp = MaddpgConfig { critic, teammate_actions, ..MaddpgConfig::default() };
         let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
         let batch = random_batch(64, &scenario, 100);
@@ -356,17 +369,56 @@ fn only_a_global_critic_reads_the_teammates_current_actions() {
         let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
         (0..scenario.bodyguards as i64).map(|i| unstack(&learner, i)).collect::<Vec<_>>()
     };
-    // The largest difference between the two options' networks, actors and critics.
-    let apart = |critic| {
-        let (replayed, current) =
-            (trained(critic, TeammateActions::Replayed), trained(critic, TeammateActions::Current));
-        let most = |of: fn(&Agent) -> &Vec<Tensor>| {
-            replayed.iter().zip(&current).map(|(r, c)| max_difference(of(r), of(c))).fold(0.0, f64::max)
-        };
-        (most(|a| &a.actor), most(|a| &a.critic).max(most(|a| &a.target_critic)))
+    let (one, other) = (trained(one), trained(other));
+    let most = |of: fn(&Agent) -> &Vec<Tensor>| {
+        one.iter().zip(&other).map(|(x, y)| max_difference(of(x), of(y))).fold(0.0, f64::max)
     };
+    (most(|a| &a.actor), most(|a| &a.critic).max(most(|a| &a.target_critic)))
+}
+
+/// The teammates' current actions move a global critic's actors differently from the
+/// replayed ones (the batch's actions are not what the actors sample), and a local critic's
+/// not at all; the critics, fitted before the actor step, are the same either way.
+#[test]
+fn only_a_global_critic_reads_the_teammates_current_actions() {
+    let apart = |critic| teammate_options_apart(critic, TeammateActions::Replayed, TeammateActions::Current);
     let (actors, critics) = apart(CriticKind::Global);
     assert!(actors > 1e-4, "the global critic's actors did not move differently");
+    assert_eq!(critics, 0.0, "the global critic itself changed");
+    assert_eq!(apart(CriticKind::Local), (0.0, 0.0), "a local critic's networks changed");
+}
+
+/// With `teammate_actions = "differentiated"` each actor climbs every critic's Q at the
+/// team's current joint action, with independent networks (read jointly, whole or sliced,
+/// and where the critic reads more than the sample) and shared ones (rotated); a local
+/// critic's round is the plain one, since no other critic reads an agent's action.
+#[test]
+fn rounds_differentiated_through_every_critic_equal_naive_rounds() {
+    let differentiated = |critic, residual, critic_action| MaddpgConfig {
+        critic,
+        residual,
+        critic_action,
+        teammate_actions: TeammateActions::Differentiated,
+        ..MaddpgConfig::default()
+    };
+    stacked_matches_naive_for(differentiated(CriticKind::Global, false, CriticAction::Whole), 1);
+    stacked_matches_naive_for(differentiated(CriticKind::Global, false, CriticAction::Whole), 2);
+    stacked_matches_naive_for(differentiated(CriticKind::Global, true, CriticAction::Whole), 2);
+    stacked_matches_naive_for(differentiated(CriticKind::Global, true, CriticAction::Deviation), 2);
+    stacked_matches_naive_for(differentiated(CriticKind::Local, true, CriticAction::Correction), 2);
+    shared_matches_naive_with(CriticKind::Global, 1, TeammateActions::Differentiated);
+    shared_matches_naive_with(CriticKind::Global, 2, TeammateActions::Differentiated);
+    shared_matches_naive_with(CriticKind::Local, 2, TeammateActions::Differentiated);
+}
+
+/// The teammates' slopes move a global critic's actors away from the held-fixed round's;
+/// its critics and a local critic's networks are the held-fixed round's bit for bit.
+#[test]
+fn only_a_global_critic_moves_every_actor() {
+    let apart =
+        |critic| teammate_options_apart(critic, TeammateActions::Current, TeammateActions::Differentiated);
+    let (actors, critics) = apart(CriticKind::Global);
+    assert!(actors > 1e-4, "the teammates' slopes did not move the global critic's actors");
     assert_eq!(critics, 0.0, "the global critic itself changed");
     assert_eq!(apart(CriticKind::Local), (0.0, 0.0), "a local critic's networks changed");
 }
@@ -499,6 +551,10 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
         ("[maddpg]\nlearning_rate = 0.1\n", "learning_rate"),
         ("[maddpg]\ncritic = \"central\"\n", "central"),
         ("[maddpg]\nteammate_actions = \"sampled\"\n", "sampled"),
+        (
+            "[maddpg]\nteammate_actions = \"differentiated\"\ncritic_architecture = \"deep-sets\"\n",
+            "differentiated",
+        ),
         ("[maddpg]\ngamma = 1.5\n", "gamma"),
         ("[maddpg]\nbatch_size = 0\n", "batch_size"),
         ("[maddpg]\nwarmup_transitions = 2000\nreplay_capacity = 1000\n", "warmup_transitions"),
@@ -615,6 +671,8 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
     let teammates: Vec<Tensor> = match hp.teammate_actions {
         TeammateActions::Replayed => batch_act,
         TeammateActions::Current => (0..n).map(|j| sample(j).1.detach()).collect(),
+        // Not held: each critic's loss below reaches every sample's actor.
+        TeammateActions::Differentiated => (0..n).map(|j| sample(j).1).collect(),
     };
     let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
     for i in 0..n {
