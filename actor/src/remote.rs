@@ -42,7 +42,6 @@ pub struct RunOptions {
     pub connect: ConnectArgs,
 }
 
-const METRICS_EVERY: Duration = Duration::from_secs(1);
 const QUERY_TIMEOUT: Duration = Duration::from_secs(5);
 /// How often an actor without a learner says it is still waiting.
 const STILL_WAITING_EVERY: Duration = Duration::from_secs(10);
@@ -139,13 +138,14 @@ pub fn run(config: &Config, options: &RunOptions) -> anyhow::Result<()> {
     // Tells this process from another one under the same id (see `Hello::instance`).
     let instance: u64 = rand::random();
     let mut window = Window::new();
+    let metrics_every = Duration::from_secs_f64(config.actor.metrics_every_secs);
     let mut state = "waiting-for-learner";
     // Since when no learner's token has been in sight, and when to say so next.
     let (mut no_learner_since, mut next_note) = (None::<Instant>, STILL_WAITING_EVERY);
     tracing::info!(actor = %options.id, envs = options.envs, "actor started; looking for the learner of run {:?}", config.run.name);
     loop {
         let version = policy.as_ref().map_or(0, MlpPolicy::version);
-        if window.started.elapsed() >= METRICS_EVERY {
+        if window.started.elapsed() >= metrics_every {
             let report = window.close(&options.id, state, &totals, &inbox, version);
             let _ = metrics_pub.put(serde_json::to_vec(&report)?).wait();
         }

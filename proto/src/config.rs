@@ -495,11 +495,21 @@ pub struct ActorConfig {
     /// `softmax(logits + scale · g)`. 1 is the reference's Gumbel-softmax at temperature 1.
     /// (default: 1)
     pub exploration_noise: f32,
+    /// Seconds between an actor process's metrics reports (`bodyguard/<run>/metrics/actor/<id>`).
+    /// Short runs, such as the cross-process tests', want several reports inside a run
+    /// whatever the machine's speed. (default: 1)
+    pub metrics_every_secs: f64,
 }
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { envs: 8, batch_steps: 8, label_policy: String::new(), exploration_noise: 1.0 }
+        Self {
+            envs: 8,
+            batch_steps: 8,
+            label_policy: String::new(),
+            exploration_noise: 1.0,
+            metrics_every_secs: 1.0,
+        }
     }
 }
 
@@ -728,6 +738,9 @@ impl Config {
         if !(self.actor.exploration_noise.is_finite() && self.actor.exploration_noise >= 0.0) {
             return Err(invalid("actor.exploration_noise must be a number ≥ 0"));
         }
+        if !(self.actor.metrics_every_secs.is_finite() && self.actor.metrics_every_secs > 0.0) {
+            return Err(invalid("actor.metrics_every_secs must be a positive number of seconds"));
+        }
         Ok(())
     }
 
@@ -934,6 +947,19 @@ mod tests {
         let err = Config::parse("[actor]\nexploration_noise = -1.0\n").unwrap_err().0;
         assert!(err.contains("actor.exploration_noise"), "{err}");
         assert_eq!(Config::parse("").unwrap().actor.exploration_noise, 1.0);
+    }
+
+    #[test]
+    fn an_actor_reports_at_a_positive_period() {
+        for bad in ["0.0", "-1.0", "nan"] {
+            let err = Config::parse(&format!("[actor]\nmetrics_every_secs = {bad}\n")).unwrap_err().0;
+            assert!(err.contains("actor.metrics_every_secs") && !err.contains('\n'), "{err}");
+        }
+        assert_eq!(Config::parse("").unwrap().actor.metrics_every_secs, 1.0);
+        assert_eq!(
+            Config::parse("[actor]\nmetrics_every_secs = 0.2\n").unwrap().actor.metrics_every_secs,
+            0.2
+        );
     }
 
     #[test]

@@ -241,6 +241,7 @@ env_steps_per_round = 25
 [actor]
 envs = 4
 batch_steps = 8
+metrics_every_secs = 0.2
 
 [learner]
 metrics_every_secs = 0.2
