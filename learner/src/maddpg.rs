@@ -103,7 +103,8 @@ pub enum TeammateActions {
     /// `Σ_i Q_i(o, a_1..a_N)` through its own `a_j`, every critic's slope in it summed, as
     /// FACMAC's gradient climbs a sum-mixed `Q_tot` (VDN's mixer; here each critic keeps its
     /// own heads and targets). A team term that every critic values is then climbed once per
-    /// critic, an agent's own term once. Not with the deep-sets critic.
+    /// critic, an agent's own term once, and the Q term weighs more against `logits_l2` and
+    /// the cloning term. Not with a global deep-sets critic.
     Differentiated,
 }
 
@@ -414,8 +415,9 @@ impl MaddpgConfig {
         );
         ensure!(
             self.critic_architecture == CriticArchitecture::Mlp
-                || self.teammate_actions != TeammateActions::Differentiated,
-            "maddpg.teammate_actions = \"differentiated\" is not written for the deep-sets critic: use \"current\""
+                || self.teammate_actions != TeammateActions::Differentiated
+                || self.critic == CriticKind::Local,
+            "maddpg.teammate_actions = \"differentiated\" is not written for a global deep-sets critic: use \"current\""
         );
         for (key, v) in [
             ("prioritised_replay_alpha", self.prioritised_replay_alpha),
@@ -846,7 +848,9 @@ impl Maddpg {
         let soft_own = self.gumbel_softmax(logits, &st.columns(&noise.get(1)));
         let own = self.critic_reads(soft_own.shallow_clone(), &obs, center.as_ref());
         // Detached: the teammates' actions are held fixed. The hand-written backward builds no
-        // graph, so this only says so for any pass that might.
+        // graph, so this only says so for any pass that might. ("differentiated" takes this
+        // arm only for a local critic, which reads no teammate; a global one does not hold
+        // them, `team_action_gradient` below.)
         let (pg_team_act, pg_act) = match hp.teammate_actions {
             TeammateActions::Replayed => (team_act, act),
             TeammateActions::Current | TeammateActions::Differentiated => {
@@ -1041,7 +1045,9 @@ impl Maddpg {
 
     /// A global critic's `Q_i(o, a_1..a_N)` at the team's action `own` (stack layout), and
     /// each agent j's policy gradient through every critic, `Σ_i ∂(−mean_b Q_i)/∂own_j`, in
-    /// `own`'s layout (`teammate_actions = "differentiated"`).
+    /// `own`'s layout (`teammate_actions = "differentiated"`). Summed, not averaged, over
+    /// critics: the sum mixer's `Q_tot`, so the Q term weighs up to A times more against
+    /// `logits_l2` and the cloning term than in the held round.
     fn team_action_gradient(&self, st: &Stacking, obs: &Tensor, own: &Tensor, b: i64) -> (Tensor, Tensor) {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
         let view = self.team_view();
@@ -1053,15 +1059,24 @@ impl Maddpg {
         // or agent (i + k) mod A's (rotated).
         let d_input = backward(&self.critics.views, &pass, d_q, st, false, Some(1)).1.expect("asked for");
         let (slices, width) = (d_input.size()[0] / a, d_input.size()[2]);
-        let blocks = d_input.view([slices, a * a, u, width]);
-        let agent_of_block: Vec<i64> = (0..a)
-            .flat_map(|i| (0..a).map(move |k| if view == TeamView::Rotated { (i + k) % a } else { k }))
-            .collect();
-        // Summed over critics i, agent j's blocks: index_add of block (i, k) into agent_of_block.
-        let into = Tensor::from_slice(&agent_of_block).to_device(self.device);
-        let d_own =
-            Tensor::zeros([slices, a, u, width], (Kind::Float, self.device)).index_add(1, &into, &blocks);
-        (pass.out, d_own.view([-1, u, width]))
+        let blocks = d_input.view([slices, a, a, u, width]);
+        // Agent j's blocks in critic order, `[S, A (j), A (i), u, B/S]`: block k = j of every
+        // critic in the joint view, k = (j − i) mod A in critic i's rotated one. A gather and a
+        // sum rather than an `index_add`, whose atomic adds on CUDA sum in no fixed order.
+        let blocks = match view {
+            TeamView::Rotated => {
+                let block_of: Vec<i64> =
+                    (0..a).flat_map(|j| (0..a).map(move |i| i * a + (j - i).rem_euclid(a))).collect();
+                let block_of = Tensor::from_slice(&block_of).to_device(self.device);
+                blocks
+                    .view([slices, a * a, u, width])
+                    .index_select(1, &block_of)
+                    .view([slices, a, a, u, width])
+            }
+            _ => blocks.transpose(1, 2),
+        };
+        let d_own = blocks.sum_dim_intlist(&[2i64][..], false, None::<Kind>);
+        (pass.out, d_own.reshape([-1, u, width]))
     }
 
     /// The Q-filter's mask, `[S·A, 1, B/S]`: 1 where critic i values the demonstrated team

@@ -83,8 +83,9 @@ impl LearnerSettings {
         );
         anyhow::ensure!(settings.log_every_episodes > 0, "[learner] log_every_episodes must be at least 1");
         anyhow::ensure!(
-            settings.metrics_every_secs.is_finite() && settings.metrics_every_secs > 0.0,
-            "[learner] metrics_every_secs must be positive"
+            settings.metrics_every_secs > 0.0
+                && std::time::Duration::try_from_secs_f64(settings.metrics_every_secs).is_ok(),
+            "[learner] metrics_every_secs must be a positive number of seconds"
         );
         anyhow::ensure!(
             settings.demonstration_episodes < config.run.episodes,
@@ -151,5 +152,18 @@ mod tests {
         }
         let c = Config::parse("[learner]\ndevice = \"tpu\"\n").unwrap();
         assert!(LearnerSettings::from_config(&c).is_err());
+    }
+
+    /// A period that is no `Duration` (not positive, or past its range) is a one-line error,
+    /// not a panic where the metrics loop starts.
+    #[test]
+    fn the_metrics_period_is_a_duration() {
+        for bad in ["0.0", "-1.0", "nan", "inf", "1e20"] {
+            let c = Config::parse(&format!("[learner]\nmetrics_every_secs = {bad}\n")).unwrap();
+            let err = LearnerSettings::from_config(&c).unwrap_err().to_string();
+            assert!(err.contains("metrics_every_secs") && !err.contains('\n'), "{bad}: {err}");
+        }
+        let c = Config::parse("[learner]\nmetrics_every_secs = 0.2\n").unwrap();
+        assert_eq!(LearnerSettings::from_config(&c).unwrap().metrics_every_secs, 0.2);
     }
 }

@@ -10,6 +10,7 @@
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;
+use std::time::Duration;
 
 /// A configuration problem, phrased for the user: one line naming the file, key and problem.
 #[derive(Debug, thiserror::Error)]
@@ -738,7 +739,8 @@ impl Config {
         if !(self.actor.exploration_noise.is_finite() && self.actor.exploration_noise >= 0.0) {
             return Err(invalid("actor.exploration_noise must be a number ≥ 0"));
         }
-        if !(self.actor.metrics_every_secs.is_finite() && self.actor.metrics_every_secs > 0.0) {
+        let period = self.actor.metrics_every_secs;
+        if !(period > 0.0 && Duration::try_from_secs_f64(period).is_ok()) {
             return Err(invalid("actor.metrics_every_secs must be a positive number of seconds"));
         }
         Ok(())
@@ -951,7 +953,7 @@ mod tests {
 
     #[test]
     fn an_actor_reports_at_a_positive_period() {
-        for bad in ["0.0", "-1.0", "nan"] {
+        for bad in ["0.0", "-1.0", "nan", "inf", "1e20"] {
             let err = Config::parse(&format!("[actor]\nmetrics_every_secs = {bad}\n")).unwrap_err().0;
             assert!(err.contains("actor.metrics_every_secs") && !err.contains('\n'), "{err}");
         }

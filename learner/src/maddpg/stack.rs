@@ -232,7 +232,9 @@ pub(crate) fn forward(params: &[Tensor], inputs: Vec<Input>, st: &Stacking) -> P
 }
 
 /// Backpropagates `d_out = ∂loss/∂out` through `pass`. Returns the gradient of every parameter
-/// (`params` order, `[A, r, c]`; none unless `param_grads`) and, if asked, of `Own` input `input`.
+/// (`params` order, `[A, r, c]`; none unless `param_grads`) and, if asked, of input `input`,
+/// per stack entry `[S·A, in, B/S]`: for a `Shared` input each entry's own share, which the
+/// caller sums over the agents of a slice if it wants the whole.
 pub(crate) fn backward(
     params: &[Tensor],
     pass: &Pass,

@@ -411,6 +411,60 @@ fn rounds_differentiated_through_every_critic_equal_naive_rounds() {
     shared_matches_naive_with(CriticKind::Local, 2, TeammateActions::Differentiated);
 }
 
+/// `team_action_gradient` is the slope of `−(1/b)·Σ_samples Σ_i Σ_heads Q_i` in every
+/// agent's own action, every critic's share summed: central differences of the critics in
+/// double precision, for every entry of the action, jointly read and rotated, one slice and two.
+#[test]
+fn the_team_action_gradient_is_the_slope_of_every_critics_q() {
+    let scenario = paper_scenario();
+    let (a, b) = (scenario.bodyguards as i64, 8i64);
+    let batch = random_batch(b as usize, &scenario, 21);
+    for share_parameters in [false, true] {
+        let hp = MaddpgConfig {
+            teammate_actions: TeammateActions::Differentiated,
+            share_parameters,
+            reward_heads: true,
+            ..MaddpgConfig::default()
+        };
+        let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
+        let view = learner.team_view();
+        let critic: Vec<Tensor> = learner.critics.views.iter().map(|p| p.to_kind(Kind::Double)).collect();
+        for slices in [1, 2] {
+            let st = Stacking::sliced(a, b, slices);
+            let (obs, own) = (st.per_agent(&batch.obs), st.per_agent(&batch.act));
+            let (_, d_own) = learner.team_action_gradient(&st, &obs, &own, b);
+            let obs64 = obs.to_kind(Kind::Double);
+            let objective = |own: &Tensor| {
+                let inputs = vec![view.input(&st, None, &obs64), view.input(&st, None, own)];
+                forward(&critic, inputs, &st).out.sum(Kind::Double).double_value(&[]) * (-1.0 / b as f64)
+            };
+            let (own64, eps) = (own.to_kind(Kind::Double), 1e-5);
+            let size = own.size();
+            let mut largest = 0.0f64;
+            for e in 0..size[0] {
+                for c in 0..size[1] {
+                    for n in 0..size[2] {
+                        let bump = |d: f64| {
+                            let delta = own64.zeros_like();
+                            let _ = delta.narrow(0, e, 1).narrow(1, c, 1).narrow(2, n, 1).fill_(d);
+                            objective(&(&own64 + delta))
+                        };
+                        let slope = (bump(eps) - bump(-eps)) / (2.0 * eps);
+                        let got = d_own.double_value(&[e, c, n]);
+                        largest = largest.max(got.abs());
+                        assert!(
+                            (got - slope).abs() <= 1e-5 + 1e-3 * slope.abs(),
+                            "shared {share_parameters}, {slices} slices, entry {e}, column {c}, sample {n}: \
+                             {got} against the central difference's {slope}"
+                        );
+                    }
+                }
+            }
+            assert!(largest > 1e-3, "no slope to compare (largest {largest})");
+        }
+    }
+}
+
 /// The teammates' slopes move a global critic's actors away from the held-fixed round's;
 /// its critics and a local critic's networks are the held-fixed round's bit for bit.
 #[test]
