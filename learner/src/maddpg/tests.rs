@@ -47,8 +47,8 @@ struct Agent {
 
 /// Agent `i`'s networks out of the stacked learner, the critic's first layer re-joined.
 fn unstack(learner: &Maddpg, i: i64) -> Agent {
-    // The critic's first layer is one weight per input (observation, action, and a shared
-    // critic's index), joined back into one matrix over their concatenation.
+    // The critic's first layer is one weight per input (observation, action), joined back
+    // into one matrix over their concatenation, as the naive rounds read it.
     let inputs = learner.critics.layout.tensors.iter().filter(|t| t.0.starts_with("0.weight")).count();
     let take = |views: &[Tensor], joined: bool| -> Vec<Tensor> {
         let mut out: Vec<Tensor> = views.iter().map(|v| v.get(i).copy()).collect();
