@@ -146,9 +146,10 @@ pub struct MaddpgConfig {
     /// Measured with three and six bodyguards and on `configs/mall.toml` (docs/results/notes.md,
     /// hypotheses 62 and 63): "current" moved no team's residual threat and with three gave
     /// up some of the ring (+0.25 ± 0.23 violations); "differentiated" moved none with three
-    /// or on `configs/mall.toml`, and with six it lowered the residual threat below DDPG's
-    /// (−0.057 ± 0.022) at 2 ring violations an episode and −0.27 of return, a weaker form of
-    /// weighing the team's term once per critic in the trained reward. (default: "replayed")
+    /// or on `configs/mall.toml`, and with six it put the residual threat below DDPG's
+    /// (−0.057 ± 0.022) at 2 ring violations an episode and −0.28 of return against DDPG;
+    /// weighing the team's term once per critic in both critics' trained reward moved the
+    /// teams far more. (default: "replayed")
     pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
