@@ -83,8 +83,7 @@ impl LearnerSettings {
         );
         anyhow::ensure!(settings.log_every_episodes > 0, "[learner] log_every_episodes must be at least 1");
         anyhow::ensure!(
-            settings.metrics_every_secs > 0.0
-                && std::time::Duration::try_from_secs_f64(settings.metrics_every_secs).is_ok(),
+            proto::config::is_period_secs(settings.metrics_every_secs),
             "[learner] metrics_every_secs must be a positive number of seconds"
         );
         anyhow::ensure!(

@@ -514,6 +514,12 @@ impl Default for ActorConfig {
     }
 }
 
+/// Whether `secs` can be a reporting period: positive and within what a `Duration` holds
+/// (`Duration::from_secs_f64` panics beyond it).
+pub fn is_period_secs(secs: f64) -> bool {
+    secs > 0.0 && Duration::try_from_secs_f64(secs).is_ok()
+}
+
 /// Movement choices of the soft one-hot action: stay, +x, −x, +y, −y (SPEC §3.4).
 pub const MOVE_CHOICES: usize = 5;
 
@@ -739,8 +745,7 @@ impl Config {
         if !(self.actor.exploration_noise.is_finite() && self.actor.exploration_noise >= 0.0) {
             return Err(invalid("actor.exploration_noise must be a number ≥ 0"));
         }
-        let period = self.actor.metrics_every_secs;
-        if !(period > 0.0 && Duration::try_from_secs_f64(period).is_ok()) {
+        if !is_period_secs(self.actor.metrics_every_secs) {
             return Err(invalid("actor.metrics_every_secs must be a positive number of seconds"));
         }
         Ok(())

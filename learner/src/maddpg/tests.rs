@@ -254,9 +254,19 @@ fn stacked_matches_naive(critic: CriticKind, slices: i64) {
 
 fn stacked_matches_naive_with(critic: CriticKind, slices: i64, residual: bool, critic_action: CriticAction) {
     stacked_matches_naive_for(
-        MaddpgConfig { critic, residual, critic_action, ..MaddpgConfig::default() },
+        round_config(critic, residual, critic_action, TeammateActions::Replayed),
         slices,
     );
+}
+
+/// The reference's hyperparameters with the round's options that the naive rounds follow.
+fn round_config(
+    critic: CriticKind,
+    residual: bool,
+    critic_action: CriticAction,
+    teammate_actions: TeammateActions,
+) -> MaddpgConfig {
+    MaddpgConfig { critic, residual, critic_action, teammate_actions, ..MaddpgConfig::default() }
 }
 
 fn stacked_matches_naive_for(hp: MaddpgConfig, slices: i64) {
@@ -338,12 +348,8 @@ fn rounds_reading_corrections_or_deviations_equal_naive_per_agent_rounds() {
 /// shared ones (read from the bodyguard valued on); a local critic reads none.
 #[test]
 fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
-    let current = |critic, residual, critic_action| MaddpgConfig {
-        critic,
-        residual,
-        critic_action,
-        teammate_actions: TeammateActions::Current,
-        ..MaddpgConfig::default()
+    let current = |critic, residual, critic_action| {
+        round_config(critic, residual, critic_action, TeammateActions::Current)
     };
     stacked_matches_naive_for(current(CriticKind::Global, false, CriticAction::Whole), 1);
     stacked_matches_naive_for(current(CriticKind::Global, false, CriticAction::Whole), 2);
@@ -358,7 +364,18 @@ fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
 }
 
 /// One round from the same learner, batch and noise under two `teammate_actions` options:
-/// the largest difference between their actors, and between their critics (online or target).
+/// with a global critic the actors differ (`moved` says how) and the critics, fitted before
+/// the actor step, are the same bit for bit; with a local critic nothing differs.
+fn assert_only_a_global_critic_tells(one: TeammateActions, other: TeammateActions, moved: &str) {
+    let (actors, critics) = teammate_options_apart(CriticKind::Global, one, other);
+    assert!(actors > 1e-4, "{moved}");
+    assert_eq!(critics, 0.0, "the global critic itself changed");
+    let local = teammate_options_apart(CriticKind::Local, one, other);
+    assert_eq!(local, (0.0, 0.0), "a local critic's networks changed");
+}
+
+/// The largest difference between the two options' actors, and between their critics
+/// (online or target), after one round.
 fn teammate_options_apart(critic: CriticKind, one: TeammateActions, other: TeammateActions) -> (f64, f64) {
     let scenario = paper_scenario();
     let trained = |teammate_actions| {
@@ -381,11 +398,11 @@ fn teammate_options_apart(critic: CriticKind, one: TeammateActions, other: Teamm
 /// not at all; the critics, fitted before the actor step, are the same either way.
 #[test]
 fn only_a_global_critic_reads_the_teammates_current_actions() {
-    let apart = |critic| teammate_options_apart(critic, TeammateActions::Replayed, TeammateActions::Current);
-    let (actors, critics) = apart(CriticKind::Global);
-    assert!(actors > 1e-4, "the global critic's actors did not move differently");
-    assert_eq!(critics, 0.0, "the global critic itself changed");
-    assert_eq!(apart(CriticKind::Local), (0.0, 0.0), "a local critic's networks changed");
+    assert_only_a_global_critic_tells(
+        TeammateActions::Replayed,
+        TeammateActions::Current,
+        "the global critic's actors did not move differently",
+    );
 }
 
 /// With `teammate_actions = "differentiated"` each actor climbs every critic's Q at the
@@ -394,12 +411,8 @@ fn only_a_global_critic_reads_the_teammates_current_actions() {
 /// critic's round is the plain one, since no other critic reads an agent's action.
 #[test]
 fn rounds_differentiated_through_every_critic_equal_naive_rounds() {
-    let differentiated = |critic, residual, critic_action| MaddpgConfig {
-        critic,
-        residual,
-        critic_action,
-        teammate_actions: TeammateActions::Differentiated,
-        ..MaddpgConfig::default()
+    let differentiated = |critic, residual, critic_action| {
+        round_config(critic, residual, critic_action, TeammateActions::Differentiated)
     };
     stacked_matches_naive_for(differentiated(CriticKind::Global, false, CriticAction::Whole), 1);
     stacked_matches_naive_for(differentiated(CriticKind::Global, false, CriticAction::Whole), 2);
@@ -469,12 +482,11 @@ fn the_team_action_gradient_is_the_slope_of_every_critics_q() {
 /// its critics and a local critic's networks are the held-fixed round's bit for bit.
 #[test]
 fn only_a_global_critic_moves_every_actor() {
-    let apart =
-        |critic| teammate_options_apart(critic, TeammateActions::Current, TeammateActions::Differentiated);
-    let (actors, critics) = apart(CriticKind::Global);
-    assert!(actors > 1e-4, "the teammates' slopes did not move the global critic's actors");
-    assert_eq!(critics, 0.0, "the global critic itself changed");
-    assert_eq!(apart(CriticKind::Local), (0.0, 0.0), "a local critic's networks changed");
+    assert_only_a_global_critic_tells(
+        TeammateActions::Current,
+        TeammateActions::Differentiated,
+        "the teammates' slopes did not move the global critic's actors",
+    );
 }
 
 /// The blocking credit and the smoothed threat redo the team's threat from each bodyguard's
