@@ -200,6 +200,17 @@ pub struct MaddpgConfig {
     /// Weight of the ring term `D_i` in the reward the learner trains on (the authors' code:
     /// 0.5). (default: 1)
     pub train_ring_weight: f64,
+    /// Where the threat weight starts: it moves linearly from this to `train_threat_weight`
+    /// over the first `train_threat_schedule_rounds` rounds, then stays there, so that a team
+    /// can find blocking before the ring weighs as much again. Measured with six bodyguards
+    /// from ×6 to ×1 (docs/results/notes.md, hypothesis 64): the local critic's team returns
+    /// to the ring and the global critic's lags behind it, with no more blocking than a
+    /// constant weight gives. Needs `train_threat_schedule_rounds`. (default: none, the
+    /// weight is `train_threat_weight` from the first round)
+    pub train_threat_weight_initial: Option<f64>,
+    /// Rounds over which the threat weight moves from `train_threat_weight_initial` to
+    /// `train_threat_weight`; 0: no schedule. (default: 0)
+    pub train_threat_schedule_rounds: u64,
     /// Twin critics (TD3's clipped double Q, as MATD3 does it for MADDPG): a second critic per
     /// agent, trained on the same target, which is taken from whichever of the two target
     /// critics values the next step lower. The actor follows the first critic. Counters the
@@ -318,6 +329,8 @@ impl Default for MaddpgConfig {
             share_parameters: false,
             train_threat_weight: 1.0,
             train_ring_weight: 1.0,
+            train_threat_weight_initial: None,
+            train_threat_schedule_rounds: 0,
             twin_critics: false,
             n_step: 1,
             prioritised_replay_alpha: 0.0,
@@ -398,6 +411,7 @@ impl MaddpgConfig {
         for (key, v) in [
             ("train_threat_weight", self.train_threat_weight),
             ("train_ring_weight", self.train_ring_weight),
+            ("train_threat_weight_initial", self.train_threat_weight_initial.unwrap_or(0.0)),
             ("train_blocking_weight", self.train_blocking_weight),
             ("train_smoothing", self.train_smoothing),
             ("cloning_weight", self.cloning_weight),
@@ -405,6 +419,10 @@ impl MaddpgConfig {
         ] {
             ensure!(v.is_finite() && v >= 0.0, "maddpg.{key} must be zero or positive, got {v}");
         }
+        ensure!(
+            self.train_threat_weight_initial.is_some() == (self.train_threat_schedule_rounds > 0),
+            "maddpg.train_threat_weight_initial and train_threat_schedule_rounds go together: set both or neither"
+        );
         for (key, v) in [("adam_betas[0]", self.adam_betas[0]), ("adam_betas[1]", self.adam_betas[1])] {
             ensure!((0.0..1.0).contains(&v), "maddpg.{key} must be in [0, 1), got {v}");
         }
@@ -1205,6 +1223,7 @@ impl Maddpg {
     fn training_reward(&self, batch: &Batch) -> Tensor {
         let hp = &self.hp;
         let reweighted = hp.train_threat_weight != 1.0
+            || hp.train_threat_weight_initial.is_some()
             || hp.train_ring_weight != 1.0
             || hp.train_blocking_weight != 0.0
             || hp.train_smoothing != 0.0;
@@ -1256,7 +1275,15 @@ impl Maddpg {
             let (with, without) = self.geometry.threat_with_and_without(&batch.next_obs);
             own += (without - with) * hp.train_blocking_weight;
         }
-        (threat * hp.train_threat_weight, own)
+        (threat * self.train_threat_weight(), own)
+    }
+
+    /// This round's weight of the team's term (`train_threat_schedule_rounds`).
+    pub fn train_threat_weight(&self) -> f64 {
+        let hp = &self.hp;
+        let Some(initial) = hp.train_threat_weight_initial else { return hp.train_threat_weight };
+        let done = (self.rounds as f64 / hp.train_threat_schedule_rounds as f64).min(1.0);
+        initial + (hp.train_threat_weight - initial) * done
     }
 
     /// `softmax((logits + g)/T)`, separately over the movement choices and the utterance

@@ -621,6 +621,12 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "[maddpg]\nteammate_actions = \"differentiated\"\ncritic_architecture = \"deep-sets\"\n",
             "differentiated",
         ),
+        ("[maddpg]\ntrain_threat_weight_initial = 6.0\n", "train_threat_schedule_rounds"),
+        ("[maddpg]\ntrain_threat_schedule_rounds = 100\n", "train_threat_weight_initial"),
+        (
+            "[maddpg]\ntrain_threat_weight_initial = -1.0\ntrain_threat_schedule_rounds = 100\n",
+            "train_threat_weight_initial",
+        ),
         ("[maddpg]\ngamma = 1.5\n", "gamma"),
         ("[maddpg]\nbatch_size = 0\n", "batch_size"),
         ("[maddpg]\nwarmup_transitions = 2000\nreplay_capacity = 1000\n", "warmup_transitions"),
@@ -873,6 +879,33 @@ fn reward_terms_recover_the_worlds_threat_and_ring_terms() {
     let counted = f64::try_from(-ring.sum(Kind::Float)).unwrap();
     assert_eq!(counted as u64, violations);
     assert!(f64::try_from(speak.min()).unwrap() < 0.0, "the random team never spoke");
+}
+
+/// The scheduled threat weight starts at its initial value, reaches `train_threat_weight`
+/// after the schedule's rounds and stays there, and is the weight the training terms carry.
+#[test]
+fn the_threat_weight_moves_from_its_initial_value_over_the_schedule() {
+    let (batch, _) = rollout_batch(PolicySpec::Random, 8, 60, 5);
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig {
+        train_threat_weight: 1.0,
+        train_threat_weight_initial: Some(6.0),
+        train_threat_schedule_rounds: 100,
+        ..MaddpgConfig::default()
+    };
+    let mut learner = Maddpg::new(&hp, &scenario, 1, Device::Cpu).unwrap();
+    let (world_threat, ring, speak) = reward_terms(&batch, &scenario.reward);
+    for (round, weight) in [(0, 6.0), (50, 3.5), (100, 1.0), (250, 1.0)] {
+        learner.rounds = round;
+        assert_eq!(learner.train_threat_weight(), weight, "round {round}");
+        // The critics' reward, not only its terms: at the schedule's end the weights are all
+        // 1, and the reward must still be the one the schedule reached.
+        let expected = (&world_threat * weight + &ring + &speak).unsqueeze(-1);
+        let error = f64::try_from((learner.training_reward(&batch) - expected).abs().max()).unwrap();
+        assert!(error < 1e-5, "round {round}: the trained reward is off by {error}");
+    }
+    let unscheduled = MaddpgConfig { train_threat_weight: 2.0, ..MaddpgConfig::default() };
+    assert_eq!(Maddpg::new(&unscheduled, &scenario, 1, Device::Cpu).unwrap().train_threat_weight(), 2.0);
 }
 
 /// The threat redone from each bodyguard's observation is the world's own: the threat term of
