@@ -105,6 +105,10 @@ pub fn save(
         ("actor_adam_step".to_string(), learner.actors.adam.step.to_string()),
         ("critic_adam_step".to_string(), learner.critics.adam.step.to_string()),
         ("twin_critic_adam_step".to_string(), learner.twin.as_ref().map_or(0, |t| t.adam.step).to_string()),
+        (
+            "own_term_critic_adam_step".to_string(),
+            learner.own_term.as_ref().map_or(0, |t| t.adam.step).to_string(),
+        ),
         ("replay_inserted".to_string(), replay.inserted.to_string()),
         ("episodes".to_string(), episodes.to_string()),
     ]);
@@ -180,6 +184,9 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
     if let Some(twin) = &mut learner.twin {
         twin.adam.step = number("twin_critic_adam_step")? as i64;
     }
+    if let Some(own_term) = &mut learner.own_term {
+        own_term.adam.step = number("own_term_critic_adam_step")? as i64;
+    }
 
     let hp = learner.config();
     let (a, o, u) = (config.scenario.bodyguards, config.scenario.obs_dim(), config.scenario.act_dim());
@@ -228,6 +235,7 @@ fn read(bytes: &[u8], device: Device) -> anyhow::Result<Checkpoint> {
 fn roles(learner: &Maddpg) -> Vec<(&'static str, &Nets)> {
     let mut roles = vec![("actor", &learner.actors), ("critic", &learner.critics)];
     roles.extend(learner.twin.as_ref().map(|t| ("twin_critic", t)));
+    roles.extend(learner.own_term.as_ref().map(|t| ("own_term_critic", t)));
     roles
 }
 
@@ -359,6 +367,15 @@ mod tests {
         config.maddpg.insert("critic_architecture".into(), toml::Value::String("deep-sets".into()));
         config.maddpg.insert("share_parameters".into(), toml::Value::Boolean(true));
         resumes_exactly(config, "crowd");
+    }
+
+    /// The same with the own term's local critics, a third network beside the actor and critic.
+    #[test]
+    fn resumed_run_with_a_local_own_term_critic_makes_the_same_updates() {
+        let mut config = config();
+        config.maddpg.insert("own_term_critic".into(), toml::Value::String("local".into()));
+        config.maddpg.insert("share_parameters".into(), toml::Value::Boolean(true));
+        resumes_exactly(config, "own-term");
     }
 
     fn resumes_exactly(config: Config, name: &str) {

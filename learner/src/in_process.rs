@@ -78,11 +78,16 @@ pub fn train(trainer: &mut Trainer, report: Report, stop: &AtomicBool) -> anyhow
     Ok(())
 }
 
-/// The progress line's tail: rounds and the latest losses.
+/// The progress line's tail: rounds, the latest losses and, where a schedule moves it, this
+/// round's trained threat weight.
 pub fn status(trainer: &Trainer) -> String {
     let (critic, actor) = trainer.losses();
     let loss = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.3}"));
-    format!("rounds {} critic {} actor {}", trainer.rounds(), loss(critic), loss(actor))
+    let mut line = format!("rounds {} critic {} actor {}", trainer.rounds(), loss(critic), loss(actor));
+    if trainer.maddpg.config().train_threat_weight_initial.is_some() {
+        line += &format!(" threat x{:.2}", trainer.maddpg.train_threat_weight());
+    }
+    line
 }
 
 #[cfg(test)]
@@ -108,5 +113,26 @@ mod tests {
         let played = trainer.episodes();
         assert!(played > 10, "4 envs end more than the budget: {played}");
         assert_eq!(count.load(Ordering::Relaxed), 5 + 10);
+    }
+
+    /// A user watching a scheduled run sees the weight it trains on now, not only the rounds.
+    #[test]
+    fn the_progress_line_shows_a_scheduled_threat_weight() {
+        let line = |maddpg: &str| {
+            let config = Config::parse(&format!("[run]\nepisodes = 10\n[maddpg]\n{maddpg}")).unwrap();
+            let settings = LearnerSettings::from_config(&config).unwrap();
+            let dir = std::env::temp_dir().join(format!(
+                "bodyguard-status-{}-{}",
+                maddpg.len(),
+                std::process::id()
+            ));
+            let _ = std::fs::remove_dir_all(&dir);
+            let line = status(&Trainer::new(config, settings, &dir).unwrap());
+            let _ = std::fs::remove_dir_all(&dir);
+            line
+        };
+        let scheduled = line("train_threat_weight_initial = 6.0\ntrain_threat_schedule_rounds = 100\n");
+        assert_eq!(scheduled, "rounds 0 critic - actor - threat x6.00");
+        assert_eq!(line("train_threat_weight = 2.0\n"), "rounds 0 critic - actor -");
     }
 }

@@ -108,6 +108,19 @@ pub enum TeammateActions {
     Differentiated,
 }
 
+/// Which critic values a bodyguard's own reward term (ring and speaking).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OwnTermCritic {
+    /// The one critic of `critic`'s view values the whole reward (the reference's).
+    Same,
+    /// A second, local critic per agent values the own term, and the critic of `critic`'s view
+    /// only the team's (threat) term; the policy gradient climbs their sum. With `critic =
+    /// "global"`, centralised where the term is the team's and decentralised where it is the
+    /// bodyguard's own; with `critic = "local"`, DDPG's critic split the same way.
+    Local,
+}
+
 /// Every learning hyperparameter, with the reference's value as its default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -185,6 +198,16 @@ pub struct MaddpgConfig {
     /// objective is unchanged; what changes is that the threat term's value is no longer
     /// fitted inside the ring term's much larger error. (default: false)
     pub reward_heads: bool,
+    /// Which critic values each bodyguard's own term (`OwnTermCritic`): "same", the critic of
+    /// `critic`'s view, or "local", a second critic per agent that sees only the bodyguard's
+    /// own observation and action (`critic_hidden` wide), the first then valuing the team's
+    /// term alone. The own term is dense and a function of the bodyguard's own position, which
+    /// a global critic has to find among every teammate's inputs: with six bodyguards at
+    /// ×4 threat its team came to the ring more slowly, a lag that one output per term
+    /// (`reward_heads`) removed (docs/results/notes.md, hypothesis 64). Not with
+    /// `reward_heads` (the split already has one value per term), `twin_critics`, the
+    /// deep-sets critic, `cloning_q_filter` or prioritised replay. (default: "same")
+    pub own_term_critic: OwnTermCritic,
     /// One actor and one critic for the whole team (the bodyguards are identical): each network
     /// trains on every bodyguard's samples, three times the data per network. Kept as tied
     /// copies on the agent axis of the stack, updated with the mean of the agents' gradients.
@@ -326,6 +349,7 @@ impl Default for MaddpgConfig {
             logits_l2: 1e-3,
             gumbel_temperature: 1.0,
             reward_heads: false,
+            own_term_critic: OwnTermCritic::Same,
             share_parameters: false,
             train_threat_weight: 1.0,
             train_ring_weight: 1.0,
@@ -437,6 +461,16 @@ impl MaddpgConfig {
                 || self.teammate_actions != TeammateActions::Differentiated
                 || self.critic == CriticKind::Local,
             "maddpg.teammate_actions = \"differentiated\" is not written for a global deep-sets critic: use \"current\""
+        );
+        ensure!(
+            self.own_term_critic == OwnTermCritic::Same
+                || !(self.reward_heads
+                    || self.twin_critics
+                    || self.cloning_q_filter
+                    || self.prioritised_replay_alpha > 0.0
+                    || self.critic_architecture == CriticArchitecture::DeepSets),
+            "maddpg.own_term_critic = \"local\" is not written with reward_heads, twin_critics, cloning_q_filter, \
+             prioritised replay or the deep-sets critic: turn them off"
         );
         for (key, v) in [
             ("prioritised_replay_alpha", self.prioritised_replay_alpha),
@@ -556,6 +590,8 @@ pub struct Maddpg {
     pub(crate) critics: Nets,
     /// The second critics, with `twin_critics`.
     pub(crate) twin: Option<Nets>,
+    /// The local critics of the own term, with `own_term_critic = "local"`.
+    pub(crate) own_term: Option<Nets>,
     pub(crate) rounds: u64,
     /// Batch slices of the stack (see `Stacking`); `None` picks them from the thread count.
     pub(crate) slices: Option<i64>,
@@ -597,6 +633,11 @@ impl Maddpg {
         };
         let twin = hp.twin_critics.then(|| Nets::new(critic_layout.clone(), &mut init, hp, device));
         let critics = Nets::new(critic_layout, &mut init, hp, device);
+        // Drawn after every other network, so that a learner without it starts as before.
+        let own_term = (hp.own_term_critic == OwnTermCritic::Local).then(|| {
+            let layout = Layout::mlp(agents, &[("obs", obs_dim), ("act", act_dim)], &hp.critic_hidden, 1);
+            Nets::new(layout, &mut init, hp, device)
+        });
         Ok(Maddpg {
             hp: hp.clone(),
             seed,
@@ -614,6 +655,7 @@ impl Maddpg {
             actors,
             critics,
             twin,
+            own_term,
             rounds: 0,
             slices: None,
             priorities: None,
@@ -766,7 +808,9 @@ impl Maddpg {
         let hp = self.hp.clone();
         let lr = self.learning_rate();
         for nets in
-            [Some(&mut self.actors), Some(&mut self.critics), self.twin.as_mut()].into_iter().flatten()
+            [Some(&mut self.actors), Some(&mut self.critics), self.twin.as_mut(), self.own_term.as_mut()]
+                .into_iter()
+                .flatten()
         {
             nets.adam.lr = lr;
         }
@@ -794,6 +838,11 @@ impl Maddpg {
         let act = st.per_agent(&team_act);
         let (reward, last, discount) = self.n_step_target(batch);
         let reward = st.per_agent(&reward);
+        // With a local critic of the own term, the first critic values the team's term alone.
+        let (reward, own_reward) = match &self.own_term {
+            Some(_) => (reward.narrow(1, 0, 1), Some(reward.narrow(1, 1, 1))),
+            None => (reward, None),
+        };
         let view = self.team_view();
         let discount = st.per_agent(&discount.view([b, 1, 1]).expand([b, a, 1], false));
 
@@ -818,6 +867,10 @@ impl Maddpg {
             let sum = |q: &Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
             next_q = other.where_self(&sum(&other).lt_tensor(&sum(&next_q)), &next_q);
         }
+        let own_y = self.own_term.as_ref().zip(own_reward).map(|(own_term, own_reward)| {
+            let next_q = forward(&own_term.target_views, own_inputs(&next_obs, &next_act), &st).out;
+            own_reward + &discount * next_q
+        });
         let y = reward + discount * next_q;
         timings.critic_target = lap();
 
@@ -846,14 +899,23 @@ impl Maddpg {
         );
         // Summed over heads: the loss of each head, and Q itself, is the sum of its terms'.
         let heads = q.size()[1] as f64;
-        let critic_loss = st.agent_mean(&td.square()) * heads;
-        let q_mean = st.agent_mean(&q) * heads;
+        let mut critic_loss = st.agent_mean(&td.square()) * heads;
+        let mut q_mean = st.agent_mean(&q) * heads;
         timings.critic_forward_backward = lap();
         self.critics.apply(&grads, hp.grad_clip);
         if let Some(twin) = &mut self.twin {
             let pass = forward(&twin.views, critic_inputs(), &st);
             let (grads, _) = backward(&twin.views, &pass, (&pass.out - &y) * &scale, &st, true, None);
             twin.apply(&grads, hp.grad_clip);
+        }
+        // The loss and Q reported are the two critics' summed, as over reward heads.
+        if let (Some(own_term), Some(own_y)) = (&mut self.own_term, &own_y) {
+            let pass = forward(&own_term.views, own_inputs(&obs, &act), &st);
+            let own_td = &pass.out - own_y;
+            let (grads, _) = backward(&own_term.views, &pass, &own_td * &scale, &st, true, None);
+            own_term.apply(&grads, hp.grad_clip);
+            critic_loss += st.agent_mean(&own_td.square());
+            q_mean += st.agent_mean(&pass.out);
         }
         timings.critic_step = lap();
 
@@ -893,6 +955,16 @@ impl Maddpg {
                 (q_pass.out, d_own)
             }
         };
+        // The own term's local critic adds its slope in the bodyguard's own action.
+        let (q_own, d_own) = match &self.own_term {
+            Some(own_term) => {
+                let pass = forward(&own_term.views, own_inputs(&obs, &own), &st);
+                let d_q = pass.out.full_like(-1.0 / b as f64);
+                let d = backward(&own_term.views, &pass, d_q, &st, false, Some(1)).1.expect("asked for");
+                (q_own + pass.out, d_own + d)
+            }
+            None => (q_own, d_own),
+        };
         let actor_loss = -st.agent_mean(&q_own) * heads + hp.logits_l2 * st.agent_mean(&logits.square());
         let d_logits =
             self.gumbel_softmax_backward(&soft_own, &d_own) + logits * (2.0 * hp.logits_l2 / (b * u) as f64);
@@ -915,8 +987,8 @@ impl Maddpg {
         // The targets follow the online networks.
         self.actors.polyak(hp.tau);
         self.critics.polyak(hp.tau);
-        if let Some(twin) = &mut self.twin {
-            twin.polyak(hp.tau);
+        for nets in [self.twin.as_mut(), self.own_term.as_mut()].into_iter().flatten() {
+            nets.polyak(hp.tau);
         }
         timings.target_update = lap();
 
@@ -1192,7 +1264,7 @@ impl Maddpg {
     }
 
     /// Every critic's Q of the team's `obs` and `act` (`[B, A, obs_dim]`, `[B, A, act_dim]`),
-    /// `[B, A, heads]`.
+    /// `[B, A, heads]`; with a local critic of the own term, its Q is the second head.
     pub fn q_values(&self, obs: &Tensor, act: &Tensor) -> Tensor {
         let (a, b) = (self.agents as i64, obs.size()[0]);
         let st = Stacking::unsliced(a, b);
@@ -1209,7 +1281,12 @@ impl Maddpg {
             view.input(&st, Some(&act), &st.per_agent(&act)),
         ];
         tch::no_grad(|| {
-            forward(&self.critics.views, inputs, &st).out.permute([2, 0, 1]).to_device(Device::Cpu)
+            let mut q = forward(&self.critics.views, inputs, &st).out;
+            if let Some(own_term) = &self.own_term {
+                let own = forward(&own_term.views, own_inputs(&st.per_agent(&obs), &st.per_agent(&act)), &st);
+                q = Tensor::cat(&[q, own.out], 1);
+            }
+            q.permute([2, 0, 1]).to_device(Device::Cpu)
         })
     }
 
@@ -1219,7 +1296,7 @@ impl Maddpg {
     }
 
     /// The reward the critics learn, `[B, A, heads]`: the stored reward as it is, or split
-    /// into its terms and reweighted (`reward_heads`, `train_*_weight`).
+    /// into its terms and reweighted (`reward_heads`, `own_term_critic`, `train_*_weight`).
     fn training_reward(&self, batch: &Batch) -> Tensor {
         let hp = &self.hp;
         let reweighted = hp.train_threat_weight != 1.0
@@ -1227,11 +1304,12 @@ impl Maddpg {
             || hp.train_ring_weight != 1.0
             || hp.train_blocking_weight != 0.0
             || hp.train_smoothing != 0.0;
-        if !hp.reward_heads && !reweighted {
+        let split = hp.reward_heads || hp.own_term_critic == OwnTermCritic::Local;
+        if !split && !reweighted {
             return batch.rew.unsqueeze(-1);
         }
         let (threat, own) = self.training_terms(batch);
-        if hp.reward_heads {
+        if split {
             Tensor::stack(&[threat, own], 2)
         } else {
             (threat + own).unsqueeze(-1)
@@ -1423,6 +1501,11 @@ fn cloning_projection(act_dim: usize, movement_weight: f64, device: Device) -> T
         p[(2 + k) * act_dim + MOVE_CHOICES + k] = 1.0;
     }
     Tensor::from_slice(&p).view([rows as i64, act_dim as i64]).to_device(device)
+}
+
+/// A local critic's inputs: its own agent's observation and action, stack layout.
+fn own_inputs(obs: &Tensor, act: &Tensor) -> Vec<Input> {
+    vec![Input::Own(obs.shallow_clone()), Input::Own(act.shallow_clone())]
 }
 
 /// What a critic reads of the team.

@@ -43,14 +43,23 @@ struct Agent {
     target_critic: Vec<Tensor>,
     adam: Vec<(Tensor, Tensor)>,
     step: i32,
+    /// With `own_term_critic = "local"`.
+    own_term: Option<NaiveCritic>,
+}
+
+/// A critic and its target, unstacked, with its Adam state.
+struct NaiveCritic {
+    critic: Vec<Tensor>,
+    target: Vec<Tensor>,
+    adam: Vec<(Tensor, Tensor)>,
 }
 
 /// Agent `i`'s networks out of the stacked learner, the critic's first layer re-joined.
 fn unstack(learner: &Maddpg, i: i64) -> Agent {
-    // The critic's first layer is one weight per input (observation, action), joined back
+    // A critic's first layer is one weight per input (observation, action), joined back
     // into one matrix over their concatenation, as the naive rounds read it.
-    let inputs = learner.critics.layout.tensors.iter().filter(|t| t.0.starts_with("0.weight")).count();
-    let take = |views: &[Tensor], joined: bool| -> Vec<Tensor> {
+    let take = |nets: &Nets, views: &[Tensor], joined: bool| -> Vec<Tensor> {
+        let inputs = nets.layout.tensors.iter().filter(|t| t.0.starts_with("0.weight")).count();
         let mut out: Vec<Tensor> = views.iter().map(|v| v.get(i).copy()).collect();
         if joined {
             let w0 = Tensor::cat(&out[..inputs], 1);
@@ -58,16 +67,27 @@ fn unstack(learner: &Maddpg, i: i64) -> Agent {
         }
         out.into_iter().enumerate().map(|(k, t)| if k % 2 == 1 { t.view(-1) } else { t }).collect()
     };
-    let actor = take(&learner.actors.views, false);
-    let critic = take(&learner.critics.views, true);
-    let adam = actor.iter().chain(&critic).map(|p| (p.zeros_like(), p.zeros_like())).collect();
+    let zeros = |params: &[&Tensor]| params.iter().map(|p| (p.zeros_like(), p.zeros_like())).collect();
+    let (actors, critics) = (&learner.actors, &learner.critics);
+    let actor = take(actors, &actors.views, false);
+    let critic = take(critics, &critics.views, true);
+    let adam = zeros(&actor.iter().chain(&critic).collect::<Vec<_>>());
+    let own_term = learner.own_term.as_ref().map(|nets| {
+        let critic = take(nets, &nets.views, true);
+        NaiveCritic {
+            target: take(nets, &nets.target_views, true),
+            adam: zeros(&critic.iter().collect::<Vec<_>>()),
+            critic,
+        }
+    });
     Agent {
-        target_actor: take(&learner.actors.target_views, false),
-        target_critic: take(&learner.critics.target_views, true),
+        target_actor: take(actors, &actors.target_views, false),
+        target_critic: take(critics, &critics.target_views, true),
         actor,
         critic,
         adam,
         step: 0,
+        own_term,
     }
 }
 
@@ -128,6 +148,7 @@ fn naive_round(
     noise: &[f32],
     hp: &MaddpgConfig,
     advice_at: Option<i64>,
+    reward: &Reward,
 ) {
     let n = agents.len() as i64;
     let (b, u) = (batch.obs.size()[0], batch.act.size()[2]);
@@ -152,9 +173,19 @@ fn naive_round(
         CriticAction::Deviation => whole - center,
     };
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
+    let local_input = |i: i64, obs: &Tensor, act: &[Tensor]| {
+        Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1)
+    };
     let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
         CriticKind::Global => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
-        CriticKind::Local => Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1),
+        CriticKind::Local => local_input(i, obs, act),
+    };
+    // With a local critic of the own term, the first critic values the team's term alone.
+    let (threat, ring, speak) = reward_terms(batch, reward);
+    let own_rewards = ring * hp.train_ring_weight + speak;
+    let team_rewards = match hp.own_term_critic {
+        OwnTermCritic::Local => threat * hp.train_threat_weight,
+        OwnTermCritic::Same => batch.rew.shallow_clone(),
     };
     let batch_act: Vec<Tensor> = (0..n)
         .map(|j| critic_reads(batch.act.select(1, j), &batch.obs.select(1, j), &centers[j as usize].0))
@@ -197,7 +228,7 @@ fn naive_round(
         let y = tch::no_grad(|| {
             let next_q =
                 mlp(&agent.target_critic, &critic_input(i64_, &batch.next_obs, &next_act)).squeeze_dim(1);
-            batch.rew.select(1, i64_) + hp.gamma * (1.0f64 - &batch.done) * next_q
+            team_rewards.select(1, i64_) + hp.gamma * (1.0f64 - &batch.done) * next_q
         });
         // Critic.
         let critic: Vec<Tensor> = agent.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
@@ -206,6 +237,18 @@ fn naive_round(
         let grads = Tensor::run_backward(&[loss], &critic, false, false);
         let critic_state = &mut agent.adam[agent.actor.len()..];
         adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
+        if let Some(own_term) = &mut agent.own_term {
+            let y = tch::no_grad(|| {
+                let next_q =
+                    mlp(&own_term.target, &local_input(i64_, &batch.next_obs, &next_act)).squeeze_dim(1);
+                own_rewards.select(1, i64_) + hp.gamma * (1.0f64 - &batch.done) * next_q
+            });
+            let critic: Vec<Tensor> =
+                own_term.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+            let q = mlp(&critic, &local_input(i64_, &batch.obs, &batch_act)).squeeze_dim(1);
+            let grads = Tensor::run_backward(&[(q - y).square().mean(Kind::Float)], &critic, false, false);
+            adam_step(&mut own_term.critic, &grads, &mut own_term.adam, agent.step, hp);
+        }
     }
     let critics: Vec<Vec<Tensor>> =
         agents.iter().map(|agent| agent.critic.iter().map(Tensor::shallow_clone).collect()).collect();
@@ -227,6 +270,10 @@ fn naive_round(
                 .expect("agents"),
             _ => mlp(&agent.critic, &critic_input(i64_, &batch.obs, &act)),
         };
+        let q = match &agent.own_term {
+            Some(own_term) => q + mlp(&own_term.critic, &local_input(i64_, &batch.obs, &act)),
+            None => q,
+        };
         let loss = -q.mean(Kind::Float) + hp.logits_l2 * logits.square().mean(Kind::Float);
         let grads = Tensor::run_backward(&[loss], &actor, false, false);
         let actor_state = &mut agent.adam[..agent.actor.len()];
@@ -240,8 +287,29 @@ fn naive_round(
             {
                 *t = &*t * (1.0 - hp.tau) + p * hp.tau;
             }
+            if let Some(own_term) = &mut agent.own_term {
+                for (t, p) in own_term.target.iter_mut().zip(&own_term.critic) {
+                    *t = &*t * (1.0 - hp.tau) + p * hp.tau;
+                }
+            }
         });
     }
+}
+
+/// Every network of two agents side by side, by name: what a round must leave equal.
+fn networks<'a>(got: &'a Agent, want: &'a Agent) -> Vec<(&'static str, &'a [Tensor], &'a [Tensor])> {
+    let mut pairs: Vec<(&str, &[Tensor], &[Tensor])> = vec![
+        ("actor", &got.actor, &want.actor),
+        ("critic", &got.critic, &want.critic),
+        ("target actor", &got.target_actor, &want.target_actor),
+        ("target critic", &got.target_critic, &want.target_critic),
+    ];
+    assert_eq!(got.own_term.is_some(), want.own_term.is_some(), "one of the two has an own-term critic");
+    if let Some((got, want)) = got.own_term.as_ref().zip(want.own_term.as_ref()) {
+        pairs.push(("own-term critic", &got.critic, &want.critic));
+        pairs.push(("own-term target critic", &got.target, &want.target));
+    }
+    pairs
 }
 
 fn max_difference(a: &[Tensor], b: &[Tensor]) -> f64 {
@@ -282,17 +350,12 @@ fn stacked_matches_naive_for(hp: MaddpgConfig, slices: i64) {
         let batch = random_batch(b, &scenario, 100 + round);
         let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 200 + round);
         let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
-        naive_round(&mut agents, &batch, &noise, &hp, advice_at);
+        naive_round(&mut agents, &batch, &noise, &hp, advice_at, &scenario.reward);
     }
     let initial = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     for (i, agent) in agents.iter().enumerate() {
         let stacked = unstack(&learner, i as i64);
-        for (what, got, want) in [
-            ("actor", &stacked.actor, &agent.actor),
-            ("critic", &stacked.critic, &agent.critic),
-            ("target actor", &stacked.target_actor, &agent.target_actor),
-            ("target critic", &stacked.target_critic, &agent.target_critic),
-        ] {
+        for (what, got, want) in networks(&stacked, agent) {
             let diff = max_difference(got, want);
             // Adam's step is m/√v: where an element's gradient is near zero it turns the f32
             // rounding of two summation orders (bmm here, mm there) into up to ~1e-4 (seen with
@@ -303,9 +366,29 @@ fn stacked_matches_naive_for(hp: MaddpgConfig, slices: i64) {
                 "{critic:?} critic, {critic_action:?}, {teammates:?} teammates, {slices} slices: agent {i}'s {what} differs by {diff}"
             );
         }
-        let moved = max_difference(&stacked.actor, &unstack(&initial, i as i64).actor);
+        let initial = unstack(&initial, i as i64);
+        let moved = max_difference(&stacked.actor, &initial.actor);
         assert!(moved > 1e-3, "the rounds left agent {i}'s actor where it started");
+        if let Some((now, before)) = stacked.own_term.as_ref().zip(initial.own_term.as_ref()) {
+            let moved = max_difference(&now.critic, &before.critic);
+            assert!(moved > 1e-3, "the rounds left agent {i}'s own-term critic where it started");
+        }
     }
+}
+
+/// Without shared parameters, a local critic of the own term per agent beside the first.
+#[test]
+fn rounds_with_a_local_own_term_critic_equal_naive_per_agent_rounds() {
+    for critic in [CriticKind::Global, CriticKind::Local] {
+        let hp = MaddpgConfig {
+            own_term_critic: OwnTermCritic::Local,
+            ..round_config(critic, true, CriticAction::Whole, TeammateActions::Replayed)
+        };
+        stacked_matches_naive_for(hp, 2);
+    }
+    let differentiated =
+        round_config(CriticKind::Global, false, CriticAction::Whole, TeammateActions::Differentiated);
+    stacked_matches_naive_for(MaddpgConfig { own_term_critic: OwnTermCritic::Local, ..differentiated }, 1);
 }
 
 #[test]
@@ -607,6 +690,8 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
     let parse = |text: &str| MaddpgConfig::from_config(&Config::parse(text).unwrap());
     let hp = parse("[maddpg]\ncritic = \"local\"\nlr = 0.001\n").unwrap();
     assert_eq!((hp.critic, hp.lr, hp.batch_size), (CriticKind::Local, 0.001, 1024));
+    let hp = parse("[maddpg]\nown_term_critic = \"local\"\ncritic = \"local\"\n").unwrap();
+    assert_eq!((hp.own_term_critic, hp.critic), (OwnTermCritic::Local, CriticKind::Local));
     let hp = parse("[maddpg]\nteammate_actions = \"current\"\n").unwrap();
     assert_eq!((hp.teammate_actions, hp.critic), (TeammateActions::Current, CriticKind::Global));
     assert_eq!(parse("").unwrap(), MaddpgConfig::default());
@@ -627,6 +712,9 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "[maddpg]\ntrain_threat_weight_initial = -1.0\ntrain_threat_schedule_rounds = 100\n",
             "train_threat_weight_initial",
         ),
+        ("[maddpg]\nown_term_critic = \"global\"\n", "global"),
+        ("[maddpg]\nown_term_critic = \"local\"\nreward_heads = true\n", "own_term_critic"),
+        ("[maddpg]\nown_term_critic = \"local\"\ntwin_critics = true\n", "own_term_critic"),
         ("[maddpg]\ngamma = 1.5\n", "gamma"),
         ("[maddpg]\nbatch_size = 0\n", "batch_size"),
         ("[maddpg]\nwarmup_transitions = 2000\nreplay_capacity = 1000\n", "warmup_transitions"),
@@ -692,7 +780,8 @@ fn exported_weights_run_the_same(goal_frame: bool) {
 
 /// The round with `share_parameters` and `reward_heads`, by autograd: one actor and one critic
 /// for the team, trained on the mean of the bodyguards' losses; a global critic reads the team
-/// starting from the bodyguard it values, and has one output per reward term.
+/// starting from the bodyguard it values, and has one output per reward term. With
+/// `own_term_critic = "local"` the second term is a second, local critic's instead.
 fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &MaddpgConfig, reward: &Reward) {
     let (b, n, u) = (batch.obs.size()[0], batch.obs.size()[1], batch.act.size()[2]);
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
@@ -705,8 +794,15 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
         }
         CriticKind::Local => Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1),
     };
+    let local_input = |i: i64, obs: &Tensor, act: &[Tensor]| {
+        Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1)
+    };
     let (threat, ring, speak) = reward_terms(batch, reward);
     let rewards = Tensor::stack(&[threat * hp.train_threat_weight, ring * hp.train_ring_weight + speak], 2);
+    let (rewards, own_rewards) = match &agent.own_term {
+        Some(_) => (rewards.narrow(2, 0, 1), Some(rewards.narrow(2, 1, 1))),
+        None => (rewards, None),
+    };
     let batch_act: Vec<Tensor> = (0..n).map(|j| batch.act.select(1, j)).collect();
     let next_act: Vec<Tensor> = (0..n)
         .map(|j| {
@@ -734,6 +830,21 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
     let grads = Tensor::run_backward(&[loss], &critic, false, false);
     let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
     adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
+    if let (Some(own_term), Some(own_rewards)) = (&mut agent.own_term, &own_rewards) {
+        let critic: Vec<Tensor> =
+            own_term.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+        let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
+        for i in 0..n {
+            let y = tch::no_grad(|| {
+                let next_q = mlp(&own_term.target, &local_input(i, &batch.next_obs, &next_act));
+                own_rewards.select(1, i) + hp.gamma * (1.0f64 - &batch.done).unsqueeze(1) * next_q
+            });
+            let q = mlp(&critic, &local_input(i, &batch.obs, &batch_act));
+            loss += (q - y).square().mean(Kind::Float) / n as f64;
+        }
+        let grads = Tensor::run_backward(&[loss], &critic, false, false);
+        adam_step(&mut own_term.critic, &grads, &mut own_term.adam, agent.step, hp);
+    }
     let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
     let sample = |i: i64| {
         let logits = mlp(&actor, &batch.obs.select(1, i));
@@ -751,11 +862,14 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
         let (logits, own) = sample(i);
         let mut act: Vec<Tensor> = teammates.iter().map(Tensor::shallow_clone).collect();
         act[i as usize] = own;
-        let q = mlp(&agent.critic, &critic_input(i, &batch.obs, &act)).sum_dim_intlist(
+        let mut q = mlp(&agent.critic, &critic_input(i, &batch.obs, &act)).sum_dim_intlist(
             &[1i64][..],
             false,
             Kind::Float,
         );
+        if let Some(own_term) = &agent.own_term {
+            q += mlp(&own_term.critic, &local_input(i, &batch.obs, &act)).squeeze_dim(1);
+        }
         loss += (-q.mean(Kind::Float) + hp.logits_l2 * logits.square().mean(Kind::Float)) / n as f64;
     }
     let grads = Tensor::run_backward(&[loss], &actor, false, false);
@@ -769,6 +883,11 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
         {
             *t = &*t * (1.0 - hp.tau) + p * hp.tau;
         }
+        if let Some(own_term) = &mut agent.own_term {
+            for (t, p) in own_term.target.iter_mut().zip(&own_term.critic) {
+                *t = &*t * (1.0 - hp.tau) + p * hp.tau;
+            }
+        }
     });
 }
 
@@ -777,12 +896,22 @@ fn shared_matches_naive(critic: CriticKind, slices: i64) {
 }
 
 fn shared_matches_naive_with(critic: CriticKind, slices: i64, teammate_actions: TeammateActions) {
+    shared_matches_naive_split(critic, slices, teammate_actions, OwnTermCritic::Same);
+}
+
+fn shared_matches_naive_split(
+    critic: CriticKind,
+    slices: i64,
+    teammate_actions: TeammateActions,
+    own_term_critic: OwnTermCritic,
+) {
     let scenario = paper_scenario();
     let hp = MaddpgConfig {
         critic,
         teammate_actions,
         share_parameters: true,
-        reward_heads: true,
+        reward_heads: own_term_critic == OwnTermCritic::Same,
+        own_term_critic,
         train_threat_weight: 2.0,
         train_ring_weight: 0.5,
         // Adam's first step is lr·g/(|g| + ε): for a unit that is dead on the whole batch, g is
@@ -801,22 +930,32 @@ fn shared_matches_naive_with(critic: CriticKind, slices: i64, teammate_actions: 
         let _ = tch::no_grad(|| learner.update_with_noise(&batch, None, None, &noise));
         naive_shared_round(&mut naive, &batch, &noise, &hp, &scenario.reward);
     }
+    let initial = Maddpg::new(&hp, &scenario, 12, Device::Cpu).unwrap();
     for i in 0..scenario.bodyguards as i64 {
         let stacked = unstack(&learner, i);
-        for (what, got, want) in [
-            ("actor", &stacked.actor, &naive.actor),
-            ("critic", &stacked.critic, &naive.critic),
-            ("target actor", &stacked.target_actor, &naive.target_actor),
-            ("target critic", &stacked.target_critic, &naive.target_critic),
-        ] {
+        assert_eq!(stacked.own_term.is_some(), own_term_critic == OwnTermCritic::Local);
+        if let Some(got) = &stacked.own_term {
+            let moved = max_difference(&got.critic, &unstack(&initial, i).own_term.expect("split").critic);
+            assert!(moved > 1e-3, "the rounds left agent {i}'s own-term critic where it started");
+        }
+        for (what, got, want) in networks(&stacked, &naive) {
             let diff = max_difference(got, want);
-
             assert!(
                 diff < 1e-5,
-                "{critic:?} shared critic, {teammate_actions:?} teammates, {slices} slices: agent {i}'s {what} differs by {diff}"
+                "{critic:?} shared critic, {teammate_actions:?} teammates, {own_term_critic:?} own term, {slices} slices: agent {i}'s {what} differs by {diff}"
             );
         }
     }
+}
+
+/// A local critic of the own term: the first critic learns the team's term alone, the second
+/// the own term from the bodyguard's own inputs, and the actor climbs their sum.
+#[test]
+fn shared_rounds_with_a_local_own_term_critic_equal_naive_shared_rounds() {
+    for critic in [CriticKind::Global, CriticKind::Local] {
+        shared_matches_naive_split(critic, 2, TeammateActions::Replayed, OwnTermCritic::Local);
+    }
+    shared_matches_naive_split(CriticKind::Global, 1, TeammateActions::Current, OwnTermCritic::Local);
 }
 
 #[test]
