@@ -205,11 +205,11 @@ pub struct MaddpgConfig {
     /// a global critic has to find among every teammate's inputs: with six bodyguards at
     /// ×4 threat its team came to the ring more slowly, a lag that one output per term
     /// (`reward_heads`) removed (docs/results/notes.md, hypothesis 64). Measured
-    /// (hypothesis 65): split, the global critic's six-bodyguard team keeps the ring at every
-    /// threat weight from ×1 to ×8 and better than DDPG's, so it wins on the paper's return
-    /// through the ring (+0.565 ± 0.245 at ×4), but it has no edge on residual threat at any
-    /// weight, the threat weight no longer buys protection, and on `configs/mall.toml` nothing
-    /// moves. Not with `reward_heads` (the split already has one value per term),
+    /// (hypothesis 65): split, the global critic's six-bodyguard team leaves the ring less than
+    /// DDPG's at threat weights ×4 to ×8, so it wins on the paper's return with the ring
+    /// (+0.565 ± 0.245 at ×4), but it has no edge on residual threat at any weight from ×1 to
+    /// ×8, the threat weight no longer buys protection, and on `configs/mall.toml` no
+    /// difference leaves its interval. Not with `reward_heads` (the split already has one value per term),
     /// `twin_critics`, the deep-sets critic, `cloning_q_filter` or prioritised replay.
     /// (default: "same")
     pub own_term_critic: OwnTermCritic,
