@@ -209,9 +209,9 @@ pub struct MaddpgConfig {
     /// DDPG's at threat weights ×4 to ×8, so it wins on the paper's return with the ring
     /// (+0.565 ± 0.245 at ×4), but it has no edge on residual threat at any weight from ×1 to
     /// ×8, the threat weight no longer buys protection, and on `configs/mall.toml` no
-    /// difference leaves its interval. Not with `reward_heads` (the split already has one value per term),
-    /// `twin_critics`, the deep-sets critic, `cloning_q_filter` or prioritised replay.
-    /// (default: "same")
+    /// difference leaves its interval. Not with `reward_heads` (the split already has one
+    /// value per term), `twin_critics`, the deep-sets critic, `cloning_q_filter` or
+    /// prioritised replay. (default: "same")
     pub own_term_critic: OwnTermCritic,
     /// One actor and one critic for the whole team (the bodyguards are identical): each network
     /// trains on every bodyguard's samples, three times the data per network. Kept as tied
