@@ -816,33 +816,29 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
         })
         .collect();
     agent.step += 1;
-    let critic: Vec<Tensor> = agent.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
-    let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
-    for i in 0..n {
-        let y = tch::no_grad(|| {
-            let next_q = mlp(&agent.target_critic, &critic_input(i, &batch.next_obs, &next_act));
-            rewards.select(1, i) + hp.gamma * (1.0f64 - &batch.done).unsqueeze(1) * next_q
-        });
-        let q = mlp(&critic, &critic_input(i, &batch.obs, &batch_act));
-        loss +=
-            (q - y).square().sum_dim_intlist(&[1i64][..], false, Kind::Float).mean(Kind::Float) / n as f64;
-    }
-    let grads = Tensor::run_backward(&[loss], &critic, false, false);
-    let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
-    adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
-    if let (Some(own_term), Some(own_rewards)) = (&mut agent.own_term, &own_rewards) {
-        let critic: Vec<Tensor> =
-            own_term.critic.iter().map(|p| p.detach().set_requires_grad(true)).collect();
+    // One critic's gradients of its TD loss, summed over its outputs, mean over the bodyguards.
+    let td_gradients = |params: &[Tensor],
+                        target: &[Tensor],
+                        input: &dyn Fn(i64, &Tensor, &[Tensor]) -> Tensor,
+                        rewards: &Tensor| {
+        let critic: Vec<Tensor> = params.iter().map(|p| p.detach().set_requires_grad(true)).collect();
         let mut loss = Tensor::zeros([], (Kind::Float, Device::Cpu));
         for i in 0..n {
             let y = tch::no_grad(|| {
-                let next_q = mlp(&own_term.target, &local_input(i, &batch.next_obs, &next_act));
-                own_rewards.select(1, i) + hp.gamma * (1.0f64 - &batch.done).unsqueeze(1) * next_q
+                let next_q = mlp(target, &input(i, &batch.next_obs, &next_act));
+                rewards.select(1, i) + hp.gamma * (1.0f64 - &batch.done).unsqueeze(1) * next_q
             });
-            let q = mlp(&critic, &local_input(i, &batch.obs, &batch_act));
-            loss += (q - y).square().mean(Kind::Float) / n as f64;
+            let q = mlp(&critic, &input(i, &batch.obs, &batch_act));
+            loss += (q - y).square().sum_dim_intlist(&[1i64][..], false, Kind::Float).mean(Kind::Float)
+                / n as f64;
         }
-        let grads = Tensor::run_backward(&[loss], &critic, false, false);
+        Tensor::run_backward(&[loss], &critic, false, false)
+    };
+    let grads = td_gradients(&agent.critic, &agent.target_critic, &critic_input, &rewards);
+    let (actor_state, critic_state) = agent.adam.split_at_mut(agent.actor.len());
+    adam_step(&mut agent.critic, &grads, critic_state, agent.step, hp);
+    if let (Some(own_term), Some(own_rewards)) = (&mut agent.own_term, &own_rewards) {
+        let grads = td_gradients(&own_term.critic, &own_term.target, &local_input, own_rewards);
         adam_step(&mut own_term.critic, &grads, &mut own_term.adam, agent.step, hp);
     }
     let actor: Vec<Tensor> = agent.actor.iter().map(|p| p.detach().set_requires_grad(true)).collect();
