@@ -1281,14 +1281,13 @@ impl Maddpg {
             return q.permute([2, 0, 1]).to_device(Device::Cpu);
         }
         let view = self.team_view();
-        let inputs = vec![
-            view.input(&st, Some(&obs), &st.per_agent(&obs)),
-            view.input(&st, Some(&act), &st.per_agent(&act)),
-        ];
+        let (obs_stacked, act_stacked) = (st.per_agent(&obs), st.per_agent(&act));
+        let inputs =
+            vec![view.input(&st, Some(&obs), &obs_stacked), view.input(&st, Some(&act), &act_stacked)];
         tch::no_grad(|| {
             let mut q = forward(&self.critics.views, inputs, &st).out;
             if let Some(own_term) = &self.own_term {
-                let own = forward(&own_term.views, own_inputs(&st.per_agent(&obs), &st.per_agent(&act)), &st);
+                let own = forward(&own_term.views, own_inputs(&obs_stacked, &act_stacked), &st);
                 q = Tensor::cat(&[q, own.out], 1);
             }
             q.permute([2, 0, 1]).to_device(Device::Cpu)

@@ -54,6 +54,17 @@ struct NaiveCritic {
     adam: Vec<(Tensor, Tensor)>,
 }
 
+/// A local critic's input for agent `i`: its own observation (of `obs`, `[B, A, obs_dim]`) and
+/// action (`act[i]`), concatenated.
+fn local_input(i: i64, obs: &Tensor, act: &[Tensor]) -> Tensor {
+    Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1)
+}
+
+/// Zeroed Adam moments for `params`.
+fn adam_state<'a>(params: impl IntoIterator<Item = &'a Tensor>) -> Vec<(Tensor, Tensor)> {
+    params.into_iter().map(|p| (p.zeros_like(), p.zeros_like())).collect()
+}
+
 /// Agent `i`'s networks out of the stacked learner, the critic's first layer re-joined.
 fn unstack(learner: &Maddpg, i: i64) -> Agent {
     // A critic's first layer is one weight per input (observation, action), joined back
@@ -67,18 +78,13 @@ fn unstack(learner: &Maddpg, i: i64) -> Agent {
         }
         out.into_iter().enumerate().map(|(k, t)| if k % 2 == 1 { t.view(-1) } else { t }).collect()
     };
-    let zeros = |params: &[&Tensor]| params.iter().map(|p| (p.zeros_like(), p.zeros_like())).collect();
     let (actors, critics) = (&learner.actors, &learner.critics);
     let actor = take(actors, &actors.views, false);
     let critic = take(critics, &critics.views, true);
-    let adam = zeros(&actor.iter().chain(&critic).collect::<Vec<_>>());
+    let adam = adam_state(actor.iter().chain(&critic));
     let own_term = learner.own_term.as_ref().map(|nets| {
         let critic = take(nets, &nets.views, true);
-        NaiveCritic {
-            target: take(nets, &nets.target_views, true),
-            adam: zeros(&critic.iter().collect::<Vec<_>>()),
-            critic,
-        }
+        NaiveCritic { target: take(nets, &nets.target_views, true), adam: adam_state(&critic), critic }
     });
     Agent {
         target_actor: take(actors, &actors.target_views, false),
@@ -173,9 +179,6 @@ fn naive_round(
         CriticAction::Deviation => whole - center,
     };
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
-    let local_input = |i: i64, obs: &Tensor, act: &[Tensor]| {
-        Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1)
-    };
     let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
         CriticKind::Global => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
         CriticKind::Local => local_input(i, obs, act),
@@ -792,10 +795,7 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
             let act: Vec<&Tensor> = from_i.iter().map(|&k| &act[k as usize]).collect();
             Tensor::cat(&[obs, Tensor::cat(&act, 1)], 1)
         }
-        CriticKind::Local => Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1),
-    };
-    let local_input = |i: i64, obs: &Tensor, act: &[Tensor]| {
-        Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1)
+        CriticKind::Local => local_input(i, obs, act),
     };
     let (threat, ring, speak) = reward_terms(batch, reward);
     let rewards = Tensor::stack(&[threat * hp.train_threat_weight, ring * hp.train_ring_weight + speak], 2);
