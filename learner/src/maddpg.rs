@@ -210,8 +210,8 @@ pub struct MaddpgConfig {
     /// (+0.565 ± 0.245 at ×4), but it has no edge on residual threat at any weight from ×1 to
     /// ×8, the threat weight no longer buys protection, and on `configs/mall.toml` no
     /// difference leaves its interval. Not with `reward_heads` (the split already has one
-    /// value per term), `twin_critics`, the deep-sets critic, `cloning_q_filter` or
-    /// prioritised replay. (default: "same")
+    /// value per term), `twin_critics`, `cloning_q_filter` or prioritised replay; with the
+    /// deep-sets critic, that critic values the team's term. (default: "same")
     pub own_term_critic: OwnTermCritic,
     /// One actor and one critic for the whole team (the bodyguards are identical): each network
     /// trains on every bodyguard's samples, three times the data per network. Kept as tied
@@ -472,10 +472,9 @@ impl MaddpgConfig {
                 || !(self.reward_heads
                     || self.twin_critics
                     || self.cloning_q_filter
-                    || self.prioritised_replay_alpha > 0.0
-                    || self.critic_architecture == CriticArchitecture::DeepSets),
-            "maddpg.own_term_critic = \"local\" is not written with reward_heads, twin_critics, cloning_q_filter, \
-             prioritised replay or the deep-sets critic: turn them off"
+                    || self.prioritised_replay_alpha > 0.0),
+            "maddpg.own_term_critic = \"local\" is not written with reward_heads, twin_critics, cloning_q_filter \
+             or prioritised replay: turn them off"
         );
         for (key, v) in [
             ("prioritised_replay_alpha", self.prioritised_replay_alpha),
@@ -1276,16 +1275,19 @@ impl Maddpg {
         let (obs, act) = (obs.to_device(self.device), act.to_device(self.device));
         let center = tch::no_grad(|| self.center(&st.per_agent(&obs), &st).map(|c| st.sample_major(&c)));
         let act = self.critic_reads_team(&obs, &act, center);
-        if let Some(crowd) = &self.crowd {
-            let q = tch::no_grad(|| crowd.q(&self.critics.views, &obs, &st.per_agent(&act)));
-            return q.permute([2, 0, 1]).to_device(Device::Cpu);
-        }
         let view = self.team_view();
         let (obs_stacked, act_stacked) = (st.per_agent(&obs), st.per_agent(&act));
-        let inputs =
-            vec![view.input(&st, Some(&obs), &obs_stacked), view.input(&st, Some(&act), &act_stacked)];
         tch::no_grad(|| {
-            let mut q = forward(&self.critics.views, inputs, &st).out;
+            let mut q = match &self.crowd {
+                Some(crowd) => crowd.q(&self.critics.views, &obs, &act_stacked),
+                None => {
+                    let inputs = vec![
+                        view.input(&st, Some(&obs), &obs_stacked),
+                        view.input(&st, Some(&act), &act_stacked),
+                    ];
+                    forward(&self.critics.views, inputs, &st).out
+                }
+            };
             if let Some(own_term) = &self.own_term {
                 let own = forward(&own_term.views, own_inputs(&obs_stacked, &act_stacked), &st);
                 q = Tensor::cat(&[q, own.out], 1);

@@ -1366,6 +1366,52 @@ fn the_crowd_critic_fits_its_targets() {
     assert!(err.to_string().contains("deep-sets"), "{err}");
 }
 
+/// With a local critic of the own term, the crowd critic values the team's term alone: its
+/// first round is the one a crowd critic makes on a reward without the own term (no ring
+/// weight, no speaking penalty), for the global and the local crowd critic. The local critic
+/// learns the own term, `q_values` returns it as the second head, and its slope reaches the
+/// actor.
+#[test]
+fn a_crowd_critic_beside_a_local_own_term_critic_values_the_teams_term() {
+    let mut scenario = paper_scenario();
+    scenario.reward.speak_penalty = 0.0;
+    let b = 64;
+    let batch = random_batch(b, &scenario, 21);
+    let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 22);
+    for critic in [CriticKind::Global, CriticKind::Local] {
+        let crowd = MaddpgConfig {
+            critic,
+            critic_architecture: CriticArchitecture::DeepSets,
+            share_parameters: true,
+            lr: 0.003,
+            ..MaddpgConfig::default()
+        };
+        let split = MaddpgConfig { own_term_critic: OwnTermCritic::Local, ..crowd.clone() };
+        let team_term_only = MaddpgConfig { train_ring_weight: 0.0, ..crowd };
+        let mut with_split = Maddpg::new(&split, &scenario, 8, Device::Cpu).unwrap();
+        let mut without = Maddpg::new(&team_term_only, &scenario, 8, Device::Cpu).unwrap();
+        let _ = tch::no_grad(|| with_split.update_with_noise(&batch, None, None, &noise));
+        let _ = tch::no_grad(|| without.update_with_noise(&batch, None, None, &noise));
+        let critic_diff = max_difference(&with_split.critics.views, &without.critics.views);
+        assert!(critic_diff < 1e-6, "{critic:?}: the crowd critics differ by {critic_diff}");
+        let actor_diff = max_difference(&with_split.actors.views, &without.actors.views);
+        assert!(actor_diff > 1e-6, "{critic:?}: the own term's slope did not reach the actor");
+
+        let own_loss = |learner: &mut Maddpg| {
+            let q = learner.q_values(&batch.obs, &batch.act);
+            assert_eq!(q.size(), [b as i64, scenario.bodyguards as i64, 2]);
+            let own = learner.training_terms(&batch).1;
+            f64::try_from((q.select(2, 1) - own).square().mean(Kind::Float)).unwrap()
+        };
+        let before = own_loss(&mut with_split);
+        for _ in 0..60 {
+            with_split.update(&batch, None);
+        }
+        let after = own_loss(&mut with_split);
+        assert!(after < 0.5 * before, "{critic:?}: the own-term critic's error {before} → {after}");
+    }
+}
+
 /// `Stacking::sample_major` undoes `per_agent`, sliced or not (the deviation's centre goes
 /// through both).
 #[test]
