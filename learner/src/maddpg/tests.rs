@@ -1397,17 +1397,17 @@ fn a_crowd_critic_beside_a_local_own_term_critic_values_the_teams_term() {
         let actor_diff = max_difference(&with_split.actors.views, &without.actors.views);
         assert!(actor_diff > 1e-6, "{critic:?}: the own term's slope did not reach the actor");
 
-        let own_loss = |learner: &mut Maddpg| {
+        let own_loss = |learner: &Maddpg| {
             let q = learner.q_values(&batch.obs, &batch.act);
             assert_eq!(q.size(), [b as i64, scenario.bodyguards as i64, 2]);
             let own = learner.training_terms(&batch).1;
             f64::try_from((q.select(2, 1) - own).square().mean(Kind::Float)).unwrap()
         };
-        let before = own_loss(&mut with_split);
+        let before = own_loss(&with_split);
         for _ in 0..60 {
             with_split.update(&batch, None);
         }
-        let after = own_loss(&mut with_split);
+        let after = own_loss(&with_split);
         assert!(after < 0.5 * before, "{critic:?}: the own-term critic's error {before} → {after}");
     }
 }
