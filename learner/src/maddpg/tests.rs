@@ -1336,19 +1336,25 @@ fn n_step_target_discounts_each_step_its_episode_reached() {
     }
 }
 
+/// A shared deep-sets critic of `critic`'s view, at a learning rate that fits one minibatch in
+/// a few dozen rounds.
+fn crowd_critic_config(critic: CriticKind) -> MaddpgConfig {
+    MaddpgConfig {
+        critic,
+        critic_architecture: CriticArchitecture::DeepSets,
+        share_parameters: true,
+        lr: 0.003,
+        ..MaddpgConfig::default()
+    }
+}
+
 /// The crowd critic trains: rounds on one minibatch bring its TD error down, for the global
 /// and the local critic, and it is refused where it has no twin or Q-filter.
 #[test]
 fn the_crowd_critic_fits_its_targets() {
     let scenario = paper_scenario();
     for critic in [CriticKind::Global, CriticKind::Local] {
-        let hp = MaddpgConfig {
-            critic,
-            critic_architecture: CriticArchitecture::DeepSets,
-            share_parameters: true,
-            lr: 0.003,
-            ..MaddpgConfig::default()
-        };
+        let hp = crowd_critic_config(critic);
         let mut learner = Maddpg::new(&hp, &scenario, 8, Device::Cpu).unwrap();
         let batch = random_batch(64, &scenario, 9);
         let losses: Vec<f32> = (0..60).map(|_| learner.update(&batch, None).critic_loss[0]).collect();
@@ -1379,13 +1385,7 @@ fn a_crowd_critic_beside_a_local_own_term_critic_values_the_teams_term() {
     let batch = random_batch(b, &scenario, 21);
     let noise = uniforms(2 * scenario.bodyguards * scenario.act_dim() * b, 22);
     for critic in [CriticKind::Global, CriticKind::Local] {
-        let crowd = MaddpgConfig {
-            critic,
-            critic_architecture: CriticArchitecture::DeepSets,
-            share_parameters: true,
-            lr: 0.003,
-            ..MaddpgConfig::default()
-        };
+        let crowd = crowd_critic_config(critic);
         let split = MaddpgConfig { own_term_critic: OwnTermCritic::Local, ..crowd.clone() };
         let team_term_only = MaddpgConfig { train_ring_weight: 0.0, ..crowd };
         let mut with_split = Maddpg::new(&split, &scenario, 8, Device::Cpu).unwrap();
