@@ -106,6 +106,12 @@ pub enum TeammateActions {
     /// critic, an agent's own term once, and the Q term weighs more against `logits_l2` and
     /// the cloning term. Not with a global deep-sets critic.
     Differentiated,
+    /// None: critic i reads every agent's observation and only agent i's own action,
+    /// `Q_i(o_1..o_N, a_i)`, in its fit, its target and the policy gradient. The teammates'
+    /// actions, each with its step's exploration noise, are averaged over as the replay's
+    /// policies played them instead of read: global in the state, local in the action. Not
+    /// with a deep-sets critic.
+    Unread,
 }
 
 /// Which critic values a bodyguard's own reward term (ring and speaking).
@@ -153,7 +159,8 @@ pub struct MaddpgConfig {
     pub critic_action: CriticAction,
     /// What a global critic reads of the teammates' actions in the policy gradient
     /// (`TeammateActions`): "replayed" (the reference's), "current", the teammates' own
-    /// samples of the same pass, held fixed, or "differentiated", the same samples not held.
+    /// samples of the same pass, held fixed, or "differentiated", the same samples not held;
+    /// or "unread", none at all, in the policy gradient or the critic's fit.
     /// A local critic reads none, so DDPG is the same under each. The actor loss the learner
     /// reports is −Q at whichever joint action it reads, so it does not compare across them.
     /// Measured with three and six bodyguards and on `configs/mall.toml` (docs/results/notes.md,
@@ -382,6 +389,25 @@ impl Default for MaddpgConfig {
 }
 
 impl MaddpgConfig {
+    /// How a critic reads the team's observations.
+    fn team_view(&self) -> TeamView {
+        match self.critic {
+            CriticKind::Local => TeamView::Own,
+            // One network serves every bodyguard: it must find its own agent in the same inputs.
+            CriticKind::Global if self.share_parameters => TeamView::Rotated,
+            CriticKind::Global => TeamView::Joint,
+        }
+    }
+
+    /// How a critic reads the team's actions: as it reads their observations, or its own
+    /// agent's alone (`teammate_actions = "unread"`).
+    fn action_view(&self) -> TeamView {
+        match self.teammate_actions {
+            TeammateActions::Unread => TeamView::Own,
+            _ => self.team_view(),
+        }
+    }
+
     /// Reads `[maddpg]` (unknown keys refused) and `[policy] hidden`, and validates them.
     pub fn from_config(config: &Config) -> anyhow::Result<MaddpgConfig> {
         let mut hp: MaddpgConfig = toml::Value::Table(config.maddpg.clone())
@@ -466,6 +492,10 @@ impl MaddpgConfig {
                 || self.teammate_actions != TeammateActions::Differentiated
                 || self.critic == CriticKind::Local,
             "maddpg.teammate_actions = \"differentiated\" is not written for a global deep-sets critic: use \"current\""
+        );
+        ensure!(
+            self.critic_architecture == CriticArchitecture::Mlp || self.teammate_actions != TeammateActions::Unread,
+            "maddpg.teammate_actions = \"unread\" is not written for the deep-sets critic: use critic_architecture = \"mlp\""
         );
         ensure!(
             self.own_term_critic == OwnTermCritic::Same
@@ -621,9 +651,13 @@ impl Maddpg {
         let mut init = Xoshiro256PlusPlus::seed_from_u64(actor::rng::mix_str(seed, "learner/init"));
         let actor_layout = Layout::mlp(agents, &[("obs", obs_dim)], &hp.actor_hidden, act_dim);
         let actors = Nets::new(actor_layout, &mut init, hp, device);
-        let (obs_in, act_in) = match hp.critic {
-            CriticKind::Global => (agents * obs_dim, agents * act_dim),
-            CriticKind::Local => (obs_dim, act_dim),
+        let obs_in = match hp.critic {
+            CriticKind::Global => agents * obs_dim,
+            CriticKind::Local => obs_dim,
+        };
+        let act_in = match hp.action_view() {
+            TeamView::Own => act_dim,
+            TeamView::Joint | TeamView::Rotated => agents * act_dim,
         };
         let critic_inputs = [("obs", obs_in), ("act", act_in)];
         let heads = if hp.reward_heads { 2 } else { 1 };
@@ -847,7 +881,7 @@ impl Maddpg {
             Some(_) => (reward.narrow(1, 0, 1), Some(reward.narrow(1, 1, 1))),
             None => (reward, None),
         };
-        let view = self.team_view();
+        let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
         let discount = st.per_agent(&discount.view([b, 1, 1]).expand([b, a, 1], false));
 
         // Critic target, no gradient: y_i = r_i + γ(1 − done)·Q'_i(o', a'_1..a'_N), with the
@@ -859,8 +893,9 @@ impl Maddpg {
             .then(|| self.plus_advice(self.softmax_groups(&next_logits, 1.0), &next_obs));
         let next_soft = self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0)));
         let next_act = self.critic_reads(next_soft, &next_obs, next_center.as_ref());
-        let next_inputs =
-            || vec![view.input(&st, Some(&last.next_obs), &next_obs), view.input(&st, None, &next_act)];
+        let next_inputs = || {
+            vec![view.input(&st, Some(&last.next_obs), &next_obs), action_view.input(&st, None, &next_act)]
+        };
         let mut next_q = match &self.crowd {
             Some(crowd) => crowd.q(&self.critics.target_views, &last.next_obs, &next_act),
             None => forward(&self.critics.target_views, next_inputs(), &st).out,
@@ -886,7 +921,7 @@ impl Maddpg {
             None => Tensor::from(scale).to_device(self.device),
         };
         let critic_inputs =
-            || vec![view.input(&st, Some(&batch.obs), &obs), view.input(&st, Some(&team_act), &act)];
+            || vec![view.input(&st, Some(&batch.obs), &obs), action_view.input(&st, Some(&team_act), &act)];
         let (q, grads) = match &self.crowd {
             Some(crowd) => crowd.fit(&self.critics.views, (&batch.obs, &team_act), &y),
             None => {
@@ -937,7 +972,8 @@ impl Maddpg {
         // arm only for a local critic, which reads no teammate; a global one does not hold
         // them, `team_action_gradient` below.)
         let (pg_team_act, pg_act) = match hp.teammate_actions {
-            TeammateActions::Replayed => (team_act, act),
+            // "unread" reads agent i's action alone, which `own` replaces.
+            TeammateActions::Replayed | TeammateActions::Unread => (team_act, act),
             TeammateActions::Current | TeammateActions::Differentiated => {
                 let fixed = own.detach();
                 (st.sample_major(&fixed), fixed)
@@ -1110,15 +1146,15 @@ impl Maddpg {
         own: &Tensor,
     ) -> (Vec<Tensor>, Vec<Input>, usize) {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
-        let view = self.team_view();
+        let view = self.hp.team_view();
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
-        match self.hp.critic {
+        match self.hp.action_view() {
             // Q_i's first layer on (…, a_i, …) is its first layer on the given joint action
             // plus W_i·(a_i − a_i^given), W_i being the columns that read agent i's action
             // (a rotated critic reads its own agent's action first). Where the given action
             // is `own` itself ("current" teammates) the difference is zero and carries only
             // the gradient.
-            CriticKind::Global => {
+            TeamView::Joint | TeamView::Rotated => {
                 let inputs = vec![
                     view.input(st, Some(team.0), obs),
                     view.input(st, Some(team.1), act),
@@ -1132,8 +1168,9 @@ impl Maddpg {
                 critic_params.insert(2, own_columns);
                 (critic_params, inputs, 2)
             }
-            CriticKind::Local => {
-                (critic_params, vec![Input::Own(obs.shallow_clone()), Input::Own(own.shallow_clone())], 1)
+            // A local critic, or a global one that reads its own agent's action alone.
+            TeamView::Own => {
+                (critic_params, vec![view.input(st, Some(team.0), obs), Input::Own(own.shallow_clone())], 1)
             }
         }
     }
@@ -1145,7 +1182,7 @@ impl Maddpg {
     /// `logits_l2` and the cloning term than in the held round.
     fn team_action_gradient(&self, st: &Stacking, obs: &Tensor, own: &Tensor, b: i64) -> (Tensor, Tensor) {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
-        let view = self.team_view();
+        let view = self.hp.team_view();
         let inputs = vec![view.input(st, None, obs), view.input(st, None, own)];
         let pass = forward(&self.critics.views, inputs, st);
         let d_q = pass.out.full_like(-1.0 / b as f64);
@@ -1185,8 +1222,9 @@ impl Maddpg {
         own: &Tensor,
     ) -> Tensor {
         let total = |q: Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
-        let view = self.team_view();
-        let inputs = vec![view.input(st, Some(team.0), obs), view.input(st, Some(team.1), demonstrated)];
+        let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
+        let inputs =
+            vec![view.input(st, Some(team.0), obs), action_view.input(st, Some(team.1), demonstrated)];
         let q_demonstrated = total(forward(&self.critics.views, inputs, st).out);
         let (params, inputs, _) = self.critic_with_own_action(st, team, obs, demonstrated, own);
         let q_own = total(forward(&params, inputs, st).out);
@@ -1258,15 +1296,6 @@ impl Maddpg {
         hp.lr + (hp.lr_final - hp.lr) * done
     }
 
-    fn team_view(&self) -> TeamView {
-        match self.hp.critic {
-            CriticKind::Local => TeamView::Own,
-            // One network serves every bodyguard: it must find its own agent in the same inputs.
-            CriticKind::Global if self.hp.share_parameters => TeamView::Rotated,
-            CriticKind::Global => TeamView::Joint,
-        }
-    }
-
     /// Every critic's Q of the team's `obs` and `act` (`[B, A, obs_dim]`, `[B, A, act_dim]`),
     /// `[B, A, heads]`; with a local critic of the own term, its Q is the second head.
     pub fn q_values(&self, obs: &Tensor, act: &Tensor) -> Tensor {
@@ -1275,7 +1304,7 @@ impl Maddpg {
         let (obs, act) = (obs.to_device(self.device), act.to_device(self.device));
         let center = tch::no_grad(|| self.center(&st.per_agent(&obs), &st).map(|c| st.sample_major(&c)));
         let act = self.critic_reads_team(&obs, &act, center);
-        let view = self.team_view();
+        let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
         let (obs_stacked, act_stacked) = (st.per_agent(&obs), st.per_agent(&act));
         tch::no_grad(|| {
             let mut q = match &self.crowd {
@@ -1283,7 +1312,7 @@ impl Maddpg {
                 None => {
                     let inputs = vec![
                         view.input(&st, Some(&obs), &obs_stacked),
-                        view.input(&st, Some(&act), &act_stacked),
+                        action_view.input(&st, Some(&act), &act_stacked),
                     ];
                     forward(&self.critics.views, inputs, &st).out
                 }

@@ -179,9 +179,12 @@ fn naive_round(
         CriticAction::Deviation => whole - center,
     };
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
-    let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match hp.critic {
-        CriticKind::Global => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
-        CriticKind::Local => local_input(i, obs, act),
+    let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match (hp.critic, hp.teammate_actions) {
+        (CriticKind::Global, TeammateActions::Unread) => {
+            Tensor::cat(&[obs.reshape([b, -1]), act[i as usize].shallow_clone()], 1)
+        }
+        (CriticKind::Global, _) => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
+        (CriticKind::Local, _) => local_input(i, obs, act),
     };
     // With a local critic of the own term, the first critic values the team's term alone.
     let (threat, ring, speak) = reward_terms(batch, reward);
@@ -220,7 +223,7 @@ fn naive_round(
         })
         .collect();
     let teammates = match hp.teammate_actions {
-        TeammateActions::Replayed => &batch_act,
+        TeammateActions::Replayed | TeammateActions::Unread => &batch_act,
         TeammateActions::Current | TeammateActions::Differentiated => &current,
     };
     // Every critic steps before any actor does, as in the stacked round: with
@@ -449,6 +452,51 @@ fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
     shared_matches_naive_with(CriticKind::Global, 2, TeammateActions::Current);
 }
 
+/// With `teammate_actions = "unread"` a global critic reads every observation and its own
+/// agent's action alone, in its fit, its target and the policy gradient: with independent
+/// networks (whole or sliced, and on a residual's deviations), shared ones (rotated), and with
+/// a local critic of the own term beside it.
+#[test]
+fn rounds_of_a_global_critic_that_reads_only_its_own_action_equal_naive_rounds() {
+    let unread = |critic, residual, critic_action| {
+        round_config(critic, residual, critic_action, TeammateActions::Unread)
+    };
+    stacked_matches_naive_for(unread(CriticKind::Global, false, CriticAction::Whole), 1);
+    stacked_matches_naive_for(unread(CriticKind::Global, false, CriticAction::Whole), 2);
+    stacked_matches_naive_for(unread(CriticKind::Global, true, CriticAction::Deviation), 2);
+    let split = MaddpgConfig {
+        own_term_critic: OwnTermCritic::Local,
+        ..unread(CriticKind::Global, true, CriticAction::Whole)
+    };
+    stacked_matches_naive_for(split, 2);
+    shared_matches_naive_with(CriticKind::Global, 2, TeammateActions::Unread);
+    shared_matches_naive_split(CriticKind::Global, 1, TeammateActions::Unread, OwnTermCritic::Local);
+}
+
+/// Such a critic's first layer has one action's columns, and its Q does not move with a
+/// teammate's action: `q_values` with every teammate's action replaced equal the originals,
+/// and with its own agent's replaced too they do not.
+#[test]
+fn a_critic_that_reads_only_its_own_action_ignores_the_teammates() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { teammate_actions: TeammateActions::Unread, ..MaddpgConfig::default() };
+    let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    let (a, u) = (scenario.bodyguards as i64, scenario.act_dim() as i64);
+    assert_eq!(learner.critics.views[1].size()[2], u, "the action weights read more than one action");
+    let batch = random_batch(32, &scenario, 5);
+    let q = learner.q_values(&batch.obs, &batch.act);
+    let other = random_batch(32, &scenario, 6).act;
+    let swapped = learner.q_values(&batch.obs, &other) - &q;
+    for i in 0..a {
+        let keep_own = other.copy();
+        keep_own.narrow(1, i, 1).copy_(&batch.act.narrow(1, i, 1));
+        let moved = learner.q_values(&batch.obs, &keep_own) - &q;
+        let largest = |d: &Tensor| f64::try_from(d.narrow(1, i, 1).abs().max()).unwrap();
+        assert_eq!(largest(&moved), 0.0, "critic {i} read a teammate's action");
+        assert!(largest(&swapped) > 1e-4, "critic {i} ignores its own action");
+    }
+}
+
 /// One round from the same learner, batch and noise under two `teammate_actions` options:
 /// with a global critic the actors differ (`moved` says how) and the critics, fitted before
 /// the actor step, are the same bit for bit; with a local critic nothing differs.
@@ -526,7 +574,7 @@ fn the_team_action_gradient_is_the_slope_of_every_critics_q() {
             ..MaddpgConfig::default()
         };
         let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
-        let view = learner.team_view();
+        let view = learner.hp.team_view();
         let critic: Vec<Tensor> = learner.critics.views.iter().map(|p| p.to_kind(Kind::Double)).collect();
         for slices in [1, 2] {
             let st = Stacking::sliced(a, b, slices);
@@ -709,6 +757,7 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "[maddpg]\nteammate_actions = \"differentiated\"\ncritic_architecture = \"deep-sets\"\n",
             "differentiated",
         ),
+        ("[maddpg]\nteammate_actions = \"unread\"\ncritic_architecture = \"deep-sets\"\n", "unread"),
         ("[maddpg]\ntrain_threat_weight_initial = 6.0\n", "train_threat_schedule_rounds"),
         ("[maddpg]\ntrain_threat_schedule_rounds = 100\n", "train_threat_weight_initial"),
         (
@@ -792,7 +841,10 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
         CriticKind::Global => {
             let from_i: Vec<i64> = (0..n).map(|k| (i + k) % n).collect();
             let obs = obs.index_select(1, &Tensor::from_slice(&from_i)).reshape([b, -1]);
-            let act: Vec<&Tensor> = from_i.iter().map(|&k| &act[k as usize]).collect();
+            let act: Vec<&Tensor> = match hp.teammate_actions {
+                TeammateActions::Unread => vec![&act[i as usize]],
+                _ => from_i.iter().map(|&k| &act[k as usize]).collect(),
+            };
             Tensor::cat(&[obs, Tensor::cat(&act, 1)], 1)
         }
         CriticKind::Local => local_input(i, obs, act),
@@ -848,7 +900,7 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
         (logits, own)
     };
     let teammates: Vec<Tensor> = match hp.teammate_actions {
-        TeammateActions::Replayed => batch_act,
+        TeammateActions::Replayed | TeammateActions::Unread => batch_act,
         TeammateActions::Current => (0..n).map(|j| sample(j).1.detach()).collect(),
         // Not held: each critic's loss below reaches every sample's actor.
         TeammateActions::Differentiated => (0..n).map(|j| sample(j).1).collect(),
