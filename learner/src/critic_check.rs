@@ -46,7 +46,9 @@ pub struct CriticCheck {
     pub episodes: u64,
     /// Bodyguard-steps scored.
     pub samples: usize,
-    pub reward_heads: bool,
+    /// Whether the learner values each reward term apart (`reward_heads`, or a local critic of
+    /// the own term), so that each term's fit is its own value's.
+    pub per_term_values: bool,
     pub fits: Vec<TermFit>,
     /// The critic's value of other teams' actions in the same states: does it know better
     /// actions when it sees them? (The policy's own actions first.)
@@ -68,7 +70,7 @@ impl CriticCheck {
             "critic against Monte-Carlo returns: {} episodes, {} bodyguard-steps ({})\n",
             self.episodes,
             self.samples,
-            if self.reward_heads { "one head per term" } else { "one head: threat is Q − G_own" }
+            if self.per_term_values { "one value per term" } else { "one value: threat is Q − G_own" }
         );
         out += &format!(
             "{:<8} {:>9} {:>9} {:>9} {:>9} {:>10}\n",
@@ -266,7 +268,7 @@ fn score(
     Ok(CriticCheck {
         episodes,
         samples: scored.iter().filter(|&&k| k).count(),
-        reward_heads: heads == 2,
+        per_term_values: heads == 2,
         fits,
         actions,
     })
