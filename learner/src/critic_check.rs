@@ -327,3 +327,26 @@ fn fit(term: &'static str, q: &[f32], g: &[f32], keep: &[bool]) -> TermFit {
     let explained = if variance > 0.0 { 1.0 - mse / variance } else { 0.0 };
     TermFit { term, q_mean, return_mean, return_std: variance.sqrt(), rmse: mse.sqrt(), explained }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::fit;
+
+    /// The explained fraction is 1 for a Q equal to the returns, 0 for one that knows only their
+    /// mean, below 0 for one worse than the mean, and steps outside the scored horizon count
+    /// for nothing.
+    #[test]
+    fn the_explained_fraction_is_one_minus_the_error_over_the_returns_variance() {
+        let g = [1.0f32, 3.0, -2.0, 6.0];
+        let keep = [true, true, true, true];
+        assert!((fit("t", &g, &g, &keep).explained - 1.0).abs() < 1e-12);
+        let mean = [2.0f32; 4];
+        let at_mean = fit("t", &mean, &g, &keep);
+        assert!(at_mean.explained.abs() < 1e-12, "{}", at_mean.explained);
+        assert!((at_mean.return_std - 8.5f64.sqrt()).abs() < 1e-9);
+        assert!(fit("t", &[5.0f32, -1.0, 2.0, -2.0], &g, &keep).explained < 0.0);
+        let scored = [true, true, true, false];
+        let wrong_unscored = [1.0f32, 3.0, -2.0, 100.0];
+        assert!((fit("t", &wrong_unscored, &g, &scored).explained - 1.0).abs() < 1e-12);
+    }
+}
