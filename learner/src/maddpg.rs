@@ -109,8 +109,11 @@ pub enum TeammateActions {
     /// None: critic i reads every agent's observation and only agent i's own action,
     /// `Q_i(o_1..o_N, a_i)`, in its fit, its target and the policy gradient. The teammates'
     /// actions, each with its step's exploration noise, are averaged over as the replay's
-    /// policies played them instead of read: global in the state, local in the action. Not
-    /// with a deep-sets critic.
+    /// policies played them instead of read: global in the state, local in the action.
+    /// Measured with the own term split off (docs/results/notes.md, hypothesis 67): it closes
+    /// 6.7 of the 11.1 points by which the global critic fitted the team's term worse than the
+    /// local one with six bodyguards, and its team protects no better, with six, with three
+    /// or on `configs/mall.toml`. Not with a deep-sets critic.
     Unread,
 }
 
