@@ -113,7 +113,9 @@ pub enum TeammateActions {
     /// Measured with the own term split off (docs/results/notes.md, hypothesis 67): it closes
     /// 6.7 of the 11.1 points by which the global critic fitted the team's term worse than the
     /// local one with six bodyguards, and its team protects no better, with six, with three
-    /// or on `configs/mall.toml`. Not with a deep-sets critic.
+    /// or on `configs/mall.toml`. With one critic per bodyguard (hypothesis 68), the global
+    /// critic's edge over DDPG with six bodyguards and twice the noise holds without the
+    /// teammates' actions. Not with a deep-sets critic.
     Unread,
 }
 
@@ -172,7 +174,8 @@ pub struct MaddpgConfig {
     /// or on `configs/mall.toml`, and with six it put the residual threat below DDPG's
     /// (−0.057 ± 0.022) at 2 ring violations an episode and −0.28 of return against DDPG;
     /// weighing the team's term once per critic in both critics' trained reward moved the
-    /// teams far more. (default: "replayed")
+    /// teams far more. "unread" (hypotheses 67 and 68) moved no team's residual threat either.
+    /// (default: "replayed")
     pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
