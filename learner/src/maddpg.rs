@@ -174,8 +174,9 @@ pub struct MaddpgConfig {
     /// or on `configs/mall.toml`, and with six it put the residual threat below DDPG's
     /// (−0.057 ± 0.022) at 2 ring violations an episode and −0.28 of return against DDPG;
     /// weighing the team's term once per critic in both critics' trained reward moved the
-    /// teams far more. "unread" (hypotheses 67 and 68) moved no team's residual threat either.
-    /// (default: "replayed")
+    /// teams far more. "unread" (hypotheses 67 and 68) moved no team's residual threat either,
+    /// and with three bodyguards, one critic each, it gave up some of the ring (+0.20 ± 0.13
+    /// violations, −0.069 ± 0.048 of return). (default: "replayed")
     pub teammate_actions: TeammateActions,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
