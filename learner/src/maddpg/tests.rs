@@ -458,16 +458,14 @@ fn rounds_with_the_teammates_current_actions_equal_naive_rounds() {
 /// a local critic of the own term beside it.
 #[test]
 fn rounds_of_a_global_critic_that_reads_only_its_own_action_equal_naive_rounds() {
-    let unread = |critic, residual, critic_action| {
-        round_config(critic, residual, critic_action, TeammateActions::Unread)
+    // A local critic reads no teammate's action under any option, so only the global one.
+    let unread = |residual, critic_action| {
+        round_config(CriticKind::Global, residual, critic_action, TeammateActions::Unread)
     };
-    stacked_matches_naive_for(unread(CriticKind::Global, false, CriticAction::Whole), 1);
-    stacked_matches_naive_for(unread(CriticKind::Global, false, CriticAction::Whole), 2);
-    stacked_matches_naive_for(unread(CriticKind::Global, true, CriticAction::Deviation), 2);
-    let split = MaddpgConfig {
-        own_term_critic: OwnTermCritic::Local,
-        ..unread(CriticKind::Global, true, CriticAction::Whole)
-    };
+    stacked_matches_naive_for(unread(false, CriticAction::Whole), 1);
+    stacked_matches_naive_for(unread(false, CriticAction::Whole), 2);
+    stacked_matches_naive_for(unread(true, CriticAction::Deviation), 2);
+    let split = MaddpgConfig { own_term_critic: OwnTermCritic::Local, ..unread(true, CriticAction::Whole) };
     stacked_matches_naive_for(split, 2);
     shared_matches_naive_with(CriticKind::Global, 2, TeammateActions::Unread);
     shared_matches_naive_split(CriticKind::Global, 1, TeammateActions::Unread, OwnTermCritic::Local);
