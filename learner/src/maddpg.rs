@@ -106,8 +106,8 @@ pub enum TeammateActions {
     /// critic, an agent's own term once, and the Q term weighs more against `logits_l2` and
     /// the cloning term. Not with a global deep-sets critic.
     Differentiated,
-    /// None: critic i reads every agent's observation and only agent i's own action,
-    /// `Q_i(o_1..o_N, a_i)`, in its fit, its target and the policy gradient. The teammates'
+    /// No teammate's action at all: critic i reads every agent's observation and agent i's
+    /// action alone, `Q_i(o_1..o_N, a_i)`, in its fit, its target and the policy gradient. The teammates'
     /// actions, each with its step's exploration noise, are averaged over as the replay's
     /// policies played them instead of read: global in the state, local in the action.
     /// Measured with the own term split off (docs/results/notes.md, hypothesis 67): it closes

@@ -1252,12 +1252,46 @@ fn q_filtered_cloning_gradient_equals_autograd_under_the_critics_mask() {
     assert_cloning_gradient_is_autograds(CriticKind::Global, true, true, true, false);
 }
 
+/// The Q-filter of a global critic that reads only its own agent's action
+/// (`teammate_actions = "unread"`), independent and shared.
+#[test]
+fn q_filtered_cloning_under_a_critic_that_reads_only_its_own_action_equals_autograd() {
+    for shared in [false, true] {
+        assert_cloning_gradient_is_autograds_with(
+            CriticKind::Global,
+            true,
+            shared,
+            true,
+            false,
+            TeammateActions::Unread,
+        );
+    }
+}
+
 fn assert_cloning_gradient_is_autograds(
     critic: CriticKind,
     q_filter: bool,
     shared: bool,
     residual: bool,
     goal_frame: bool,
+) {
+    assert_cloning_gradient_is_autograds_with(
+        critic,
+        q_filter,
+        shared,
+        residual,
+        goal_frame,
+        TeammateActions::Replayed,
+    );
+}
+
+fn assert_cloning_gradient_is_autograds_with(
+    critic: CriticKind,
+    q_filter: bool,
+    shared: bool,
+    residual: bool,
+    goal_frame: bool,
+    teammate_actions: TeammateActions,
 ) {
     let mut scenario = paper_scenario();
     scenario.observation.shield_advice = residual;
@@ -1269,6 +1303,7 @@ fn assert_cloning_gradient_is_autograds(
         share_parameters: shared,
         residual,
         goal_frame,
+        teammate_actions,
         ..MaddpgConfig::default()
     };
     let learner = Maddpg::new(&hp, &scenario, 5, Device::Cpu).unwrap();
@@ -1284,7 +1319,10 @@ fn assert_cloning_gradient_is_autograds(
         CriticKind::Global => {
             let from_i: Vec<i64> = (0..3).map(|k| if shared { (i + k) % 3 } else { k }).collect();
             let obs = demo.obs.index_select(1, &Tensor::from_slice(&from_i)).reshape([b as i64, -1]);
-            let act: Vec<&Tensor> = from_i.iter().map(|&k| &act[k as usize]).collect();
+            let act: Vec<&Tensor> = match teammate_actions {
+                TeammateActions::Unread => vec![&act[i as usize]],
+                _ => from_i.iter().map(|&k| &act[k as usize]).collect(),
+            };
             Tensor::cat(&[obs, Tensor::cat(&act, 1)], 1)
         }
         CriticKind::Local => Tensor::cat(&[demo.obs.select(1, i), act[i as usize].shallow_clone()], 1),
