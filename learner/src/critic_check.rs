@@ -4,7 +4,11 @@
 //!
 //! The episodes are played with the checkpoint's policy (`Maddpg::export_trained`: the
 //! target actor with `export_target_actor`, which is also the policy the critic's TD target
-//! bootstraps with; with `[learner] validation_episodes`, `policy.bin` may be an earlier one) and the training exploration (Gumbel sampling). They run
+//! bootstraps with; with `[learner] validation_episodes`, `policy.bin` may be an earlier one) and the training exploration (Gumbel sampling), or with
+//! another run's (`--episodes-of`), so that two runs' critics are scored on the same
+//! episodes: each run's own team plays different states, and their fits do not compare
+//! state for state. The critic's Monte-Carlo targets are then another team's returns, which
+//! is off-policy for it: a measure of how well it knows that team, not its own. They run
 //! `tail` steps past the episode limit T so that the return of each of the first T steps is
 //! complete up to `γ^tail` (the learner bootstraps through truncation, so its Q of a step near T
 //! includes what follows T). Only those first T steps are scored.
@@ -143,20 +147,41 @@ pub(crate) fn batch_of<'a>(learner: &Maddpg, steps: impl Iterator<Item = &'a Ste
 }
 
 /// Checks the critic of the run in `run_dir` on `episodes` episodes of evaluation seed `seed`,
-/// and writes the scored steps to `dump` when given (`write_dump`).
-pub fn check(run_dir: &Path, episodes: u64, seed: u64, dump: Option<&Path>) -> anyhow::Result<CriticCheck> {
+/// played by that run's team or by the team of the run in `episodes_of` (same scenario), and
+/// writes the scored steps to `dump` when given (`write_dump`).
+pub fn check(
+    run_dir: &Path,
+    episodes: u64,
+    seed: u64,
+    dump: Option<&Path>,
+    episodes_of: Option<&Path>,
+) -> anyhow::Result<CriticCheck> {
     anyhow::ensure!(episodes > 0, "--episodes must be at least 1");
     let restored = crate::checkpoint::load(&run_dir.join("checkpoint"), Device::Cpu)?;
     let (config, learner) = (restored.config, restored.learner);
     let gamma = learner.config().gamma;
     let (scenario, limit) = scoring_scenario(&config.scenario, gamma);
+    // The team that plays the episodes: its policy, its shape and its exploration.
+    let (weights, player) = match episodes_of {
+        None => (learner.export_trained(0), config.clone()),
+        Some(other) => {
+            let player = crate::checkpoint::load(&other.join("checkpoint"), Device::Cpu)?;
+            anyhow::ensure!(
+                player.config.scenario == config.scenario,
+                "--episodes-of {}: its scenario differs from {}'s, so its episodes are not this critic's world",
+                other.display(),
+                run_dir.display()
+            );
+            (player.learner.export_trained(0), player.config)
+        }
+    };
 
     let envs = VecEnv::new(Arc::clone(&scenario), episodes.min(64) as usize, seed, true)
         .with_episode_limit(episodes);
     let mut rollout = Rollout::new(envs);
     let rng = Rng::seed_from_u64(mix(seed, 0xc1_7c));
-    let exploration = Exploration::Gumbel { rng, scale: config.actor.exploration_noise };
-    let mut policy = MlpPolicy::new(&learner.export_trained(0), &scenario, &config.policy, exploration)?;
+    let exploration = Exploration::Gumbel { rng, scale: player.actor.exploration_noise };
+    let mut policy = MlpPolicy::new(&weights, &scenario, &player.policy, exploration)?;
     let mut open: Vec<Vec<Step>> = (0..rollout.envs().len()).map(|_| Vec::new()).collect();
     let mut played: Vec<Vec<Step>> = Vec::new();
     let mut teachers: Vec<Box<dyn actor::policy::Policy>> =
@@ -330,7 +355,54 @@ fn fit(term: &'static str, q: &[f32], g: &[f32], keep: &[bool]) -> TermFit {
 
 #[cfg(test)]
 mod tests {
-    use super::fit;
+    use super::{check, fit};
+    use crate::maddpg::Maddpg;
+    use crate::replay::ReplayBuffer;
+    use proto::config::Config;
+    use std::path::PathBuf;
+    use tch::Device;
+
+    /// A run directory holding an untrained learner's checkpoint under `config`.
+    fn run_dir(name: &str, config: &str) -> PathBuf {
+        let config = Config::parse(config).unwrap();
+        let dir = std::env::temp_dir().join(format!("bodyguard-critic-check-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let learner = Maddpg::from_config(&config, Device::Cpu).unwrap();
+        let s = &config.scenario;
+        let replay = ReplayBuffer::new(8, s.bodyguards, s.obs_dim(), s.act_dim()).unwrap();
+        crate::checkpoint::save(&dir.join("checkpoint"), &config, &learner, &replay, false, 0).unwrap();
+        dir
+    }
+
+    /// `--episodes-of` plays the episodes with the other run's team: the returns scored are the
+    /// ones that team's own check scores, the values are the checked critic's, and its own team
+    /// is the default. A run of another scenario is refused in one line.
+    #[test]
+    fn another_runs_team_plays_the_episodes_and_this_critic_values_them() {
+        let small = "[maddpg]\nbatch_size = 8\nreplay_capacity = 8\nwarmup_transitions = 8\n";
+        let (one, two) = (
+            run_dir("one", &format!("[run]\nseed = 1\n{small}")),
+            run_dir("two", &format!("[run]\nseed = 2\n{small}")),
+        );
+        let returns =
+            |c: &super::CriticCheck| c.fits.iter().map(|f| (f.return_mean, f.return_std)).collect::<Vec<_>>();
+        let values = |c: &super::CriticCheck| c.fits.iter().map(|f| f.q_mean).collect::<Vec<_>>();
+        let own = check(&one, 3, 7, None, None).unwrap();
+        let own_named = check(&one, 3, 7, None, Some(&one)).unwrap();
+        assert_eq!((returns(&own), values(&own)), (returns(&own_named), values(&own_named)));
+        let on_two = check(&one, 3, 7, None, Some(&two)).unwrap();
+        let two_own = check(&two, 3, 7, None, None).unwrap();
+        assert_eq!(returns(&on_two), returns(&two_own), "not the other team's episodes");
+        assert_ne!(returns(&on_two), returns(&own), "the other team played as this one");
+        assert_ne!(values(&on_two), values(&two_own), "not this critic's values");
+        let elsewhere =
+            run_dir("elsewhere", &format!("[run]\nseed = 1\n[scenario.vip]\npreferred_speed = 0.2\n{small}"));
+        let err = check(&one, 3, 7, None, Some(&elsewhere)).unwrap_err().to_string();
+        assert!(err.contains("scenario differs") && !err.contains('\n'), "{err}");
+        for dir in [one, two, elsewhere] {
+            std::fs::remove_dir_all(dir).unwrap();
+        }
+    }
 
     /// The explained fraction is 1 for a Q equal to the returns, 0 for one that knows only their
     /// mean, below 0 for one worse than the mean, and steps outside the scored horizon count

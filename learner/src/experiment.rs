@@ -267,7 +267,7 @@ pub fn run(plan: &Plan) -> anyhow::Result<PathBuf> {
         }
         arm.behaviour = Some(sum);
         if matches!(arm.role, Role::Best | Role::Reference) {
-            arm.critic = Some(critic_check::check(&arm.runs[0].dir, 200, plan.eval_seed + 1, None)?);
+            arm.critic = Some(critic_check::check(&arm.runs[0].dir, 200, plan.eval_seed + 1, None, None)?);
             arm.slope = Some(critic_slope::check(&arm.runs[0].dir, SLOPE_EPISODES, plan.eval_seed + 1, 0.1)?);
         }
     }

@@ -128,6 +128,10 @@ enum Command {
         /// safetensors file, to fit other value functions to the same returns offline.
         #[arg(long)]
         dump: Option<PathBuf>,
+        /// Play the episodes with this run's team (its checkpoint's policy and exploration)
+        /// instead of the checked run's own, so that two critics are scored on the same states.
+        #[arg(long)]
+        episodes_of: Option<PathBuf>,
     },
     /// The critic's slope in each bodyguard's own movement against the world's, measured by
     /// pushing the movement in copies of held-out episodes and playing them out.
@@ -463,8 +467,9 @@ fn run(args: Args) -> anyhow::Result<()> {
             let written = experiment::run(&plan)?;
             eprintln!("wrote {}", written.display());
         }
-        Command::CriticCheck { run_dir, episodes, seed, json, dump } => {
-            let check = critic_check::check(&run_dir, episodes, seed, dump.as_deref())?;
+        Command::CriticCheck { run_dir, episodes, seed, json, dump, episodes_of } => {
+            let check =
+                critic_check::check(&run_dir, episodes, seed, dump.as_deref(), episodes_of.as_deref())?;
             if json {
                 println!("{}", serde_json::to_string(&check)?);
             } else {
