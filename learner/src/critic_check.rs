@@ -162,19 +162,21 @@ pub fn check(
     let gamma = learner.config().gamma;
     let (scenario, limit) = scoring_scenario(&config.scenario, gamma);
     // The team that plays the episodes: its policy, its shape and its exploration.
-    let (weights, player) = match episodes_of {
-        None => (learner.export_trained(0), config.clone()),
-        Some(other) => {
-            let player = crate::checkpoint::load(&other.join("checkpoint"), Device::Cpu)?;
+    let other = match episodes_of {
+        None => None,
+        Some(path) => {
+            let other = crate::checkpoint::load(&path.join("checkpoint"), Device::Cpu)?;
             anyhow::ensure!(
-                player.config.scenario == config.scenario,
+                other.config.scenario == config.scenario,
                 "--episodes-of {}: its scenario differs from {}'s, so its episodes are not this critic's world",
-                other.display(),
+                path.display(),
                 run_dir.display()
             );
-            (player.learner.export_trained(0), player.config)
+            Some(other)
         }
     };
+    let (player_learner, player) = other.as_ref().map_or((&learner, &config), |o| (&o.learner, &o.config));
+    let weights = player_learner.export_trained(0);
 
     let envs = VecEnv::new(Arc::clone(&scenario), episodes.min(64) as usize, seed, true)
         .with_episode_limit(episodes);

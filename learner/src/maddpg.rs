@@ -1155,6 +1155,7 @@ impl Maddpg {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
         let view = self.hp.team_view();
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
+        let obs_input = view.input(st, Some(team.0), obs);
         match self.hp.action_view() {
             // Q_i's first layer on (…, a_i, …) is its first layer on the given joint action
             // plus W_i·(a_i − a_i^given), W_i being the columns that read agent i's action
@@ -1162,11 +1163,7 @@ impl Maddpg {
             // is `own` itself ("current" teammates) the difference is zero and carries only
             // the gradient.
             TeamView::Joint | TeamView::Rotated => {
-                let inputs = vec![
-                    view.input(st, Some(team.0), obs),
-                    view.input(st, Some(team.1), act),
-                    Input::Own(own - act),
-                ];
+                let inputs = vec![obs_input, view.input(st, Some(team.1), act), Input::Own(own - act)];
                 let own_columns = if view == TeamView::Rotated {
                     critic_params[1].narrow(2, 0, u).contiguous()
                 } else {
@@ -1176,9 +1173,7 @@ impl Maddpg {
                 (critic_params, inputs, 2)
             }
             // A local critic, or a global one that reads its own agent's action alone.
-            TeamView::Own => {
-                (critic_params, vec![view.input(st, Some(team.0), obs), Input::Own(own.shallow_clone())], 1)
-            }
+            TeamView::Own => (critic_params, vec![obs_input, Input::Own(own.shallow_clone())], 1),
         }
     }
 
