@@ -178,6 +178,22 @@ pub struct MaddpgConfig {
     /// and with three bodyguards, one critic each, it gave up some of the ring (+0.20 ± 0.13
     /// violations, −0.069 ± 0.048 of return). (default: "replayed")
     pub teammate_actions: TeammateActions,
+    /// A local critic that also reads each teammate's velocity, taken from the team's
+    /// observations (teammates in cyclic order from its own agent on): `Q_i(o_i, v_{−i}, a_i)`.
+    /// With every bystander nearest the VIP observed and no advice, the velocities are the one
+    /// thing a global critic reads in its teammates' observations that a bodyguard's own does
+    /// not carry (the rest is the same crowd and team from another origin), and a velocity
+    /// carries its bodyguard's last action, exploration included. Only with `critic =
+    /// "local"` (a global critic reads them already) and the MLP critic. (default: false)
+    pub teammate_velocities: bool,
+    /// A control, not a lever: a global critic that reads every teammate's observation and
+    /// action from another sample of its minibatch (the one before it, in its slice), its own
+    /// agent's from its own. The same network, the same first layer and its initialisation,
+    /// fed nothing about the teammates it is valuing: what a global critic's edge owes to its
+    /// shape rather than to what it reads. The decoys are a real transition of another state,
+    /// so the target reads them at its next observation. Only with `critic = "global"`, the
+    /// MLP critic and the replayed teammates' actions. (default: false)
+    pub decoy_teammates: bool,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
     /// Adam β1, β2. (default: [0.9, 0.999], TF's and PyTorch's)
@@ -355,6 +371,8 @@ impl Default for MaddpgConfig {
             critic_architecture: CriticArchitecture::Mlp,
             critic_action: CriticAction::Whole,
             teammate_actions: TeammateActions::Replayed,
+            teammate_velocities: false,
+            decoy_teammates: false,
             lr: 0.01,
             adam_betas: [0.9, 0.999],
             adam_eps: 1e-8,
@@ -399,19 +417,22 @@ impl MaddpgConfig {
     /// How a critic reads the team's observations.
     fn team_view(&self) -> TeamView {
         match self.critic {
+            CriticKind::Local if self.teammate_velocities => TeamView::OwnAndTeammateVelocities,
             CriticKind::Local => TeamView::Own,
             // One network serves every bodyguard: it must find its own agent in the same inputs.
+            // Every critic its own input, its agent's first: a column order of the joint one.
+            CriticKind::Global if self.decoy_teammates => TeamView::RotatedDecoys,
             CriticKind::Global if self.share_parameters => TeamView::Rotated,
             CriticKind::Global => TeamView::Joint,
         }
     }
 
     /// How a critic reads the team's actions: as it reads their observations, or its own
-    /// agent's alone (`teammate_actions = "unread"`).
+    /// agent's alone (`teammate_actions = "unread"`, and every local critic).
     fn action_view(&self) -> TeamView {
-        match self.teammate_actions {
-            TeammateActions::Unread => TeamView::Own,
-            _ => self.team_view(),
+        match (self.teammate_actions, self.team_view()) {
+            (TeammateActions::Unread, _) | (_, TeamView::OwnAndTeammateVelocities) => TeamView::Own,
+            (_, view) => view,
         }
     }
 
@@ -503,6 +524,18 @@ impl MaddpgConfig {
         ensure!(
             self.critic_architecture == CriticArchitecture::Mlp || self.teammate_actions != TeammateActions::Unread,
             "maddpg.teammate_actions = \"unread\" is not written for the deep-sets critic: use critic_architecture = \"mlp\""
+        );
+        ensure!(
+            !self.teammate_velocities
+                || (self.critic == CriticKind::Local && self.critic_architecture == CriticArchitecture::Mlp),
+            "maddpg.teammate_velocities is for a local MLP critic: a global critic reads every teammate's observation already"
+        );
+        ensure!(
+            !self.decoy_teammates
+                || (self.critic == CriticKind::Global
+                    && self.critic_architecture == CriticArchitecture::Mlp
+                    && self.teammate_actions == TeammateActions::Replayed),
+            "maddpg.decoy_teammates is for a global MLP critic with the replayed teammates' actions"
         );
         ensure!(
             self.own_term_critic == OwnTermCritic::Same
@@ -658,13 +691,15 @@ impl Maddpg {
         let mut init = Xoshiro256PlusPlus::seed_from_u64(actor::rng::mix_str(seed, "learner/init"));
         let actor_layout = Layout::mlp(agents, &[("obs", obs_dim)], &hp.actor_hidden, act_dim);
         let actors = Nets::new(actor_layout, &mut init, hp, device);
-        let obs_in = match hp.critic {
-            CriticKind::Global => agents * obs_dim,
-            CriticKind::Local => obs_dim,
+        let obs_in = match hp.team_view() {
+            TeamView::Joint | TeamView::Rotated | TeamView::RotatedDecoys => agents * obs_dim,
+            TeamView::Own => obs_dim,
+            TeamView::OwnAndTeammateVelocities => obs_dim + 2 * (agents - 1),
         };
         let act_in = match hp.action_view() {
             TeamView::Own => act_dim,
-            TeamView::Joint | TeamView::Rotated => agents * act_dim,
+            TeamView::Joint | TeamView::Rotated | TeamView::RotatedDecoys => agents * act_dim,
+            TeamView::OwnAndTeammateVelocities => unreachable!("an observation view only"),
         };
         let critic_inputs = [("obs", obs_in), ("act", act_in)];
         let heads = if hp.reward_heads { 2 } else { 1 };
@@ -1162,9 +1197,9 @@ impl Maddpg {
             // (a rotated critic reads its own agent's action first). Where the given action
             // is `own` itself ("current" teammates) the difference is zero and carries only
             // the gradient.
-            TeamView::Joint | TeamView::Rotated => {
+            TeamView::Joint | TeamView::Rotated | TeamView::RotatedDecoys => {
                 let inputs = vec![obs_input, view.input(st, Some(team.1), act), Input::Own(own - act)];
-                let own_columns = if view == TeamView::Rotated {
+                let own_columns = if view != TeamView::Joint {
                     critic_params[1].narrow(2, 0, u).contiguous()
                 } else {
                     own_action_columns(&critic_params[1], a, u)
@@ -1174,6 +1209,7 @@ impl Maddpg {
             }
             // A local critic, or a global one that reads its own agent's action alone.
             TeamView::Own => (critic_params, vec![obs_input, Input::Own(own.shallow_clone())], 1),
+            TeamView::OwnAndTeammateVelocities => unreachable!("an observation view only"),
         }
     }
 
@@ -1554,6 +1590,11 @@ enum TeamView {
     Joint,
     /// Every agent from the one it values on, cyclically (`Stacking::rotate`).
     Rotated,
+    /// Its own agent's observation, then every teammate's velocity in the rotated order
+    /// (`teammate_velocities`). Observations only.
+    OwnAndTeammateVelocities,
+    /// `Rotated`, every teammate's block taken from the sample before (`decoy_teammates`).
+    RotatedDecoys,
 }
 
 impl TeamView {
@@ -1565,6 +1606,21 @@ impl TeamView {
             TeamView::Own => Input::Own(stacked.shallow_clone()),
             TeamView::Rotated => Input::Own(st.rotate(stacked)),
             TeamView::Joint => Input::Shared(sample_major.map_or_else(|| st.join(stacked), |t| st.shared(t))),
+            TeamView::OwnAndTeammateVelocities => {
+                let (a, f) = (st.agents(), stacked.size()[1]);
+                let velocity = actor::world::observe::OWN_VELOCITY as i64;
+                let columns: Vec<i64> =
+                    (1..a).flat_map(|k| [k * f + velocity, k * f + velocity + 1]).collect();
+                let columns = Tensor::from_slice(&columns).to_device(stacked.device());
+                let teammates = st.rotate(stacked).index_select(1, &columns);
+                Input::Own(Tensor::cat(&[stacked.shallow_clone(), teammates], 1))
+            }
+            TeamView::RotatedDecoys => {
+                let f = stacked.size()[1];
+                let rotated = st.rotate(stacked);
+                let decoys = rotated.narrow(1, f, (st.agents() - 1) * f).roll([1], [2]);
+                Input::Own(Tensor::cat(&[rotated.narrow(1, 0, f), decoys], 1))
+            }
         }
     }
 }

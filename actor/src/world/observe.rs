@@ -17,6 +17,8 @@
 
 use super::Vec2;
 
+/// Where "own velocity" sits: a critic can read a teammate's off its observation.
+pub const OWN_VELOCITY: usize = 0;
 /// Where "own position − VIP position" sits: the learner reads the ring term off it.
 pub const OWN_MINUS_VIP: usize = 2;
 /// Where "VIP goal − VIP position" sits: the goal frame (`policy::frame`) turns by it.

@@ -112,6 +112,10 @@ impl Stacking {
         Stacking { agents, slices, width: batch / slices }
     }
 
+    pub(crate) fn agents(&self) -> i64 {
+        self.agents
+    }
+
     /// Sample-major `[B, A, f]` → each agent's own input, `[S·A, f, B/S]` (a copy).
     pub(crate) fn per_agent(&self, t: &Tensor) -> Tensor {
         let f = t.size()[2];

@@ -60,6 +60,29 @@ fn local_input(i: i64, obs: &Tensor, act: &[Tensor]) -> Tensor {
     Tensor::cat(&[obs.select(1, i), act[i as usize].shallow_clone()], 1)
 }
 
+/// A local critic's input for agent `i` with `teammate_velocities`: its own observation, every
+/// teammate's velocity (the first two features of its observation) from agent i + 1 on,
+/// cyclically, then its own action.
+fn local_input_with_velocities(i: i64, obs: &Tensor, act: &[Tensor]) -> Tensor {
+    let n = obs.size()[1];
+    let velocities: Vec<Tensor> = (1..n).map(|k| obs.select(1, (i + k) % n).narrow(1, 0, 2)).collect();
+    Tensor::cat(&[obs.select(1, i), Tensor::cat(&velocities, 1), act[i as usize].shallow_clone()], 1)
+}
+
+/// A global critic's input for agent `i` with `decoy_teammates`, in one slice: its own
+/// observation, then every teammate's from agent i + 1 on, cyclically, each from the sample
+/// before (the first sample reads the last's); then the actions in the same order.
+fn decoy_input(i: i64, obs: &Tensor, act: &[Tensor]) -> Tensor {
+    let n = obs.size()[1];
+    let decoys = |own: Tensor, teammate: &dyn Fn(i64) -> Tensor| {
+        let teammates: Vec<Tensor> = (1..n).map(|k| teammate((i + k) % n).roll([1], [0])).collect();
+        Tensor::cat(&[own, Tensor::cat(&teammates, 1)], 1)
+    };
+    let obs_part = decoys(obs.select(1, i), &|j| obs.select(1, j));
+    let act_part = decoys(act[i as usize].shallow_clone(), &|j| act[j as usize].shallow_clone());
+    Tensor::cat(&[obs_part, act_part], 1)
+}
+
 /// Zeroed Adam moments for `params`.
 fn adam_state<'a>(params: impl IntoIterator<Item = &'a Tensor>) -> Vec<(Tensor, Tensor)> {
     params.into_iter().map(|p| (p.zeros_like(), p.zeros_like())).collect()
@@ -180,10 +203,12 @@ fn naive_round(
     };
     let g = -(-Tensor::from_slice(noise).view([2, n, u, b]).log()).log();
     let critic_input = |i: i64, obs: &Tensor, act: &[Tensor]| match (hp.critic, hp.teammate_actions) {
+        (CriticKind::Global, _) if hp.decoy_teammates => decoy_input(i, obs, act),
         (CriticKind::Global, TeammateActions::Unread) => {
             Tensor::cat(&[obs.reshape([b, -1]), act[i as usize].shallow_clone()], 1)
         }
         (CriticKind::Global, _) => Tensor::cat(&[obs.reshape([b, -1]), Tensor::cat(act, 1)], 1),
+        (CriticKind::Local, _) if hp.teammate_velocities => local_input_with_velocities(i, obs, act),
         (CriticKind::Local, _) => local_input(i, obs, act),
     };
     // With a local critic of the own term, the first critic values the team's term alone.
@@ -471,6 +496,108 @@ fn rounds_of_a_global_critic_that_reads_only_its_own_action_equal_naive_rounds()
     shared_matches_naive_split(CriticKind::Global, 1, TeammateActions::Unread, OwnTermCritic::Local);
 }
 
+/// A local critic with `teammate_velocities` trains as the naive rounds do, one per agent and
+/// shared, and with the own term split off.
+#[test]
+fn rounds_of_a_local_critic_that_reads_teammate_velocities_equal_naive_rounds() {
+    let local = |residual, critic_action| MaddpgConfig {
+        teammate_velocities: true,
+        ..round_config(CriticKind::Local, residual, critic_action, TeammateActions::Replayed)
+    };
+    stacked_matches_naive_for(local(false, CriticAction::Whole), 1);
+    stacked_matches_naive_for(local(false, CriticAction::Whole), 2);
+    stacked_matches_naive_for(local(true, CriticAction::Deviation), 2);
+    let split = MaddpgConfig { own_term_critic: OwnTermCritic::Local, ..local(true, CriticAction::Whole) };
+    stacked_matches_naive_for(split, 2);
+    let shared = |own_term_critic| MaddpgConfig {
+        teammate_velocities: true,
+        ..shared_round_config(CriticKind::Local, TeammateActions::Replayed, own_term_critic)
+    };
+    shared_matches_naive_for(shared(OwnTermCritic::Same), 2);
+    shared_matches_naive_for(shared(OwnTermCritic::Local), 1);
+}
+
+/// Such a critic's Q moves with a teammate's velocity and with nothing else of the teammate's:
+/// not its other observation features, not its action.
+#[test]
+fn a_local_critic_that_reads_teammate_velocities_reads_nothing_else_of_theirs() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { critic: CriticKind::Local, teammate_velocities: true, ..MaddpgConfig::default() };
+    let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    let (a, obs_dim) = (scenario.bodyguards as i64, scenario.obs_dim() as i64);
+    assert_eq!(learner.critics.views[0].size()[2], obs_dim + 2 * (a - 1), "the observation weights' columns");
+    let batch = random_batch(32, &scenario, 5);
+    let q = learner.q_values(&batch.obs, &batch.act);
+    let other = random_batch(32, &scenario, 6);
+    for i in 0..a {
+        let moved_by = |feature: Option<(i64, i64)>, act: bool| {
+            let (obs, team_act) = (batch.obs.copy(), batch.act.copy());
+            for j in (0..a).filter(|&j| j != i) {
+                if let Some((from, len)) = feature {
+                    obs.narrow(1, j, 1)
+                        .narrow(2, from, len)
+                        .copy_(&other.obs.narrow(1, j, 1).narrow(2, from, len));
+                }
+                if act {
+                    team_act.narrow(1, j, 1).copy_(&other.act.narrow(1, j, 1));
+                }
+            }
+            let d = learner.q_values(&obs, &team_act) - &q;
+            f64::try_from(d.narrow(1, i, 1).abs().max()).unwrap()
+        };
+        assert!(moved_by(Some((0, 2)), false) > 1e-4, "critic {i} ignores its teammates' velocities");
+        assert_eq!(
+            moved_by(Some((2, obs_dim - 2)), false),
+            0.0,
+            "critic {i} read a teammate's other features"
+        );
+        assert_eq!(moved_by(None, true), 0.0, "critic {i} read a teammate's action");
+    }
+}
+
+/// A global critic with `decoy_teammates` trains as the naive round does, alone and with the
+/// own term split off (one slice: the decoys come from within a slice).
+#[test]
+fn rounds_of_a_global_critic_with_decoy_teammates_equal_naive_rounds() {
+    let decoys = |residual, critic_action| MaddpgConfig {
+        decoy_teammates: true,
+        ..round_config(CriticKind::Global, residual, critic_action, TeammateActions::Replayed)
+    };
+    stacked_matches_naive_for(decoys(false, CriticAction::Whole), 1);
+    stacked_matches_naive_for(decoys(true, CriticAction::Deviation), 1);
+    let split = MaddpgConfig { own_term_critic: OwnTermCritic::Local, ..decoys(true, CriticAction::Whole) };
+    stacked_matches_naive_for(split, 1);
+}
+
+/// Such a critic's Q of a sample does not move with that sample's teammates, observations or
+/// actions, and does with its own agent's observation and with the sample before's teammates.
+#[test]
+fn a_global_critic_with_decoy_teammates_reads_another_samples_teammates() {
+    let scenario = paper_scenario();
+    let hp = MaddpgConfig { decoy_teammates: true, ..MaddpgConfig::default() };
+    let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    let a = scenario.bodyguards as i64;
+    let batch = random_batch(32, &scenario, 5);
+    let q = learner.q_values(&batch.obs, &batch.act);
+    let other = random_batch(32, &scenario, 6);
+    let (this, before) = (7, 6);
+    for i in 0..a {
+        let moved_by = |sample: i64, own: bool| {
+            let (obs, act) = (batch.obs.copy(), batch.act.copy());
+            for j in (0..a).filter(|&j| (j == i) == own) {
+                let swap = |t: &Tensor, from: &Tensor| t.get(sample).get(j).copy_(&from.get(sample).get(j));
+                swap(&obs, &other.obs);
+                swap(&act, &other.act);
+            }
+            let d = learner.q_values(&obs, &act) - &q;
+            f64::try_from(d.get(this).get(i).abs().max()).unwrap()
+        };
+        assert_eq!(moved_by(this, false), 0.0, "critic {i} read its own sample's teammates");
+        assert!(moved_by(before, false) > 1e-4, "critic {i} ignores the sample before's teammates");
+        assert!(moved_by(this, true) > 1e-4, "critic {i} ignores its own agent");
+    }
+}
+
 /// Such a critic's first layer has one action's columns, and its Q does not move with a
 /// teammate's action: `q_values` with every teammate's action replaced equal the originals,
 /// and with its own agent's replaced too they do not.
@@ -756,6 +883,13 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "differentiated",
         ),
         ("[maddpg]\nteammate_actions = \"unread\"\ncritic_architecture = \"deep-sets\"\n", "unread"),
+        ("[maddpg]\nteammate_velocities = true\n", "teammate_velocities is for a local"),
+        ("[maddpg]\ncritic = \"local\"\ndecoy_teammates = true\n", "decoy_teammates is for a global"),
+        ("[maddpg]\nteammate_actions = \"unread\"\ndecoy_teammates = true\n", "decoy_teammates"),
+        (
+            "[maddpg]\ncritic = \"local\"\nteammate_velocities = true\ncritic_architecture = \"deep-sets\"\n",
+            "teammate_velocities is for a local MLP critic",
+        ),
         ("[maddpg]\ntrain_threat_weight_initial = 6.0\n", "train_threat_schedule_rounds"),
         ("[maddpg]\ntrain_threat_schedule_rounds = 100\n", "train_threat_weight_initial"),
         (
@@ -845,6 +979,7 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
             };
             Tensor::cat(&[obs, Tensor::cat(&act, 1)], 1)
         }
+        CriticKind::Local if hp.teammate_velocities => local_input_with_velocities(i, obs, act),
         CriticKind::Local => local_input(i, obs, act),
     };
     let (threat, ring, speak) = reward_terms(batch, reward);
@@ -951,8 +1086,17 @@ fn shared_matches_naive_split(
     teammate_actions: TeammateActions,
     own_term_critic: OwnTermCritic,
 ) {
-    let scenario = paper_scenario();
-    let hp = MaddpgConfig {
+    shared_matches_naive_for(shared_round_config(critic, teammate_actions, own_term_critic), slices);
+}
+
+/// Shared parameters, with reward heads or the split, and the options the naive shared round
+/// follows.
+fn shared_round_config(
+    critic: CriticKind,
+    teammate_actions: TeammateActions,
+    own_term_critic: OwnTermCritic,
+) -> MaddpgConfig {
+    MaddpgConfig {
         critic,
         teammate_actions,
         share_parameters: true,
@@ -965,7 +1109,14 @@ fn shared_matches_naive_split(
         // different in the two computations. A larger ε keeps the comparison about the maths.
         adam_eps: 1e-3,
         ..MaddpgConfig::default()
-    };
+    }
+}
+
+/// `hp`'s shared rounds (`share_parameters`, with reward heads or the split) against the naive
+/// shared round.
+fn shared_matches_naive_for(hp: MaddpgConfig, slices: i64) {
+    let (critic, teammate_actions, own_term_critic) = (hp.critic, hp.teammate_actions, hp.own_term_critic);
+    let scenario = paper_scenario();
     let mut learner = Maddpg::new(&hp, &scenario, 12, Device::Cpu).unwrap();
     learner.slices = Some(slices);
     let mut naive = unstack(&learner, 0);
