@@ -180,19 +180,24 @@ pub struct MaddpgConfig {
     pub teammate_actions: TeammateActions,
     /// A local critic that also reads each teammate's velocity, taken from the team's
     /// observations (teammates in cyclic order from its own agent on): `Q_i(o_i, v_{−i}, a_i)`.
-    /// With every bystander nearest the VIP observed and no advice, the velocities are the one
-    /// thing a global critic reads in its teammates' observations that a bodyguard's own does
-    /// not carry (the rest is the same crowd and team from another origin), and a velocity
-    /// carries its bodyguard's last action, exploration included. Only with `critic =
-    /// "local"` (a global critic reads them already) and the MLP critic. (default: false)
+    /// With every bystander nearest the VIP observed and no advice, the velocities are what a
+    /// global critic reads in its teammates' observations that a bodyguard's own does not
+    /// carry, besides its own last utterance (the rest is the same crowd and team from another
+    /// origin), and a velocity carries its bodyguard's recent moves, exploration included.
+    /// Measured with six bodyguards at twice the noise (docs/results/notes.md, hypothesis 69):
+    /// DDPG with it trains DDPG's team (+0.000 ± 0.014 of residual threat over forty seeds),
+    /// and the global critic's edge over it stays whole. Only with `critic = "local"` (a
+    /// global critic reads them already) and the MLP critic. (default: false)
     pub teammate_velocities: bool,
     /// A control, not a lever: a global critic that reads every teammate's observation and
     /// action from another sample of its minibatch (the one before it, in its slice), its own
     /// agent's from its own. The same network, the same first layer and its initialisation,
     /// fed nothing about the teammates it is valuing: what a global critic's edge owes to its
     /// shape rather than to what it reads. The decoys are a real transition of another state,
-    /// so the target reads them at its next observation. Only with `critic = "global"`, the
-    /// MLP critic and the replayed teammates' actions. (default: false)
+    /// so the target reads them at its next observation. Measured with six bodyguards at twice
+    /// the noise (hypothesis 70): it loses the global critic's edge (+0.017 ± 0.014 of
+    /// residual threat against MADDPG, −0.007 ± 0.015 against DDPG, forty seeds). Only with
+    /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
@@ -419,9 +424,10 @@ impl MaddpgConfig {
         match self.critic {
             CriticKind::Local if self.teammate_velocities => TeamView::OwnAndTeammateVelocities,
             CriticKind::Local => TeamView::Own,
-            // One network serves every bodyguard: it must find its own agent in the same inputs.
-            // Every critic its own input, its agent's first: a column order of the joint one.
+            // Every critic its own input, its agent's first (a column order of the joint one),
+            // so that the teammates' blocks can be swapped for another sample's.
             CriticKind::Global if self.decoy_teammates => TeamView::RotatedDecoys,
+            // One network serves every bodyguard: it must find its own agent in the same inputs.
             CriticKind::Global if self.share_parameters => TeamView::Rotated,
             CriticKind::Global => TeamView::Joint,
         }
