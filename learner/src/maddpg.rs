@@ -185,8 +185,8 @@ pub struct MaddpgConfig {
     /// carry, besides its own last utterance (the rest is the same crowd and team from another
     /// origin), and a velocity carries its bodyguard's recent moves, exploration included.
     /// Measured with six bodyguards at twice the noise (docs/results/notes.md, hypothesis 69):
-    /// DDPG with it trains DDPG's team (+0.000 ± 0.014 of residual threat over forty seeds),
-    /// and the global critic's edge over it stays whole. Only with `critic = "local"` (a
+    /// DDPG with it trains a team no different from DDPG's (+0.000 ± 0.014 of residual threat
+    /// over forty seeds), and the global critic's edge over it stays whole. Only with `critic = "local"` (a
     /// global critic reads them already) and the MLP critic. (default: false)
     pub teammate_velocities: bool,
     /// A control, not a lever: a global critic that reads every teammate's observation and
@@ -195,7 +195,7 @@ pub struct MaddpgConfig {
     /// fed nothing about the teammates it is valuing: what a global critic's edge owes to its
     /// shape rather than to what it reads. The decoys are a real transition of another state,
     /// so the target reads them at its next observation. Measured with six bodyguards at twice
-    /// the noise (hypothesis 70): it loses the global critic's edge (+0.017 ± 0.014 of
+    /// the noise (hypothesis 70): it loses most of the global critic's edge (+0.017 ± 0.014 of
     /// residual threat against MADDPG, −0.007 ± 0.015 against DDPG, forty seeds). Only with
     /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
