@@ -173,22 +173,27 @@ fn naive_round(
         let grads = Tensor::run_backward(&[loss], &actor, false, false);
         let actor_state = &mut agent.adam[..agent.actor.len()];
         adam_step(&mut agent.actor, &grads, actor_state, agent.step, hp);
-        tch::no_grad(|| {
-            for (t, p) in agent
-                .target_actor
-                .iter_mut()
-                .zip(&agent.actor)
-                .chain(agent.target_critic.iter_mut().zip(&agent.critic))
-            {
-                *t = &*t * (1.0 - hp.tau) + p * hp.tau;
-            }
-            if let Some(own_term) = &mut agent.own_term {
-                for (t, p) in own_term.target.iter_mut().zip(&own_term.critic) {
-                    *t = &*t * (1.0 - hp.tau) + p * hp.tau;
-                }
-            }
-        });
+        polyak_step(agent, hp.tau);
     }
+}
+
+/// Every target network of `agent` one Polyak step toward its online one, `θ' ← (1 − τ)θ' + τθ`.
+fn polyak_step(agent: &mut Agent, tau: f64) {
+    tch::no_grad(|| {
+        for (t, p) in agent
+            .target_actor
+            .iter_mut()
+            .zip(&agent.actor)
+            .chain(agent.target_critic.iter_mut().zip(&agent.critic))
+        {
+            *t = &*t * (1.0 - tau) + p * tau;
+        }
+        if let Some(own_term) = &mut agent.own_term {
+            for (t, p) in own_term.target.iter_mut().zip(&own_term.critic) {
+                *t = &*t * (1.0 - tau) + p * tau;
+            }
+        }
+    });
 }
 
 fn stacked_matches_naive(critic: CriticKind, slices: i64) {
@@ -492,21 +497,7 @@ fn naive_shared_round(agent: &mut Agent, batch: &Batch, noise: &[f32], hp: &Madd
     }
     let grads = Tensor::run_backward(&[loss], &actor, false, false);
     adam_step(&mut agent.actor, &grads, actor_state, agent.step, hp);
-    tch::no_grad(|| {
-        for (t, p) in agent
-            .target_actor
-            .iter_mut()
-            .zip(&agent.actor)
-            .chain(agent.target_critic.iter_mut().zip(&agent.critic))
-        {
-            *t = &*t * (1.0 - hp.tau) + p * hp.tau;
-        }
-        if let Some(own_term) = &mut agent.own_term {
-            for (t, p) in own_term.target.iter_mut().zip(&own_term.critic) {
-                *t = &*t * (1.0 - hp.tau) + p * hp.tau;
-            }
-        }
-    });
+    polyak_step(agent, hp.tau);
 }
 
 fn shared_matches_naive(critic: CriticKind, slices: i64) {
