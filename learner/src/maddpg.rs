@@ -56,6 +56,23 @@ pub enum CriticKind {
     Local,
 }
 
+/// What a global critic reads of each teammate's observation. Two parts of a teammate's
+/// observation are not in its critic's own agent's: the teammate's velocity, and the agent's
+/// own last utterance as the teammate heard it. The rest (with every observer seeing the same
+/// bystanders, nearest the VIP) is the same VIP, crowd and team seen from the teammate's
+/// position, a function of the agent's own observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TeammateObservations {
+    /// All of it (MADDPG).
+    Whole,
+    /// All of it but the teammate's velocity, zeroed.
+    WithoutVelocities,
+    /// Only what the agent's own observation determines: the teammate's velocity and the
+    /// agent's own utterance in it, zeroed.
+    OwnDerivable,
+}
+
 /// How a critic reads its inputs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -199,6 +216,14 @@ pub struct MaddpgConfig {
     /// residual threat against MADDPG, −0.007 ± 0.015 against DDPG, forty seeds). Only with
     /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
+    /// A control, like `decoy_teammates`: what a global critic reads of each teammate's
+    /// observation (`TeammateObservations`): "whole" (MADDPG), "without-velocities", or
+    /// "own-derivable", which leaves the critic nothing its own agent's observation does not
+    /// determine, only another arrangement of it. The same network and initialisation, the
+    /// hidden columns zeroed. Only with `critic = "global"`, the MLP critic, and teammates'
+    /// actions "replayed" or "unread"; "own-derivable" also needs the teammates observed, no
+    /// advice and the bystanders nearest the VIP. (default: "whole")
+    pub teammate_observations: TeammateObservations,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
     /// Adam β1, β2. (default: [0.9, 0.999], TF's and PyTorch's)
@@ -378,6 +403,7 @@ impl Default for MaddpgConfig {
             teammate_actions: TeammateActions::Replayed,
             teammate_velocities: false,
             decoy_teammates: false,
+            teammate_observations: TeammateObservations::Whole,
             lr: 0.01,
             adam_betas: [0.9, 0.999],
             adam_eps: 1e-8,
@@ -427,6 +453,10 @@ impl MaddpgConfig {
             // Every critic its own input, its agent's first (a column order of the joint one),
             // so that the teammates' blocks can be swapped for another sample's.
             CriticKind::Global if self.decoy_teammates => TeamView::RotatedDecoys,
+            // Every critic its own input, so that each can have its own columns hidden.
+            CriticKind::Global if self.teammate_observations != TeammateObservations::Whole => {
+                TeamView::Rotated
+            }
             // One network serves every bodyguard: it must find its own agent in the same inputs.
             CriticKind::Global if self.share_parameters => TeamView::Rotated,
             CriticKind::Global => TeamView::Joint,
@@ -482,6 +512,13 @@ impl MaddpgConfig {
         ensure!(
             !(self.cloning_symmetries && scenario.observation.shield_advice),
             "maddpg.cloning_symmetries has not been measured with shield_advice: use one or the other"
+        );
+        let observation = &scenario.observation;
+        ensure!(
+            self.teammate_observations != TeammateObservations::OwnDerivable
+                || (observation.teammates && !observation.shield_advice && observation.nearest_to == NearestTo::Vip),
+            "maddpg.teammate_observations = \"own-derivable\" needs teammates = true, shield_advice = false and \
+             nearest_to = \"vip\": otherwise a teammate's observation holds more than its own agent's determines"
         );
         Ok(())
     }
@@ -542,6 +579,14 @@ impl MaddpgConfig {
                     && self.critic_architecture == CriticArchitecture::Mlp
                     && self.teammate_actions == TeammateActions::Replayed),
             "maddpg.decoy_teammates is for a global MLP critic with the replayed teammates' actions"
+        );
+        ensure!(
+            self.teammate_observations == TeammateObservations::Whole
+                || (self.critic == CriticKind::Global
+                    && self.critic_architecture == CriticArchitecture::Mlp
+                    && matches!(self.teammate_actions, TeammateActions::Replayed | TeammateActions::Unread)
+                    && !self.decoy_teammates),
+            "maddpg.teammate_observations is for a global MLP critic with the teammates' actions replayed or unread, and no decoys"
         );
         ensure!(
             self.own_term_critic == OwnTermCritic::Same
@@ -665,6 +710,9 @@ pub struct Maddpg {
     goal_frame: Option<TurnedFrame>,
     /// With `critic_architecture = "deep-sets"`: what its critics read.
     crowd: Option<CrowdView>,
+    /// With `teammate_observations` other than "whole": 1 where each critic reads a column of
+    /// its rotated team observation, 0 where it is hidden, `[A, A·obs_dim, 1]`.
+    teammate_mask: Option<Tensor>,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
@@ -737,6 +785,7 @@ impl Maddpg {
             advice_at,
             goal_frame: hp.goal_frame.then(|| TurnedFrame::new(scenario, device)),
             crowd,
+            teammate_mask: teammate_mask(hp.teammate_observations, scenario, device),
             device,
             actors,
             critics,
@@ -930,6 +979,7 @@ impl Maddpg {
             None => (reward, None),
         };
         let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
+        let hidden = self.teammate_mask.as_ref();
         let discount = st.per_agent(&discount.view([b, 1, 1]).expand([b, a, 1], false));
 
         // Critic target, no gradient: y_i = r_i + γ(1 − done)·Q'_i(o', a'_1..a'_N), with the
@@ -942,7 +992,10 @@ impl Maddpg {
         let next_soft = self.gumbel_softmax(&next_logits, &st.columns(&noise.get(0)));
         let next_act = self.critic_reads(next_soft, &next_obs, next_center.as_ref());
         let next_inputs = || {
-            vec![view.input(&st, Some(&last.next_obs), &next_obs), action_view.input(&st, None, &next_act)]
+            vec![
+                view.observations(&st, hidden, Some(&last.next_obs), &next_obs),
+                action_view.input(&st, None, &next_act),
+            ]
         };
         let mut next_q = match &self.crowd {
             Some(crowd) => crowd.q(&self.critics.target_views, &last.next_obs, &next_act),
@@ -968,8 +1021,12 @@ impl Maddpg {
             Some(w) => st.per_agent(&w.view([b, 1, 1]).expand([b, a, 1], false)) * scale,
             None => Tensor::from(scale).to_device(self.device),
         };
-        let critic_inputs =
-            || vec![view.input(&st, Some(&batch.obs), &obs), action_view.input(&st, Some(&team_act), &act)];
+        let critic_inputs = || {
+            vec![
+                view.observations(&st, hidden, Some(&batch.obs), &obs),
+                action_view.input(&st, Some(&team_act), &act),
+            ]
+        };
         let (q, grads) = match &self.crowd {
             Some(crowd) => crowd.fit(&self.critics.views, (&batch.obs, &team_act), &y),
             None => {
@@ -1196,7 +1253,7 @@ impl Maddpg {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
         let view = self.hp.team_view();
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
-        let obs_input = view.input(st, Some(team.0), obs);
+        let obs_input = view.observations(st, self.teammate_mask.as_ref(), Some(team.0), obs);
         match self.hp.action_view() {
             // Q_i's first layer on (…, a_i, …) is its first layer on the given joint action
             // plus W_i·(a_i − a_i^given), W_i being the columns that read agent i's action
@@ -1267,8 +1324,10 @@ impl Maddpg {
     ) -> Tensor {
         let total = |q: Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
         let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
-        let inputs =
-            vec![view.input(st, Some(team.0), obs), action_view.input(st, Some(team.1), demonstrated)];
+        let inputs = vec![
+            view.observations(st, self.teammate_mask.as_ref(), Some(team.0), obs),
+            action_view.input(st, Some(team.1), demonstrated),
+        ];
         let q_demonstrated = total(forward(&self.critics.views, inputs, st).out);
         let (params, inputs, _) = self.critic_with_own_action(st, team, obs, demonstrated, own);
         let q_own = total(forward(&params, inputs, st).out);
@@ -1355,7 +1414,7 @@ impl Maddpg {
                 Some(crowd) => crowd.q(&self.critics.views, &obs, &act_stacked),
                 None => {
                     let inputs = vec![
-                        view.input(&st, Some(&obs), &obs_stacked),
+                        view.observations(&st, self.teammate_mask.as_ref(), Some(&obs), &obs_stacked),
                         action_view.input(&st, Some(&act), &act_stacked),
                     ];
                     forward(&self.critics.views, inputs, &st).out
@@ -1629,6 +1688,52 @@ impl TeamView {
             }
         }
     }
+
+    /// `input` for the team's observations, the columns `hidden` (`teammate_mask`, rotated
+    /// views only) holds 0 on zeroed.
+    fn observations(
+        self,
+        st: &Stacking,
+        hidden: Option<&Tensor>,
+        sample_major: Option<&Tensor>,
+        stacked: &Tensor,
+    ) -> Input {
+        match (hidden, self.input(st, sample_major, stacked)) {
+            (Some(mask), Input::Own(rotated)) if self == TeamView::Rotated => {
+                Input::Own(rotated * st.repeat(mask))
+            }
+            (None, input) => input,
+            (Some(_), _) => unreachable!("teammate_observations is validated for rotated views only"),
+        }
+    }
+}
+
+/// `[A, A·obs_dim, 1]`: for critic i, 1 on every column of its rotated team observation it
+/// reads (`TeamView::Rotated`: block k is agent (i + k) mod A's), 0 on the ones
+/// `teammate_observations` hides. `None` for "whole".
+fn teammate_mask(which: TeammateObservations, scenario: &Scenario, device: Device) -> Option<Tensor> {
+    if which == TeammateObservations::Whole {
+        return None;
+    }
+    let (a, f, dim_c) = (scenario.bodyguards, scenario.obs_dim(), scenario.bodyguard.dim_c);
+    // A teammate's observation holds the others' utterances in index order, after the paper's
+    // other features.
+    let utterances_at = scenario.paper_obs_dim() - dim_c * (a - 1);
+    let mut mask = vec![1.0f32; a * a * f];
+    for i in 0..a {
+        for k in 1..a {
+            let block = (i * a + k) * f;
+            let velocity = block + actor::world::observe::OWN_VELOCITY;
+            mask[velocity..velocity + 2].fill(0.0);
+            if which == TeammateObservations::OwnDerivable {
+                let j = (i + k) % a;
+                let among_others = if i < j { i } else { i - 1 };
+                let utterance = block + utterances_at + dim_c * among_others;
+                mask[utterance..utterance + dim_c].fill(0.0);
+            }
+        }
+    }
+    Some(Tensor::from_slice(&mask).view([a as i64, (a * f) as i64, 1]).to_device(device))
 }
 
 /// From a global critic's action weights `[A, h, A·u]`, the columns by which critic i reads

@@ -168,7 +168,7 @@ impl Stacking {
     }
 
     /// A parameter `[A, r, c]` for every slice, `[S·A, r, c]`.
-    fn repeat(&self, p: &Tensor) -> Tensor {
+    pub(crate) fn repeat(&self, p: &Tensor) -> Tensor {
         if self.slices == 1 {
             p.shallow_clone()
         } else {

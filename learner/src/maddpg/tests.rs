@@ -283,6 +283,13 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "[maddpg]\ncritic = \"local\"\nteammate_velocities = true\ncritic_architecture = \"deep-sets\"\n",
             "teammate_velocities is for a local MLP critic",
         ),
+        ("[maddpg]\ncritic = \"local\"\nteammate_observations = \"own-derivable\"\n", "teammate_observations is for"),
+        (
+            "[maddpg]\nteammate_observations = \"without-velocities\"\nteammate_actions = \"differentiated\"\n",
+            "teammate_observations is for",
+        ),
+        ("[maddpg]\nteammate_observations = \"own-derivable\"\ndecoy_teammates = true\n", "no decoys"),
+        ("[maddpg]\nteammate_observations = \"all\"\n", "all"),
         ("[maddpg]\ntrain_threat_weight_initial = 6.0\n", "train_threat_schedule_rounds"),
         ("[maddpg]\ntrain_threat_schedule_rounds = 100\n", "train_threat_weight_initial"),
         (

@@ -1,5 +1,5 @@
 //! What each critic reads of the teammates (`teammate_actions`, `teammate_velocities`,
-//! `decoy_teammates`), and the teammates' slopes a global critic passes to every actor.
+//! `decoy_teammates`, `teammate_observations`), and the teammates' slopes a global critic passes to every actor.
 
 use super::*;
 
@@ -68,6 +68,142 @@ fn a_global_critic_with_decoy_teammates_reads_another_samples_teammates() {
         assert!(moved_by(before, false) > 1e-4, "critic {i} ignores the sample before's teammates");
         assert!(moved_by(this, true) > 1e-4, "critic {i} ignores its own agent");
     }
+}
+
+/// Critic i's Q moves with the columns of a teammate's observation that
+/// `teammate_observations` leaves it, and not with the ones it hides: the teammate's velocity
+/// (both options) and agent i's own utterance as the teammate heard it ("own-derivable").
+#[test]
+fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() {
+    let scenario = paper_scenario();
+    let (a, dim_c) = (scenario.bodyguards as i64, scenario.bodyguard.dim_c as i64);
+    let utterances_at = (scenario.paper_obs_dim() as i64) - dim_c * (a - 1);
+    let batch = random_batch(32, &scenario, 5);
+    let other = random_batch(32, &scenario, 6);
+    for which in [TeammateObservations::WithoutVelocities, TeammateObservations::OwnDerivable] {
+        let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
+        let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+        let q = learner.q_values(&batch.obs, &batch.act);
+        for i in 0..a {
+            // Critic i's Q after agent j's observation columns `from..from + len` are another batch's.
+            let moved_by = |j: i64, from: i64, len: i64| {
+                let obs = batch.obs.copy();
+                obs.narrow(1, j, 1)
+                    .narrow(2, from, len)
+                    .copy_(&other.obs.narrow(1, j, 1).narrow(2, from, len));
+                let d = learner.q_values(&obs, &batch.act) - &q;
+                f64::try_from(d.narrow(1, i, 1).abs().max()).unwrap()
+            };
+            assert!(moved_by(i, 0, 2) > 1e-4, "{which:?}: critic {i} ignores its own agent's velocity");
+            for j in (0..a).filter(|&j| j != i) {
+                assert_eq!(moved_by(j, 0, 2), 0.0, "{which:?}: critic {i} read teammate {j}'s velocity");
+                assert!(moved_by(j, 2, 2) > 1e-4, "{which:?}: critic {i} ignores teammate {j}'s position");
+                // Teammate j hears the others in index order, so agent i is the i-th or (i−1)-th.
+                let heard = if i < j { i } else { i - 1 };
+                let own_utterance = moved_by(j, utterances_at + dim_c * heard, dim_c);
+                match which {
+                    TeammateObservations::OwnDerivable => {
+                        assert_eq!(own_utterance, 0.0, "critic {i} read its own utterance off teammate {j}")
+                    }
+                    _ => {
+                        assert!(own_utterance > 1e-4, "critic {i} ignores its own utterance off teammate {j}")
+                    }
+                }
+                let third = dim_c * (1 - heard);
+                assert!(
+                    moved_by(j, utterances_at + third, dim_c) > 1e-4,
+                    "{which:?}: critic {i} ignores the third bodyguard's utterance off teammate {j}"
+                );
+            }
+        }
+    }
+}
+
+/// "own-derivable" is refused where a teammate's observation holds more than its velocity and
+/// the agent's utterance beyond what the agent's own determines: its own advice, bystanders
+/// nearest itself, or teammates the agent does not see.
+#[test]
+fn own_derivable_is_refused_where_a_teammate_observes_more() {
+    let hp =
+        MaddpgConfig { teammate_observations: TeammateObservations::OwnDerivable, ..MaddpgConfig::default() };
+    assert!(hp.validate_for(&paper_scenario()).is_ok());
+    for change in [
+        (|s: &mut Scenario| s.observation.shield_advice = true) as fn(&mut Scenario),
+        |s| s.observation.nearest_to = NearestTo::Bodyguard,
+        |s| s.observation.teammates = false,
+    ] {
+        let mut scenario = paper_scenario();
+        change(&mut scenario);
+        let err = hp.validate_for(&scenario).unwrap_err().to_string();
+        assert!(err.contains("own-derivable") && !err.contains('\n'), "{err}");
+        let hp =
+            MaddpgConfig { teammate_observations: TeammateObservations::WithoutVelocities, ..hp.clone() };
+        assert!(hp.validate_for(&scenario).is_ok(), "without-velocities refused: {err}");
+    }
+}
+
+/// The premise of "own-derivable": on a real rollout, every column of a teammate's
+/// observation that the option leaves critic i is a function of agent i's own observation
+/// (rebuilt here from it), so the option hides exactly what only the teammate's holds.
+#[test]
+fn what_own_derivable_leaves_of_a_teammates_observation_follows_from_the_agents_own() {
+    use actor::rollout::Rollout;
+    use actor::vec_env::VecEnv;
+    let scenario = std::sync::Arc::new(paper_scenario());
+    let config = Config { scenario: (*scenario).clone(), ..Config::default() };
+    let (a, f, dim_c, k) = (
+        scenario.bodyguards,
+        scenario.obs_dim(),
+        scenario.bodyguard.dim_c,
+        scenario.observation.nearest_bystanders,
+    );
+    let mask = teammate_mask(TeammateObservations::OwnDerivable, &scenario, Device::Cpu).unwrap();
+    let mask = Vec::<f32>::try_from(mask.flatten(0, -1)).unwrap();
+    let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 4, 3, true));
+    let mut random = PolicySpec::Random.build(&config, 9).unwrap();
+    let others = |of: usize| (0..a).filter(move |&m| m != of);
+    let at_among = |who: usize, of: usize| others(of).position(|m| m == who).unwrap();
+    let (crowd_at, utterances_at) = (8 + 2 * (a - 1), scenario.paper_obs_dim() - dim_c * (a - 1));
+    let mut checked = 0;
+    for _ in 0..30 {
+        rollout.step(random.as_mut());
+        for team in rollout.envs().observations().chunks(a * f) {
+            for (i, j) in (0..a).flat_map(|i| others(i).map(move |j| (i, j))) {
+                let (own, theirs) = (&team[i * f..(i + 1) * f], &team[j * f..(j + 1) * f]);
+                let pair = |at: usize| [own[at], own[at + 1]];
+                let j_from_i = pair(8 + 2 * at_among(j, i));
+                let minus_j = |v: [f32; 2]| [v[0] - j_from_i[0], v[1] - j_from_i[1]];
+                let mut rebuilt = vec![0f32; f];
+                rebuilt[2..4].copy_from_slice(&[own[2] + j_from_i[0], own[3] + j_from_i[1]]);
+                rebuilt[4..8].copy_from_slice(&own[4..8]);
+                for m in others(j) {
+                    let from_i = if m == i { [0.0, 0.0] } else { pair(8 + 2 * at_among(m, i)) };
+                    let at = 8 + 2 * at_among(m, j);
+                    rebuilt[at..at + 2].copy_from_slice(&minus_j(from_i));
+                    if m != i {
+                        let (to, from) =
+                            (utterances_at + dim_c * at_among(m, j), utterances_at + dim_c * at_among(m, i));
+                        rebuilt[to..to + dim_c].copy_from_slice(&own[from..from + dim_c]);
+                    }
+                }
+                for b in 0..k {
+                    let at = crowd_at + 4 * b;
+                    rebuilt[at..at + 2].copy_from_slice(&minus_j(pair(at)));
+                    rebuilt[at + 2..at + 4].copy_from_slice(&own[at + 2..at + 4]);
+                }
+                let kept = &mask[(i * a + (j + a - i) % a) * f..][..f];
+                for c in 0..f {
+                    let (got, want) = (kept[c] * theirs[c], kept[c] * rebuilt[c]);
+                    assert!(
+                        (got - want).abs() < 1e-5,
+                        "critic {i}, teammate {j}, column {c}: {got} vs {want}"
+                    );
+                }
+                checked += 1;
+            }
+        }
+    }
+    assert_eq!(checked, 30 * 4 * a * (a - 1));
 }
 
 /// Such a critic's first layer has one action's columns, and its Q does not move with a
