@@ -58,9 +58,9 @@ pub enum CriticKind {
 
 /// What a global critic reads of each teammate's observation. Two parts of a teammate's
 /// observation are not in its critic's own agent's: the teammate's velocity, and the agent's
-/// own last utterance as the teammate heard it. The rest (with every observer seeing the same
-/// bystanders, nearest the VIP) is the same VIP, crowd and team seen from the teammate's
-/// position, a function of the agent's own observation.
+/// own last utterance as the teammate heard it. The rest (with the teammates observed, no
+/// advice, and every observer seeing the same bystanders, nearest the VIP) is the same VIP,
+/// crowd and team seen from the teammate's position, a function of the agent's own observation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TeammateObservations {
@@ -208,8 +208,9 @@ pub struct MaddpgConfig {
     pub teammate_velocities: bool,
     /// A control, not a lever: a global critic that reads every teammate's observation and
     /// action from another sample of its minibatch (the one before it, in its slice), its own
-    /// agent's from its own. The same network, the same first layer and its initialisation,
-    /// fed nothing about the teammates it is valuing: what a global critic's edge owes to its
+    /// agent's from its own. The same network, its first layer initialised alike (in
+    /// distribution: the rotated view puts critic i's teammates' columns in another order than
+    /// MADDPG's joint one), fed nothing about the teammates it is valuing: what a global critic's edge owes to its
     /// shape rather than to what it reads. The decoys are a real transition of another state,
     /// so the target reads them at its next observation. Measured with six bodyguards at twice
     /// the noise (hypothesis 70): it loses most of the global critic's edge (+0.017 ± 0.014 of
@@ -218,9 +219,10 @@ pub struct MaddpgConfig {
     pub decoy_teammates: bool,
     /// A control, like `decoy_teammates`: what a global critic reads of each teammate's
     /// observation (`TeammateObservations`): "whole" (MADDPG), "without-velocities", or
-    /// "own-derivable", which leaves the critic nothing its own agent's observation does not
-    /// determine, only another arrangement of it. The same network and initialisation, the
-    /// hidden columns zeroed. Only with `critic = "global"`, the MLP critic, and teammates'
+    /// "own-derivable", which leaves nothing in the teammates' observations that its own
+    /// agent's observation does not determine, only another arrangement of it (the
+    /// teammates' actions are read as `teammate_actions` says). The same network, initialised
+    /// alike in distribution (as `decoy_teammates`'), the hidden columns zeroed. Only with `critic = "global"`, the MLP critic, and teammates'
     /// actions "replayed" or "unread"; "own-derivable" also needs the teammates observed, no
     /// advice and the bystanders nearest the VIP. (default: "whole")
     pub teammate_observations: TeammateObservations,
@@ -1284,7 +1286,8 @@ impl Maddpg {
     fn team_action_gradient(&self, st: &Stacking, obs: &Tensor, own: &Tensor, b: i64) -> (Tensor, Tensor) {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
         let view = self.hp.team_view();
-        let inputs = vec![view.input(st, None, obs), view.input(st, None, own)];
+        let inputs =
+            vec![view.observations(st, self.teammate_mask.as_ref(), None, obs), view.input(st, None, own)];
         let pass = forward(&self.critics.views, inputs, st);
         let d_q = pass.out.full_like(-1.0 / b as f64);
         // Every critic's slope in its whole action input, `[S·A, A·u, B/S]`: entry s·A + i

@@ -70,50 +70,81 @@ fn a_global_critic_with_decoy_teammates_reads_another_samples_teammates() {
     }
 }
 
-/// Critic i's Q moves with the columns of a teammate's observation that
-/// `teammate_observations` leaves it, and not with the ones it hides: the teammate's velocity
-/// (both options) and agent i's own utterance as the teammate heard it ("own-derivable").
+/// Which columns of agent j's observation critic i is meant not to read: the teammate's
+/// velocity, and with "own-derivable" agent i's utterance as j heard it (j lists the others'
+/// utterances in index order, skipping itself).
+fn hidden_from(which: TeammateObservations, scenario: &Scenario, i: usize, j: usize) -> Vec<usize> {
+    if i == j || which == TeammateObservations::Whole {
+        return vec![];
+    }
+    let (a, dim_c) = (scenario.bodyguards, scenario.bodyguard.dim_c);
+    let mut hidden = vec![actor::world::observe::OWN_VELOCITY, actor::world::observe::OWN_VELOCITY + 1];
+    if which == TeammateObservations::OwnDerivable {
+        let heard = (0..a).filter(|&m| m != j).position(|m| m == i).unwrap();
+        let at = scenario.paper_obs_dim() - dim_c * (a - 1) + dim_c * heard;
+        hidden.extend(at..at + dim_c);
+    }
+    hidden
+}
+
+/// Critic i's Q moves with every column of every agent's observation that
+/// `teammate_observations` leaves it, and with none of the ones it hides.
 #[test]
 fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() {
     let scenario = paper_scenario();
-    let (a, dim_c) = (scenario.bodyguards as i64, scenario.bodyguard.dim_c as i64);
-    let utterances_at = (scenario.paper_obs_dim() as i64) - dim_c * (a - 1);
+    let (a, f) = (scenario.bodyguards, scenario.obs_dim());
     let batch = random_batch(32, &scenario, 5);
     let other = random_batch(32, &scenario, 6);
     for which in [TeammateObservations::WithoutVelocities, TeammateObservations::OwnDerivable] {
         let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
         let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
         let q = learner.q_values(&batch.obs, &batch.act);
-        for i in 0..a {
-            // Critic i's Q after agent j's observation columns `from..from + len` are another batch's.
-            let moved_by = |j: i64, from: i64, len: i64| {
+        for j in 0..a {
+            for c in 0..f {
                 let obs = batch.obs.copy();
-                obs.narrow(1, j, 1)
-                    .narrow(2, from, len)
-                    .copy_(&other.obs.narrow(1, j, 1).narrow(2, from, len));
-                let d = learner.q_values(&obs, &batch.act) - &q;
-                f64::try_from(d.narrow(1, i, 1).abs().max()).unwrap()
-            };
-            assert!(moved_by(i, 0, 2) > 1e-4, "{which:?}: critic {i} ignores its own agent's velocity");
-            for j in (0..a).filter(|&j| j != i) {
-                assert_eq!(moved_by(j, 0, 2), 0.0, "{which:?}: critic {i} read teammate {j}'s velocity");
-                assert!(moved_by(j, 2, 2) > 1e-4, "{which:?}: critic {i} ignores teammate {j}'s position");
-                // Teammate j hears the others in index order, so agent i is the i-th or (i−1)-th.
-                let heard = if i < j { i } else { i - 1 };
-                let own_utterance = moved_by(j, utterances_at + dim_c * heard, dim_c);
-                match which {
-                    TeammateObservations::OwnDerivable => {
-                        assert_eq!(own_utterance, 0.0, "critic {i} read its own utterance off teammate {j}")
-                    }
-                    _ => {
-                        assert!(own_utterance > 1e-4, "critic {i} ignores its own utterance off teammate {j}")
+                let column = |t: &Tensor| t.narrow(1, j as i64, 1).narrow(2, c as i64, 1);
+                column(&obs).copy_(&column(&other.obs));
+                let moved = learner.q_values(&obs, &batch.act) - &q;
+                for i in 0..a {
+                    let moved = f64::try_from(moved.narrow(1, i as i64, 1).abs().max()).unwrap();
+                    if hidden_from(which, &scenario, i, j).contains(&c) {
+                        assert_eq!(moved, 0.0, "{which:?}: critic {i} read column {c} of agent {j}");
+                    } else {
+                        assert!(moved > 1e-6, "{which:?}: critic {i} ignores column {c} of agent {j}");
                     }
                 }
-                let third = dim_c * (1 - heard);
-                assert!(
-                    moved_by(j, utterances_at + third, dim_c) > 1e-4,
-                    "{which:?}: critic {i} ignores the third bodyguard's utterance off teammate {j}"
-                );
+            }
+        }
+    }
+}
+
+/// In training too, sliced: after rounds of "own-derivable", each critic's first-layer weights
+/// on the columns it does not read are where they started (their gradient is zero), and every
+/// other column's have moved.
+#[test]
+fn a_global_critic_trains_only_on_what_the_option_leaves() {
+    let scenario = paper_scenario();
+    let (a, f) = (scenario.bodyguards, scenario.obs_dim());
+    let which = TeammateObservations::OwnDerivable;
+    let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
+    let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    learner.slices = Some(2);
+    // `[A, hidden, A·f]`, critic i's columns in its rotated order: block k is agent (i + k) mod A.
+    let before = learner.critics.views[0].copy();
+    for seed in 0..3 {
+        learner.update(&random_batch(64, &scenario, 20 + seed), None);
+    }
+    let change = (&learner.critics.views[0] - &before).abs().amax(&[1i64][..], false);
+    for i in 0..a {
+        for k in 0..a {
+            let j = (i + k) % a;
+            for c in 0..f {
+                let moved = f64::try_from(change.get(i as i64).get((k * f + c) as i64)).unwrap();
+                if hidden_from(which, &scenario, i, j).contains(&c) {
+                    assert_eq!(moved, 0.0, "critic {i} trained on column {c} of agent {j}");
+                } else {
+                    assert!(moved > 0.0, "critic {i} did not train on column {c} of agent {j}");
+                }
             }
         }
     }
