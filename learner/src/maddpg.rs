@@ -71,6 +71,9 @@ pub enum TeammateObservations {
     /// Only what the agent's own observation determines: the teammate's velocity and the
     /// agent's own utterance in it, zeroed.
     OwnDerivable,
+    /// None of it: in its place the agent's own observation again, so the critic reads its
+    /// own observation once per bodyguard, nothing rearranged.
+    OwnCopies,
 }
 
 /// How a critic reads its inputs.
@@ -218,13 +221,16 @@ pub struct MaddpgConfig {
     /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
     /// A control, like `decoy_teammates`: what a global critic reads of each teammate's
-    /// observation (`TeammateObservations`): "whole" (MADDPG), "without-velocities", or
+    /// observation (`TeammateObservations`): "whole" (MADDPG), "without-velocities",
     /// "own-derivable", which leaves nothing in the teammates' observations that its own
-    /// agent's observation does not determine, only another arrangement of it (the
-    /// teammates' actions are read as `teammate_actions` says). The same network, initialised
-    /// alike in distribution (as `decoy_teammates`'), the hidden columns zeroed. Only with `critic = "global"`, the MLP critic, and teammates'
-    /// actions "replayed" or "unread"; "own-derivable" also needs the teammates observed, no
-    /// advice and the bystanders nearest the VIP. (default: "whole")
+    /// agent's observation does not determine, only another arrangement of it, or
+    /// "own-copies", its own agent's observation in every teammate's place: the same
+    /// information, not rearranged, read by a first layer whose A blocks of weights all act on
+    /// it. The teammates' actions are read as `teammate_actions` says. The same network,
+    /// initialised alike in distribution (as `decoy_teammates`'). Only with
+    /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
+    /// "own-derivable" also needs the teammates observed, no advice and the bystanders nearest
+    /// the VIP. (default: "whole")
     pub teammate_observations: TeammateObservations,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
@@ -712,9 +718,8 @@ pub struct Maddpg {
     goal_frame: Option<TurnedFrame>,
     /// With `critic_architecture = "deep-sets"`: what its critics read.
     crowd: Option<CrowdView>,
-    /// With `teammate_observations` other than "whole": 1 where each critic reads a column of
-    /// its rotated team observation, 0 where it is hidden, `[A, A·obs_dim, 1]`.
-    teammate_mask: Option<Tensor>,
+    /// What `teammate_observations` does to a global critic's teammates' observations.
+    teammate_blocks: TeammateBlocks,
     pub(crate) device: Device,
     pub(crate) actors: Nets,
     pub(crate) critics: Nets,
@@ -787,7 +792,7 @@ impl Maddpg {
             advice_at,
             goal_frame: hp.goal_frame.then(|| TurnedFrame::new(scenario, device)),
             crowd,
-            teammate_mask: teammate_mask(hp.teammate_observations, scenario, device),
+            teammate_blocks: TeammateBlocks::new(hp.teammate_observations, scenario, device),
             device,
             actors,
             critics,
@@ -981,7 +986,7 @@ impl Maddpg {
             None => (reward, None),
         };
         let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
-        let hidden = self.teammate_mask.as_ref();
+        let blocks = &self.teammate_blocks;
         let discount = st.per_agent(&discount.view([b, 1, 1]).expand([b, a, 1], false));
 
         // Critic target, no gradient: y_i = r_i + γ(1 − done)·Q'_i(o', a'_1..a'_N), with the
@@ -995,7 +1000,7 @@ impl Maddpg {
         let next_act = self.critic_reads(next_soft, &next_obs, next_center.as_ref());
         let next_inputs = || {
             vec![
-                view.observations(&st, hidden, Some(&last.next_obs), &next_obs),
+                view.observations(&st, blocks, Some(&last.next_obs), &next_obs),
                 action_view.input(&st, None, &next_act),
             ]
         };
@@ -1025,7 +1030,7 @@ impl Maddpg {
         };
         let critic_inputs = || {
             vec![
-                view.observations(&st, hidden, Some(&batch.obs), &obs),
+                view.observations(&st, blocks, Some(&batch.obs), &obs),
                 action_view.input(&st, Some(&team_act), &act),
             ]
         };
@@ -1255,7 +1260,7 @@ impl Maddpg {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
         let view = self.hp.team_view();
         let mut critic_params: Vec<Tensor> = self.critics.views.iter().map(Tensor::shallow_clone).collect();
-        let obs_input = view.observations(st, self.teammate_mask.as_ref(), Some(team.0), obs);
+        let obs_input = view.observations(st, &self.teammate_blocks, Some(team.0), obs);
         match self.hp.action_view() {
             // Q_i's first layer on (…, a_i, …) is its first layer on the given joint action
             // plus W_i·(a_i − a_i^given), W_i being the columns that read agent i's action
@@ -1286,8 +1291,7 @@ impl Maddpg {
     fn team_action_gradient(&self, st: &Stacking, obs: &Tensor, own: &Tensor, b: i64) -> (Tensor, Tensor) {
         let (a, u) = (self.agents as i64, self.act_dim as i64);
         let view = self.hp.team_view();
-        let inputs =
-            vec![view.observations(st, self.teammate_mask.as_ref(), None, obs), view.input(st, None, own)];
+        let inputs = vec![view.observations(st, &self.teammate_blocks, None, obs), view.input(st, None, own)];
         let pass = forward(&self.critics.views, inputs, st);
         let d_q = pass.out.full_like(-1.0 / b as f64);
         // Every critic's slope in its whole action input, `[S·A, A·u, B/S]`: entry s·A + i
@@ -1328,7 +1332,7 @@ impl Maddpg {
         let total = |q: Tensor| q.sum_dim_intlist(&[1i64][..], true, Kind::Float);
         let (view, action_view) = (self.hp.team_view(), self.hp.action_view());
         let inputs = vec![
-            view.observations(st, self.teammate_mask.as_ref(), Some(team.0), obs),
+            view.observations(st, &self.teammate_blocks, Some(team.0), obs),
             action_view.input(st, Some(team.1), demonstrated),
         ];
         let q_demonstrated = total(forward(&self.critics.views, inputs, st).out);
@@ -1417,7 +1421,7 @@ impl Maddpg {
                 Some(crowd) => crowd.q(&self.critics.views, &obs, &act_stacked),
                 None => {
                     let inputs = vec![
-                        view.observations(&st, self.teammate_mask.as_ref(), Some(&obs), &obs_stacked),
+                        view.observations(&st, &self.teammate_blocks, Some(&obs), &obs_stacked),
                         action_view.input(&st, Some(&act), &act_stacked),
                     ];
                     forward(&self.critics.views, inputs, &st).out
@@ -1692,51 +1696,67 @@ impl TeamView {
         }
     }
 
-    /// `input` for the team's observations, the columns `hidden` (`teammate_mask`, rotated
-    /// views only) holds 0 on zeroed.
+    /// `input` for the team's observations, with `blocks` done to the teammates' (rotated views
+    /// only).
     fn observations(
         self,
         st: &Stacking,
-        hidden: Option<&Tensor>,
+        blocks: &TeammateBlocks,
         sample_major: Option<&Tensor>,
         stacked: &Tensor,
     ) -> Input {
-        match (hidden, self.input(st, sample_major, stacked)) {
-            (Some(mask), Input::Own(rotated)) if self == TeamView::Rotated => {
-                Input::Own(rotated * st.repeat(mask))
+        match (blocks, self) {
+            (TeammateBlocks::Whole, _) => self.input(st, sample_major, stacked),
+            (TeammateBlocks::Masked(mask), TeamView::Rotated) => {
+                Input::Own(st.rotate(stacked) * st.repeat(mask))
             }
-            (None, input) => input,
-            (Some(_), _) => unreachable!("teammate_observations is validated for rotated views only"),
+            (TeammateBlocks::OwnCopies, TeamView::Rotated) => Input::Own(stacked.repeat([1, st.agents(), 1])),
+            _ => unreachable!("teammate_observations is validated for rotated views only"),
         }
     }
 }
 
-/// `[A, A·obs_dim, 1]`: for critic i, 1 on every column of its rotated team observation it
-/// reads (`TeamView::Rotated`: block k is agent (i + k) mod A's), 0 on the ones
-/// `teammate_observations` hides. `None` for "whole".
-fn teammate_mask(which: TeammateObservations, scenario: &Scenario, device: Device) -> Option<Tensor> {
-    if which == TeammateObservations::Whole {
-        return None;
-    }
-    let (a, f, dim_c) = (scenario.bodyguards, scenario.obs_dim(), scenario.bodyguard.dim_c);
-    // A teammate's observation holds the others' utterances in index order, after the paper's
-    // other features.
-    let utterances_at = scenario.paper_obs_dim() - dim_c * (a - 1);
-    let mut mask = vec![1.0f32; a * a * f];
-    for i in 0..a {
-        for k in 1..a {
-            let block = (i * a + k) * f;
-            let velocity = block + actor::world::observe::OWN_VELOCITY;
-            mask[velocity..velocity + 2].fill(0.0);
-            if which == TeammateObservations::OwnDerivable {
-                let j = (i + k) % a;
-                let among_others = if i < j { i } else { i - 1 };
-                let utterance = block + utterances_at + dim_c * among_others;
-                mask[utterance..utterance + dim_c].fill(0.0);
+/// What `teammate_observations` does to a global critic's rotated team observation.
+enum TeammateBlocks {
+    /// Nothing ("whole").
+    Whole,
+    /// Multiplies it by a mask `[A, A·obs_dim, 1]`: for critic i, 1 on every column it reads
+    /// (block k is agent (i + k) mod A's), 0 on the ones hidden.
+    Masked(Tensor),
+    /// Puts the critic's own agent's observation in every block.
+    OwnCopies,
+}
+
+impl TeammateBlocks {
+    fn new(which: TeammateObservations, scenario: &Scenario, device: Device) -> TeammateBlocks {
+        let (a, f, dim_c) = (scenario.bodyguards, scenario.obs_dim(), scenario.bodyguard.dim_c);
+        let hides_utterance = match which {
+            TeammateObservations::Whole => return TeammateBlocks::Whole,
+            TeammateObservations::OwnCopies => return TeammateBlocks::OwnCopies,
+            TeammateObservations::WithoutVelocities => false,
+            TeammateObservations::OwnDerivable => true,
+        };
+        // A teammate's observation holds the others' utterances in index order, after the
+        // paper's other features.
+        let utterances_at = scenario.paper_obs_dim() - dim_c * (a - 1);
+        let mut mask = vec![1.0f32; a * a * f];
+        for i in 0..a {
+            for k in 1..a {
+                let block = (i * a + k) * f;
+                let velocity = block + actor::world::observe::OWN_VELOCITY;
+                mask[velocity..velocity + 2].fill(0.0);
+                if hides_utterance {
+                    let j = (i + k) % a;
+                    let among_others = if i < j { i } else { i - 1 };
+                    let utterance = block + utterances_at + dim_c * among_others;
+                    mask[utterance..utterance + dim_c].fill(0.0);
+                }
             }
         }
+        TeammateBlocks::Masked(
+            Tensor::from_slice(&mask).view([a as i64, (a * f) as i64, 1]).to_device(device),
+        )
     }
-    Some(Tensor::from_slice(&mask).view([a as i64, (a * f) as i64, 1]).to_device(device))
 }
 
 /// From a global critic's action weights `[A, h, A·u]`, the columns by which critic i reads

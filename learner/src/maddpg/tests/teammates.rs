@@ -150,6 +150,43 @@ fn a_global_critic_trains_only_on_what_the_option_leaves() {
     }
 }
 
+/// "own-copies": critic i's Q is a whole global critic's, with the same weights, of a team in
+/// which every bodyguard observes what agent i does; it moves with agent i's observation and
+/// with no teammate's. Both read their own agent's action alone, so the actions' order is not
+/// in question.
+#[test]
+fn a_global_critic_of_own_copies_reads_its_own_observation_in_every_place() {
+    let scenario = paper_scenario();
+    let a = scenario.bodyguards as i64;
+    let config = |which| MaddpgConfig {
+        teammate_observations: which,
+        teammate_actions: TeammateActions::Unread,
+        ..MaddpgConfig::default()
+    };
+    let copies = Maddpg::new(&config(TeammateObservations::OwnCopies), &scenario, 11, Device::Cpu).unwrap();
+    let whole = Maddpg::new(&config(TeammateObservations::Whole), &scenario, 11, Device::Cpu).unwrap();
+    let batch = random_batch(32, &scenario, 5);
+    let other = random_batch(32, &scenario, 6);
+    let q = copies.q_values(&batch.obs, &batch.act);
+    for i in 0..a {
+        let own_everywhere = batch.obs.narrow(1, i, 1).expand_as(&batch.obs).copy();
+        let want = whole.q_values(&own_everywhere, &batch.act).narrow(1, i, 1);
+        let got = q.narrow(1, i, 1);
+        assert!(f64::try_from((&got - &want).abs().max()).unwrap() < 1e-5, "critic {i}: {got} vs {want}");
+        for j in 0..a {
+            let obs = batch.obs.copy();
+            obs.narrow(1, j, 1).copy_(&other.obs.narrow(1, j, 1));
+            let moved =
+                f64::try_from((copies.q_values(&obs, &batch.act) - &q).narrow(1, i, 1).abs().max()).unwrap();
+            if j == i {
+                assert!(moved > 1e-4, "critic {i} ignores its own agent's observation");
+            } else {
+                assert_eq!(moved, 0.0, "critic {i} read agent {j}'s observation");
+            }
+        }
+    }
+}
+
 /// "own-derivable" is refused where a teammate's observation holds more than its velocity and
 /// the agent's utterance beyond what the agent's own determines: its own advice, bystanders
 /// nearest itself, or teammates the agent does not see.
@@ -188,7 +225,11 @@ fn what_own_derivable_leaves_of_a_teammates_observation_follows_from_the_agents_
         scenario.bodyguard.dim_c,
         scenario.observation.nearest_bystanders,
     );
-    let mask = teammate_mask(TeammateObservations::OwnDerivable, &scenario, Device::Cpu).unwrap();
+    let TeammateBlocks::Masked(mask) =
+        TeammateBlocks::new(TeammateObservations::OwnDerivable, &scenario, Device::Cpu)
+    else {
+        panic!("own-derivable masks")
+    };
     let mask = Vec::<f32>::try_from(mask.flatten(0, -1)).unwrap();
     let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 4, 3, true));
     let mut random = PolicySpec::Random.build(&config, 9).unwrap();
