@@ -66,8 +66,6 @@ pub enum CriticKind {
 pub enum TeammateObservations {
     /// All of it (MADDPG).
     Whole,
-    /// All of it but the teammate's velocity, zeroed.
-    WithoutVelocities,
     /// Only what the agent's own observation determines: the teammate's velocity and the
     /// agent's own utterance in it, zeroed.
     OwnDerivable,
@@ -221,8 +219,7 @@ pub struct MaddpgConfig {
     /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
     /// A control, like `decoy_teammates`: what a global critic reads of each teammate's
-    /// observation (`TeammateObservations`): "whole" (MADDPG), "without-velocities",
-    /// "own-derivable", which leaves nothing in the teammates' observations that its own
+    /// observation (`TeammateObservations`): "whole" (MADDPG), "own-derivable", which leaves nothing in the teammates' observations that its own
     /// agent's observation does not determine, only another arrangement of it, or
     /// "own-copies", its own agent's observation in every teammate's place: the same
     /// information, not rearranged, read by a first layer whose A blocks of weights all act on
@@ -1730,12 +1727,11 @@ enum TeammateBlocks {
 impl TeammateBlocks {
     fn new(which: TeammateObservations, scenario: &Scenario, device: Device) -> TeammateBlocks {
         let (a, f, dim_c) = (scenario.bodyguards, scenario.obs_dim(), scenario.bodyguard.dim_c);
-        let hides_utterance = match which {
+        match which {
             TeammateObservations::Whole => return TeammateBlocks::Whole,
             TeammateObservations::OwnCopies => return TeammateBlocks::OwnCopies,
-            TeammateObservations::WithoutVelocities => false,
-            TeammateObservations::OwnDerivable => true,
-        };
+            TeammateObservations::OwnDerivable => {}
+        }
         // A teammate's observation holds the others' utterances in index order, after the
         // paper's other features.
         let utterances_at = scenario.paper_obs_dim() - dim_c * (a - 1);
@@ -1745,12 +1741,10 @@ impl TeammateBlocks {
                 let block = (i * a + k) * f;
                 let velocity = block + actor::world::observe::OWN_VELOCITY;
                 mask[velocity..velocity + 2].fill(0.0);
-                if hides_utterance {
-                    let j = (i + k) % a;
-                    let among_others = if i < j { i } else { i - 1 };
-                    let utterance = block + utterances_at + dim_c * among_others;
-                    mask[utterance..utterance + dim_c].fill(0.0);
-                }
+                let j = (i + k) % a;
+                let among_others = if i < j { i } else { i - 1 };
+                let utterance = block + utterances_at + dim_c * among_others;
+                mask[utterance..utterance + dim_c].fill(0.0);
             }
         }
         TeammateBlocks::Masked(

@@ -283,9 +283,12 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "[maddpg]\ncritic = \"local\"\nteammate_velocities = true\ncritic_architecture = \"deep-sets\"\n",
             "teammate_velocities is for a local MLP critic",
         ),
-        ("[maddpg]\ncritic = \"local\"\nteammate_observations = \"own-derivable\"\n", "teammate_observations is for"),
         (
-            "[maddpg]\nteammate_observations = \"without-velocities\"\nteammate_actions = \"differentiated\"\n",
+            "[maddpg]\ncritic = \"local\"\nteammate_observations = \"own-derivable\"\n",
+            "teammate_observations is for",
+        ),
+        (
+            "[maddpg]\nteammate_observations = \"own-copies\"\nteammate_actions = \"differentiated\"\n",
             "teammate_observations is for",
         ),
         ("[maddpg]\nteammate_observations = \"own-derivable\"\ndecoy_teammates = true\n", "no decoys"),

@@ -70,48 +70,44 @@ fn a_global_critic_with_decoy_teammates_reads_another_samples_teammates() {
     }
 }
 
-/// Which columns of agent j's observation critic i is meant not to read: the teammate's
-/// velocity, and with "own-derivable" agent i's utterance as j heard it (j lists the others'
+/// Which columns of agent j's observation an "own-derivable" critic i is meant not to read:
+/// the teammate's velocity, and agent i's utterance as j heard it (j lists the others'
 /// utterances in index order, skipping itself).
-fn hidden_from(which: TeammateObservations, scenario: &Scenario, i: usize, j: usize) -> Vec<usize> {
-    if i == j || which == TeammateObservations::Whole {
+fn hidden_from(scenario: &Scenario, i: usize, j: usize) -> Vec<usize> {
+    if i == j {
         return vec![];
     }
     let (a, dim_c) = (scenario.bodyguards, scenario.bodyguard.dim_c);
-    let mut hidden = vec![actor::world::observe::OWN_VELOCITY, actor::world::observe::OWN_VELOCITY + 1];
-    if which == TeammateObservations::OwnDerivable {
-        let heard = (0..a).filter(|&m| m != j).position(|m| m == i).unwrap();
-        let at = scenario.paper_obs_dim() - dim_c * (a - 1) + dim_c * heard;
-        hidden.extend(at..at + dim_c);
-    }
-    hidden
+    let heard = (0..a).filter(|&m| m != j).position(|m| m == i).unwrap();
+    let at = scenario.paper_obs_dim() - dim_c * (a - 1) + dim_c * heard;
+    let velocity = actor::world::observe::OWN_VELOCITY;
+    [velocity, velocity + 1].into_iter().chain(at..at + dim_c).collect()
 }
 
-/// Critic i's Q moves with every column of every agent's observation that
-/// `teammate_observations` leaves it, and with none of the ones it hides.
+/// An "own-derivable" critic i's Q moves with every column of every agent's observation that
+/// the option leaves it, and with none of the ones it hides.
 #[test]
 fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() {
     let scenario = paper_scenario();
     let (a, f) = (scenario.bodyguards, scenario.obs_dim());
     let batch = random_batch(32, &scenario, 5);
     let other = random_batch(32, &scenario, 6);
-    for which in [TeammateObservations::WithoutVelocities, TeammateObservations::OwnDerivable] {
-        let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
-        let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
-        let q = learner.q_values(&batch.obs, &batch.act);
-        for j in 0..a {
-            for c in 0..f {
-                let obs = batch.obs.copy();
-                let column = |t: &Tensor| t.narrow(1, j as i64, 1).narrow(2, c as i64, 1);
-                column(&obs).copy_(&column(&other.obs));
-                let moved = learner.q_values(&obs, &batch.act) - &q;
-                for i in 0..a {
-                    let moved = f64::try_from(moved.narrow(1, i as i64, 1).abs().max()).unwrap();
-                    if hidden_from(which, &scenario, i, j).contains(&c) {
-                        assert_eq!(moved, 0.0, "{which:?}: critic {i} read column {c} of agent {j}");
-                    } else {
-                        assert!(moved > 1e-6, "{which:?}: critic {i} ignores column {c} of agent {j}");
-                    }
+    let hp =
+        MaddpgConfig { teammate_observations: TeammateObservations::OwnDerivable, ..MaddpgConfig::default() };
+    let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+    let q = learner.q_values(&batch.obs, &batch.act);
+    for j in 0..a {
+        for c in 0..f {
+            let obs = batch.obs.copy();
+            let column = |t: &Tensor| t.narrow(1, j as i64, 1).narrow(2, c as i64, 1);
+            column(&obs).copy_(&column(&other.obs));
+            let moved = learner.q_values(&obs, &batch.act) - &q;
+            for i in 0..a {
+                let moved = f64::try_from(moved.narrow(1, i as i64, 1).abs().max()).unwrap();
+                if hidden_from(&scenario, i, j).contains(&c) {
+                    assert_eq!(moved, 0.0, "critic {i} read column {c} of agent {j}");
+                } else {
+                    assert!(moved > 1e-6, "critic {i} ignores column {c} of agent {j}");
                 }
             }
         }
@@ -125,8 +121,8 @@ fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() 
 fn a_global_critic_trains_only_on_what_the_option_leaves() {
     let scenario = paper_scenario();
     let (a, f) = (scenario.bodyguards, scenario.obs_dim());
-    let which = TeammateObservations::OwnDerivable;
-    let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
+    let hp =
+        MaddpgConfig { teammate_observations: TeammateObservations::OwnDerivable, ..MaddpgConfig::default() };
     let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     learner.slices = Some(2);
     // `[A, hidden, A·f]`, critic i's columns in its rotated order: block k is agent (i + k) mod A.
@@ -140,7 +136,7 @@ fn a_global_critic_trains_only_on_what_the_option_leaves() {
             let j = (i + k) % a;
             for c in 0..f {
                 let moved = f64::try_from(change.get(i as i64).get((k * f + c) as i64)).unwrap();
-                if hidden_from(which, &scenario, i, j).contains(&c) {
+                if hidden_from(&scenario, i, j).contains(&c) {
                     assert_eq!(moved, 0.0, "critic {i} trained on column {c} of agent {j}");
                 } else {
                     assert!(moved > 0.0, "critic {i} did not train on column {c} of agent {j}");
@@ -204,9 +200,8 @@ fn own_derivable_is_refused_where_a_teammate_observes_more() {
         change(&mut scenario);
         let err = hp.validate_for(&scenario).unwrap_err().to_string();
         assert!(err.contains("own-derivable") && !err.contains('\n'), "{err}");
-        let hp =
-            MaddpgConfig { teammate_observations: TeammateObservations::WithoutVelocities, ..hp.clone() };
-        assert!(hp.validate_for(&scenario).is_ok(), "without-velocities refused: {err}");
+        let hp = MaddpgConfig { teammate_observations: TeammateObservations::OwnCopies, ..hp.clone() };
+        assert!(hp.validate_for(&scenario).is_ok(), "own-copies refused: {err}");
     }
 }
 
