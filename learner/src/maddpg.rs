@@ -224,7 +224,12 @@ pub struct MaddpgConfig {
     /// "own-copies", its own agent's observation in every teammate's place: the same
     /// information, not rearranged, read by a first layer whose A blocks of weights all act on
     /// it. The teammates' actions are read as `teammate_actions` says. The same network,
-    /// initialised alike in distribution (as `decoy_teammates`'). Only with
+    /// initialised alike in distribution (as `decoy_teammates`'). Measured with six
+    /// bodyguards at twice the noise (docs/results/notes.md, hypothesis 71, forty seeds):
+    /// "own-derivable" with `teammate_actions = "unread"`, DDPG's information in this layout,
+    /// trains a team with less residual threat than DDPG's (−0.026 ± 0.014) and level with
+    /// MADDPG's (−0.002 ± 0.012); "own-copies" with "unread" has no edge (+0.003 ± 0.017).
+    /// Only with
     /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
     /// "own-derivable" also needs the teammates observed, no advice and the bystanders nearest
     /// the VIP. (default: "whole")
