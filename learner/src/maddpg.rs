@@ -227,8 +227,10 @@ pub struct MaddpgConfig {
     /// initialised alike in distribution (as `decoy_teammates`'). Measured with six
     /// bodyguards at twice the noise (docs/results/notes.md, hypothesis 71, forty seeds):
     /// "own-derivable" with `teammate_actions = "unread"`, DDPG's information in this layout,
-    /// trains a team with less residual threat than DDPG's (−0.026 ± 0.014) and level with
-    /// MADDPG's (−0.002 ± 0.012); "own-copies" with "unread" has no edge (+0.003 ± 0.017).
+    /// trains a team with less residual threat than DDPG's (−0.026 ± 0.014), not resolved
+    /// from MADDPG's (−0.002 ± 0.012); "own-copies" with "unread" shows no edge by the point
+    /// estimate (+0.003 ± 0.017). Both are linear in the agent's own observation, so each is
+    /// a reparametrisation of a local critic's first layer.
     /// Only with
     /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
     /// "own-derivable" also needs the teammates observed, no advice and the bystanders nearest
