@@ -210,31 +210,31 @@ pub struct MaddpgConfig {
     /// A control, not a lever: a global critic that reads every teammate's observation and
     /// action from another sample of its minibatch (the one before it, in its slice), its own
     /// agent's from its own. The same network, its first layer initialised alike (in
-    /// distribution: the rotated view puts critic i's teammates' columns in another order than
-    /// MADDPG's joint one), fed nothing about the teammates it is valuing: what a global critic's edge owes to its
-    /// shape rather than to what it reads. The decoys are a real transition of another state,
+    /// distribution: the rotated view puts critic i's teammates' columns in another order
+    /// than MADDPG's joint one), fed nothing about the teammates it is valuing: what a global
+    /// critic's edge owes to its shape rather than to what it reads. The decoys are a real transition of another state,
     /// so the target reads them at its next observation. Measured with six bodyguards at twice
     /// the noise (hypothesis 70): it loses most of the global critic's edge (+0.017 ± 0.014 of
     /// residual threat against MADDPG, −0.007 ± 0.015 against DDPG, forty seeds). Only with
     /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
     /// A control, like `decoy_teammates`: what a global critic reads of each teammate's
-    /// observation (`TeammateObservations`): "whole" (MADDPG), "own-derivable", which leaves nothing in the teammates' observations that its own
-    /// agent's observation does not determine, only another arrangement of it, or
-    /// "own-copies", its own agent's observation in every teammate's place: the same
-    /// information, not rearranged, read by a first layer whose A blocks of weights all act on
-    /// it. The teammates' actions are read as `teammate_actions` says. The same network,
-    /// initialised alike in distribution (as `decoy_teammates`'). Measured with six
-    /// bodyguards at twice the noise (docs/results/notes.md, hypothesis 71, forty seeds):
-    /// "own-derivable" with `teammate_actions = "unread"`, DDPG's information in this layout,
-    /// trains a team with less residual threat than DDPG's (−0.026 ± 0.014), not resolved
-    /// from MADDPG's (−0.002 ± 0.012); "own-copies" with "unread" shows no edge by the point
-    /// estimate (+0.003 ± 0.017). Both are linear in the agent's own observation, so each is
-    /// a reparametrisation of a local critic's first layer.
-    /// Only with
-    /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
-    /// "own-derivable" also needs the teammates observed, no advice and the bystanders nearest
-    /// the VIP. (default: "whole")
+    /// observation (`TeammateObservations`): "whole" (MADDPG), "own-derivable", which leaves
+    /// nothing in the teammates' observations that its own agent's observation does not
+    /// determine, only another arrangement of it, or "own-copies", its own agent's
+    /// observation in every teammate's place: the same information, not rearranged, read by a
+    /// first layer whose A blocks of weights all act on it. The teammates' actions are read as
+    /// `teammate_actions` says. The same network, initialised alike in distribution (as
+    /// `decoy_teammates`'). Measured with six bodyguards at twice the noise
+    /// (docs/results/notes.md, hypothesis 71, forty seeds): "own-derivable" with
+    /// `teammate_actions = "unread"`, DDPG's information in this layout, trains a team with
+    /// less residual threat than DDPG's (−0.026 ± 0.014), not resolved from MADDPG's
+    /// (−0.002 ± 0.012); "own-copies" with "unread" shows no edge by the point estimate
+    /// (+0.003 ± 0.017). Both are linear in the agent's own observation, so each is a
+    /// reparametrisation of a local critic's first layer. Only with `critic = "global"`, the
+    /// MLP critic, and teammates' actions "replayed" or "unread"; "own-derivable" also needs
+    /// the teammates observed, no advice and the bystanders nearest the VIP.
+    /// (default: "whole")
     pub teammate_observations: TeammateObservations,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
@@ -465,7 +465,7 @@ impl MaddpgConfig {
             // Every critic its own input, its agent's first (a column order of the joint one),
             // so that the teammates' blocks can be swapped for another sample's.
             CriticKind::Global if self.decoy_teammates => TeamView::RotatedDecoys,
-            // Every critic its own input, so that each can have its own columns hidden.
+            // Every critic its own input, so that each can have its own columns hidden or replaced.
             CriticKind::Global if self.teammate_observations != TeammateObservations::Whole => {
                 TeamView::Rotated
             }

@@ -167,7 +167,7 @@ impl Stacking {
         t.reshape([self.slices, self.agents, -1]).mean_dim(&[0i64, 2][..], false, Kind::Float)
     }
 
-    /// A parameter `[A, r, c]` for every slice, `[S·A, r, c]`.
+    /// A per-agent tensor `[A, r, c]` (a parameter, a mask) for every slice, `[S·A, r, c]`.
     pub(crate) fn repeat(&self, p: &Tensor) -> Tensor {
         if self.slices == 1 {
             p.shallow_clone()
