@@ -1,5 +1,6 @@
 //! What each critic reads of the teammates (`teammate_actions`, `teammate_velocities`,
-//! `decoy_teammates`, `teammate_observations`), and the teammates' slopes a global critic passes to every actor.
+//! `decoy_teammates`, `teammate_observations`), and the teammates' slopes a global critic
+//! passes to every actor.
 
 use super::*;
 
