@@ -212,11 +212,12 @@ pub struct MaddpgConfig {
     /// agent's from its own. The same network, its first layer initialised alike (in
     /// distribution: the rotated view puts critic i's teammates' columns in another order
     /// than MADDPG's joint one), fed nothing about the teammates it is valuing: what a global
-    /// critic's edge owes to its shape rather than to what it reads. The decoys are a real transition of another state,
-    /// so the target reads them at its next observation. Measured with six bodyguards at twice
-    /// the noise (hypothesis 70): it loses most of the global critic's edge (+0.017 ± 0.014 of
-    /// residual threat against MADDPG, −0.007 ± 0.015 against DDPG, forty seeds). Only with
-    /// `critic = "global"`, the MLP critic and the replayed teammates' actions. (default: false)
+    /// critic's edge owes to its shape rather than to what it reads. The decoys are a real
+    /// transition of another state, so the target reads them at its next observation.
+    /// Measured with six bodyguards at twice the noise (hypothesis 70): it loses most of the
+    /// global critic's edge (+0.017 ± 0.014 of residual threat against MADDPG, −0.007 ± 0.015
+    /// against DDPG, forty seeds). Only with `critic = "global"`, the MLP critic and the
+    /// replayed teammates' actions. (default: false)
     pub decoy_teammates: bool,
     /// A control, like `decoy_teammates`: what a global critic reads of each teammate's
     /// observation (`TeammateObservations`): "whole" (MADDPG), "own-derivable", which leaves
