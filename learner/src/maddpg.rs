@@ -72,6 +72,31 @@ pub enum TeammateObservations {
     /// None of it: in its place the agent's own observation again, so the critic reads its
     /// own observation once per bodyguard, nothing rearranged.
     OwnCopies,
+    /// "own-copies", but in each teammate's place the bystanders' positions are the
+    /// teammate's (relative to it): of "own-derivable"'s rearrangement, the crowd's part.
+    CopiesWithBystanderOffsets,
+    /// "own-copies", but in each teammate's place its position from the VIP and its
+    /// teammates' positions are the teammate's: of "own-derivable"'s rearrangement, the team's
+    /// part.
+    CopiesWithTeamOffsets,
+}
+
+impl TeammateObservations {
+    fn name(self) -> &'static str {
+        match self {
+            TeammateObservations::Whole => "whole",
+            TeammateObservations::OwnDerivable => "own-derivable",
+            TeammateObservations::OwnCopies => "own-copies",
+            TeammateObservations::CopiesWithBystanderOffsets => "copies-with-bystander-offsets",
+            TeammateObservations::CopiesWithTeamOffsets => "copies-with-team-offsets",
+        }
+    }
+
+    /// Whether a critic reads some columns of a teammate's own observation, which must then
+    /// follow from its own agent's.
+    fn reads_teammates(self) -> bool {
+        !matches!(self, TeammateObservations::Whole | TeammateObservations::OwnCopies)
+    }
 }
 
 /// How a critic reads its inputs.
@@ -232,9 +257,12 @@ pub struct MaddpgConfig {
     /// less residual threat than DDPG's (−0.026 ± 0.014), not resolved from MADDPG's
     /// (−0.002 ± 0.012); "own-copies" with "unread" shows no edge by the point estimate
     /// (+0.003 ± 0.017). Both are linear in the agent's own observation, so each is a
-    /// reparametrisation of a local critic's first layer. Only with `critic = "global"`, the
-    /// MLP critic, and teammates' actions "replayed" or "unread"; "own-derivable" also needs
-    /// the teammates observed, no advice and the bystanders nearest the VIP.
+    /// reparametrisation of a local critic's first layer. "copies-with-bystander-offsets"
+    /// and "copies-with-team-offsets" are the copies with one part of "own-derivable"'s
+    /// rearrangement each, to tell which part carries its edge (hypothesis 72). Only with
+    /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
+    /// all but "whole" and "own-copies" also need the teammates observed, no advice and the
+    /// bystanders nearest the VIP.
     /// (default: "whole")
     pub teammate_observations: TeammateObservations,
     /// Adam learning rate of actors and critics. (default: 0.01)
@@ -528,10 +556,11 @@ impl MaddpgConfig {
         );
         let observation = &scenario.observation;
         ensure!(
-            self.teammate_observations != TeammateObservations::OwnDerivable
+            !self.teammate_observations.reads_teammates()
                 || (observation.teammates && !observation.shield_advice && observation.nearest_to == NearestTo::Vip),
-            "maddpg.teammate_observations = \"own-derivable\" needs teammates = true, shield_advice = false and \
-             nearest_to = \"vip\": otherwise a teammate's observation holds more than its own agent's determines"
+            "maddpg.teammate_observations = {:?} needs teammates = true, shield_advice = false and \
+             nearest_to = \"vip\": otherwise a teammate's observation holds more than its own agent's determines",
+            self.teammate_observations.name()
         );
         Ok(())
     }
@@ -1716,6 +1745,9 @@ impl TeamView {
                 Input::Own(st.rotate(stacked) * st.repeat(mask))
             }
             (TeammateBlocks::OwnCopies, TeamView::Rotated) => Input::Own(stacked.repeat([1, st.agents(), 1])),
+            (TeammateBlocks::Blended { take, keep }, TeamView::Rotated) => Input::Own(
+                st.rotate(stacked) * st.repeat(take) + stacked.repeat([1, st.agents(), 1]) * st.repeat(keep),
+            ),
             _ => unreachable!("teammate_observations is validated for rotated views only"),
         }
     }
@@ -1730,16 +1762,45 @@ enum TeammateBlocks {
     Masked(Tensor),
     /// Puts the critic's own agent's observation in every block.
     OwnCopies,
+    /// Own copies, except on the columns where `take` (a mask like `Masked`'s) is 1: there the
+    /// teammate's own. `keep` is `1 − take`, so that each column is one or the other exactly.
+    Blended { take: Tensor, keep: Tensor },
 }
 
 impl TeammateBlocks {
     fn new(which: TeammateObservations, scenario: &Scenario, device: Device) -> TeammateBlocks {
-        let (a, f, dim_c) = (scenario.bodyguards, scenario.obs_dim(), scenario.bodyguard.dim_c);
-        match which {
+        let (a, f) = (scenario.bodyguards, scenario.obs_dim());
+        let teammate_columns: Vec<usize> = match which {
             TeammateObservations::Whole => return TeammateBlocks::Whole,
             TeammateObservations::OwnCopies => return TeammateBlocks::OwnCopies,
-            TeammateObservations::OwnDerivable => {}
+            TeammateObservations::OwnDerivable => return TeammateBlocks::own_derivable(scenario, device),
+            TeammateObservations::CopiesWithBystanderOffsets => {
+                let crowd_at = actor::world::observe::crowd_at(a);
+                (0..scenario.observation.nearest_bystanders)
+                    .flat_map(|b| [crowd_at + 4 * b, crowd_at + 4 * b + 1])
+                    .collect()
+            }
+            TeammateObservations::CopiesWithTeamOffsets => {
+                // The teammates' offsets follow the four own pairs (velocity to goal), up to the crowd.
+                let own = actor::world::observe::OWN_MINUS_VIP;
+                [own, own + 1].into_iter().chain(8..actor::world::observe::crowd_at(a)).collect()
+            }
+        };
+        let mut take = vec![0.0f32; a * a * f];
+        for (i, k) in (0..a).flat_map(|i| (1..a).map(move |k| (i, k))) {
+            let block = (i * a + k) * f;
+            for &c in &teammate_columns {
+                take[block + c] = 1.0;
+            }
         }
+        let take = Tensor::from_slice(&take).view([a as i64, (a * f) as i64, 1]).to_device(device);
+        TeammateBlocks::Blended { keep: 1.0 - &take, take }
+    }
+
+    /// "own-derivable"'s mask: every teammate's velocity, and the agent's utterance as each
+    /// teammate heard it, hidden.
+    fn own_derivable(scenario: &Scenario, device: Device) -> TeammateBlocks {
+        let (a, f, dim_c) = (scenario.bodyguards, scenario.obs_dim(), scenario.bodyguard.dim_c);
         // A teammate's observation holds the others' utterances in index order, after the
         // paper's other features.
         let utterances_at = scenario.paper_obs_dim() - dim_c * (a - 1);

@@ -292,6 +292,10 @@ fn unknown_and_bad_maddpg_keys_are_one_line_errors() {
             "teammate_observations is for",
         ),
         ("[maddpg]\nteammate_observations = \"own-derivable\"\ndecoy_teammates = true\n", "no decoys"),
+        (
+            "[maddpg]\ncritic = \"local\"\nteammate_observations = \"copies-with-team-offsets\"\n",
+            "teammate_observations is for",
+        ),
         ("[maddpg]\nteammate_observations = \"all\"\n", "all"),
         ("[maddpg]\ntrain_threat_weight_initial = 6.0\n", "train_threat_schedule_rounds"),
         ("[maddpg]\ntrain_threat_schedule_rounds = 100\n", "train_threat_weight_initial"),

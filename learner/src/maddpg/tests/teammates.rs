@@ -85,30 +85,61 @@ fn hidden_from(scenario: &Scenario, i: usize, j: usize) -> Vec<usize> {
     [velocity, velocity + 1].into_iter().chain(at..at + dim_c).collect()
 }
 
-/// An "own-derivable" critic i's Q moves with every column of every agent's observation that
-/// the option leaves it, and with none of the ones it hides.
+/// The columns of a teammate's observation that a blend takes from it (the rest of its
+/// place holds the critic's own agent's): the bystanders' positions relative to it, or its
+/// own position from the VIP and its teammates' positions relative to it.
+fn taken_by(scenario: &Scenario, which: TeammateObservations) -> Vec<usize> {
+    let crowd_at = actor::world::observe::crowd_at(scenario.bodyguards);
+    match which {
+        TeammateObservations::CopiesWithBystanderOffsets => (0..scenario.observation.nearest_bystanders)
+            .flat_map(|b| [crowd_at + 4 * b, crowd_at + 4 * b + 1])
+            .collect(),
+        TeammateObservations::CopiesWithTeamOffsets => (2..4).chain(8..crowd_at).collect(),
+        _ => unreachable!("only the blends take columns"),
+    }
+}
+
+/// Whether critic i is meant to read column c of agent j's observation under `which`.
+fn reads(scenario: &Scenario, which: TeammateObservations, i: usize, j: usize, c: usize) -> bool {
+    match which {
+        _ if i == j => true,
+        TeammateObservations::OwnDerivable => !hidden_from(scenario, i, j).contains(&c),
+        _ => taken_by(scenario, which).contains(&c),
+    }
+}
+
+const READING_TEAMMATES: [TeammateObservations; 3] = [
+    TeammateObservations::OwnDerivable,
+    TeammateObservations::CopiesWithBystanderOffsets,
+    TeammateObservations::CopiesWithTeamOffsets,
+];
+
+/// Under each option that reads part of the teammates' observations, critic i's Q moves with
+/// every column of every agent's observation that the option gives it, and with none of the
+/// others.
 #[test]
 fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() {
     let scenario = paper_scenario();
     let (a, f) = (scenario.bodyguards, scenario.obs_dim());
     let batch = random_batch(32, &scenario, 5);
     let other = random_batch(32, &scenario, 6);
-    let hp =
-        MaddpgConfig { teammate_observations: TeammateObservations::OwnDerivable, ..MaddpgConfig::default() };
-    let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
-    let q = learner.q_values(&batch.obs, &batch.act);
-    for j in 0..a {
-        for c in 0..f {
-            let obs = batch.obs.copy();
-            let column = |t: &Tensor| t.narrow(1, j as i64, 1).narrow(2, c as i64, 1);
-            column(&obs).copy_(&column(&other.obs));
-            let moved = learner.q_values(&obs, &batch.act) - &q;
-            for i in 0..a {
-                let moved = f64::try_from(moved.narrow(1, i as i64, 1).abs().max()).unwrap();
-                if hidden_from(&scenario, i, j).contains(&c) {
-                    assert_eq!(moved, 0.0, "critic {i} read column {c} of agent {j}");
-                } else {
-                    assert!(moved > 1e-6, "critic {i} ignores column {c} of agent {j}");
+    for which in READING_TEAMMATES {
+        let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
+        let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
+        let q = learner.q_values(&batch.obs, &batch.act);
+        for j in 0..a {
+            for c in 0..f {
+                let obs = batch.obs.copy();
+                let column = |t: &Tensor| t.narrow(1, j as i64, 1).narrow(2, c as i64, 1);
+                column(&obs).copy_(&column(&other.obs));
+                let moved = learner.q_values(&obs, &batch.act) - &q;
+                for i in 0..a {
+                    let moved = f64::try_from(moved.narrow(1, i as i64, 1).abs().max()).unwrap();
+                    if reads(&scenario, which, i, j, c) {
+                        assert!(moved > 1e-6, "{which:?}: critic {i} ignores column {c} of agent {j}");
+                    } else {
+                        assert_eq!(moved, 0.0, "{which:?}: critic {i} read column {c} of agent {j}");
+                    }
                 }
             }
         }
@@ -184,9 +215,9 @@ fn a_global_critic_of_own_copies_reads_its_own_observation_in_every_place() {
     }
 }
 
-/// "own-derivable" is refused where a teammate's observation holds more than its velocity and
-/// the agent's utterance beyond what the agent's own determines: its own advice, bystanders
-/// nearest itself, or teammates the agent does not see.
+/// "own-derivable" (and each blend) is refused where a teammate's observation holds more than
+/// its velocity and the agent's utterance beyond what the agent's own determines: its own
+/// advice, bystanders nearest itself, or teammates the agent does not see.
 #[test]
 fn own_derivable_is_refused_where_a_teammate_observes_more() {
     let hp =
@@ -201,19 +232,32 @@ fn own_derivable_is_refused_where_a_teammate_observes_more() {
         change(&mut scenario);
         let err = hp.validate_for(&scenario).unwrap_err().to_string();
         assert!(err.contains("own-derivable") && !err.contains('\n'), "{err}");
+        for which in &READING_TEAMMATES[1..] {
+            let hp = MaddpgConfig { teammate_observations: *which, ..hp.clone() };
+            let err = hp.validate_for(&scenario).unwrap_err().to_string();
+            assert!(err.contains(which.name()), "{err}");
+        }
         let hp = MaddpgConfig { teammate_observations: TeammateObservations::OwnCopies, ..hp.clone() };
         assert!(hp.validate_for(&scenario).is_ok(), "own-copies refused: {err}");
     }
 }
 
-/// The premise of "own-derivable": on a real rollout, every column of a teammate's
-/// observation that the option leaves critic i is a function of agent i's own observation
-/// (rebuilt here from it), so the option hides exactly what only the teammate's holds.
+/// The premise of "own-derivable" and of the blends: on a real rollout, every column of a
+/// teammate's observation that the option gives critic i is a function of agent i's own
+/// observation (rebuilt here from it), so "own-derivable" hides exactly what only the
+/// teammate's holds and the blends take nothing more. With the paper's team, and with
+/// `configs/mall-six.toml`'s six bodyguards, where hypotheses 71 and 72 measured the options.
 #[test]
 fn what_own_derivable_leaves_of_a_teammates_observation_follows_from_the_agents_own() {
+    for bodyguards in [3, 6] {
+        assert_the_options_columns_follow_from_the_agents_own(bodyguards);
+    }
+}
+
+fn assert_the_options_columns_follow_from_the_agents_own(bodyguards: usize) {
     use actor::rollout::Rollout;
     use actor::vec_env::VecEnv;
-    let scenario = std::sync::Arc::new(paper_scenario());
+    let scenario = std::sync::Arc::new(Scenario { bodyguards, ..paper_scenario() });
     let config = Config { scenario: (*scenario).clone(), ..Config::default() };
     let (a, f, dim_c, k) = (
         scenario.bodyguards,
@@ -221,12 +265,15 @@ fn what_own_derivable_leaves_of_a_teammates_observation_follows_from_the_agents_
         scenario.bodyguard.dim_c,
         scenario.observation.nearest_bystanders,
     );
-    let TeammateBlocks::Masked(mask) =
-        TeammateBlocks::new(TeammateObservations::OwnDerivable, &scenario, Device::Cpu)
-    else {
-        panic!("own-derivable masks")
-    };
-    let mask = Vec::<f32>::try_from(mask.flatten(0, -1)).unwrap();
+    let masks: Vec<Vec<f32>> = READING_TEAMMATES
+        .iter()
+        .map(|&which| match TeammateBlocks::new(which, &scenario, Device::Cpu) {
+            TeammateBlocks::Masked(mask) | TeammateBlocks::Blended { take: mask, .. } => {
+                Vec::<f32>::try_from(mask.flatten(0, -1)).unwrap()
+            }
+            _ => panic!("{which:?} neither masks nor blends"),
+        })
+        .collect();
     let mut rollout = Rollout::new(VecEnv::new(std::sync::Arc::clone(&scenario), 4, 3, true));
     let mut random = PolicySpec::Random.build(&config, 9).unwrap();
     let others = |of: usize| (0..a).filter(move |&m| m != of);
@@ -259,13 +306,15 @@ fn what_own_derivable_leaves_of_a_teammates_observation_follows_from_the_agents_
                     rebuilt[at..at + 2].copy_from_slice(&minus_j(pair(at)));
                     rebuilt[at + 2..at + 4].copy_from_slice(&own[at + 2..at + 4]);
                 }
-                let kept = &mask[(i * a + (j + a - i) % a) * f..][..f];
-                for c in 0..f {
-                    let (got, want) = (kept[c] * theirs[c], kept[c] * rebuilt[c]);
-                    assert!(
-                        (got - want).abs() < 1e-5,
-                        "critic {i}, teammate {j}, column {c}: {got} vs {want}"
-                    );
+                for (mask, which) in masks.iter().zip(READING_TEAMMATES) {
+                    let kept = &mask[(i * a + (j + a - i) % a) * f..][..f];
+                    for c in 0..f {
+                        let (got, want) = (kept[c] * theirs[c], kept[c] * rebuilt[c]);
+                        assert!(
+                            (got - want).abs() < 1e-5,
+                            "{which:?}: critic {i}, teammate {j}, column {c}: {got} vs {want}"
+                        );
+                    }
                 }
                 checked += 1;
             }
