@@ -79,6 +79,10 @@ pub enum TeammateObservations {
     /// teammates' positions are the teammate's: of "own-derivable"'s rearrangement, the team's
     /// part.
     CopiesWithTeamOffsets,
+    /// "own-copies" with the velocity zeroed in every teammate's place, as "own-derivable"
+    /// zeroes it: whether the copies lose the edge by reading the agent's velocity in every
+    /// block.
+    CopiesWithoutVelocities,
 }
 
 impl TeammateObservations {
@@ -89,13 +93,19 @@ impl TeammateObservations {
             TeammateObservations::OwnCopies => "own-copies",
             TeammateObservations::CopiesWithBystanderOffsets => "copies-with-bystander-offsets",
             TeammateObservations::CopiesWithTeamOffsets => "copies-with-team-offsets",
+            TeammateObservations::CopiesWithoutVelocities => "copies-without-velocities",
         }
     }
 
     /// Whether a critic reads some columns of a teammate's own observation, which must then
     /// follow from its own agent's.
     fn reads_teammates(self) -> bool {
-        !matches!(self, TeammateObservations::Whole | TeammateObservations::OwnCopies)
+        !matches!(
+            self,
+            TeammateObservations::Whole
+                | TeammateObservations::OwnCopies
+                | TeammateObservations::CopiesWithoutVelocities
+        )
     }
 }
 
@@ -257,13 +267,14 @@ pub struct MaddpgConfig {
     /// less residual threat than DDPG's (−0.026 ± 0.014), not resolved from MADDPG's
     /// (−0.002 ± 0.012); "own-copies" with "unread" shows no edge by the point estimate
     /// (+0.003 ± 0.017). Both are linear in the agent's own observation, so each is a
-    /// reparametrisation of a local critic's first layer. "copies-with-bystander-offsets"
-    /// and "copies-with-team-offsets" are the copies with one part of "own-derivable"'s
-    /// rearrangement each, to tell which part carries its edge (hypothesis 72). Only with
-    /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
-    /// all but "whole" and "own-copies" also need the teammates observed, no advice and the
-    /// bystanders nearest the VIP.
-    /// (default: "whole")
+    /// reparametrisation of a local critic's first layer. Hypothesis 72 asks what of
+    /// "own-derivable" the copies lack: "copies-with-bystander-offsets" and
+    /// "copies-with-team-offsets" are the copies with one part of its rearrangement each,
+    /// and "copies-without-velocities" the copies with the velocity zeroed in every
+    /// teammate's place, as "own-derivable" zeroes it. Only with `critic = "global"`, the MLP
+    /// critic, and teammates' actions "replayed" or "unread"; the options that read a
+    /// teammate's columns ("own-derivable" and the offsets) also need the teammates observed,
+    /// no advice and the bystanders nearest the VIP. (default: "whole")
     pub teammate_observations: TeammateObservations,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
@@ -1762,39 +1773,47 @@ enum TeammateBlocks {
     Masked(Tensor),
     /// Puts the critic's own agent's observation in every block.
     OwnCopies,
-    /// Own copies, except on the columns where `take` (a mask like `Masked`'s) is 1: there the
-    /// teammate's own. `keep` is `1 − take`, so that each column is one or the other exactly.
+    /// Own copies where `keep` (a mask like `Masked`'s) is 1, the teammate's own where `take`
+    /// is, and 0 where neither is; no column is both, so each is exactly one or the other.
     Blended { take: Tensor, keep: Tensor },
 }
 
 impl TeammateBlocks {
     fn new(which: TeammateObservations, scenario: &Scenario, device: Device) -> TeammateBlocks {
         let (a, f) = (scenario.bodyguards, scenario.obs_dim());
-        let teammate_columns: Vec<usize> = match which {
+        let velocity = actor::world::observe::OWN_VELOCITY;
+        // In each teammate's place: the columns taken from its own observation, and the ones
+        // zeroed.
+        let (taken, zeroed): (Vec<usize>, Vec<usize>) = match which {
             TeammateObservations::Whole => return TeammateBlocks::Whole,
             TeammateObservations::OwnCopies => return TeammateBlocks::OwnCopies,
             TeammateObservations::OwnDerivable => return TeammateBlocks::own_derivable(scenario, device),
             TeammateObservations::CopiesWithBystanderOffsets => {
                 let crowd_at = actor::world::observe::crowd_at(a);
-                (0..scenario.observation.nearest_bystanders)
+                let offsets = (0..scenario.observation.nearest_bystanders)
                     .flat_map(|b| [crowd_at + 4 * b, crowd_at + 4 * b + 1])
-                    .collect()
+                    .collect();
+                (offsets, vec![])
             }
             TeammateObservations::CopiesWithTeamOffsets => {
                 // The teammates' offsets follow the four own pairs (velocity to goal), up to the crowd.
                 let own = actor::world::observe::OWN_MINUS_VIP;
-                [own, own + 1].into_iter().chain(8..actor::world::observe::crowd_at(a)).collect()
+                ([own, own + 1].into_iter().chain(8..actor::world::observe::crowd_at(a)).collect(), vec![])
             }
+            TeammateObservations::CopiesWithoutVelocities => (vec![], vec![velocity, velocity + 1]),
         };
-        let mut take = vec![0.0f32; a * a * f];
+        let (mut take, mut keep) = (vec![0.0f32; a * a * f], vec![1.0f32; a * a * f]);
         for (i, k) in (0..a).flat_map(|i| (1..a).map(move |k| (i, k))) {
             let block = (i * a + k) * f;
-            for &c in &teammate_columns {
+            for &c in &taken {
                 take[block + c] = 1.0;
             }
+            for &c in taken.iter().chain(&zeroed) {
+                keep[block + c] = 0.0;
+            }
         }
-        let take = Tensor::from_slice(&take).view([a as i64, (a * f) as i64, 1]).to_device(device);
-        TeammateBlocks::Blended { keep: 1.0 - &take, take }
+        let mask = |m: &[f32]| Tensor::from_slice(m).view([a as i64, (a * f) as i64, 1]).to_device(device);
+        TeammateBlocks::Blended { take: mask(&take), keep: mask(&keep) }
     }
 
     /// "own-derivable"'s mask: every teammate's velocity, and the agent's utterance as each

@@ -104,7 +104,18 @@ fn reads(scenario: &Scenario, which: TeammateObservations, i: usize, j: usize, c
     match which {
         _ if i == j => true,
         TeammateObservations::OwnDerivable => !hidden_from(scenario, i, j).contains(&c),
+        TeammateObservations::CopiesWithoutVelocities => false,
         _ => taken_by(scenario, which).contains(&c),
+    }
+}
+
+/// The columns of the place of agent j (in critic i's input) that `which` fills with zeros.
+fn zeroed_in(scenario: &Scenario, which: TeammateObservations, i: usize, j: usize) -> Vec<usize> {
+    let velocity = actor::world::observe::OWN_VELOCITY;
+    match which {
+        TeammateObservations::OwnDerivable => hidden_from(scenario, i, j),
+        TeammateObservations::CopiesWithoutVelocities if i != j => vec![velocity, velocity + 1],
+        _ => vec![],
     }
 }
 
@@ -114,16 +125,16 @@ const READING_TEAMMATES: [TeammateObservations; 3] = [
     TeammateObservations::CopiesWithTeamOffsets,
 ];
 
-/// Under each option that reads part of the teammates' observations, critic i's Q moves with
-/// every column of every agent's observation that the option gives it, and with none of the
-/// others.
+/// Under each option that reads part of the teammates' observations (and the copies without
+/// velocities, which read none), critic i's Q moves with every column of every agent's
+/// observation that the option gives it, and with none of the others.
 #[test]
 fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() {
     let scenario = paper_scenario();
     let (a, f) = (scenario.bodyguards, scenario.obs_dim());
     let batch = random_batch(32, &scenario, 5);
     let other = random_batch(32, &scenario, 6);
-    for which in READING_TEAMMATES {
+    for which in READING_TEAMMATES.into_iter().chain([TeammateObservations::CopiesWithoutVelocities]) {
         let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
         let learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
         let q = learner.q_values(&batch.obs, &batch.act);
@@ -146,15 +157,20 @@ fn a_global_critic_reads_of_its_teammates_observations_what_the_option_leaves() 
     }
 }
 
-/// In training too, sliced: after rounds of "own-derivable", each critic's first-layer weights
-/// on the columns it does not read are where they started (their gradient is zero), and every
-/// other column's have moved.
+/// In training too, sliced: after rounds of "own-derivable" or of the copies without
+/// velocities, each critic's first-layer weights on the columns the option zeroes are where
+/// they started (their gradient is zero), and every other column's have moved.
 #[test]
 fn a_global_critic_trains_only_on_what_the_option_leaves() {
+    for which in [TeammateObservations::OwnDerivable, TeammateObservations::CopiesWithoutVelocities] {
+        assert_trains_only_on_what_is_left(which);
+    }
+}
+
+fn assert_trains_only_on_what_is_left(which: TeammateObservations) {
     let scenario = paper_scenario();
     let (a, f) = (scenario.bodyguards, scenario.obs_dim());
-    let hp =
-        MaddpgConfig { teammate_observations: TeammateObservations::OwnDerivable, ..MaddpgConfig::default() };
+    let hp = MaddpgConfig { teammate_observations: which, ..MaddpgConfig::default() };
     let mut learner = Maddpg::new(&hp, &scenario, 11, Device::Cpu).unwrap();
     learner.slices = Some(2);
     // `[A, hidden, A·f]`, critic i's columns in its rotated order: block k is agent (i + k) mod A.
@@ -168,10 +184,16 @@ fn a_global_critic_trains_only_on_what_the_option_leaves() {
             let j = (i + k) % a;
             for c in 0..f {
                 let moved = f64::try_from(change.get(i as i64).get((k * f + c) as i64)).unwrap();
-                if hidden_from(&scenario, i, j).contains(&c) {
-                    assert_eq!(moved, 0.0, "critic {i} trained on column {c} of agent {j}");
+                if zeroed_in(&scenario, which, i, j).contains(&c) {
+                    assert_eq!(
+                        moved, 0.0,
+                        "{which:?}: critic {i} trained on column {c} of agent {j}'s place"
+                    );
                 } else {
-                    assert!(moved > 0.0, "critic {i} did not train on column {c} of agent {j}");
+                    assert!(
+                        moved > 0.0,
+                        "{which:?}: critic {i} did not train on column {c} of agent {j}'s place"
+                    );
                 }
             }
         }
