@@ -271,10 +271,13 @@ pub struct MaddpgConfig {
     /// "own-derivable" the copies lack: "copies-with-bystander-offsets" and
     /// "copies-with-team-offsets" are the copies with one part of its rearrangement each,
     /// and "copies-without-velocities" the copies with the velocity zeroed in every
-    /// teammate's place, as "own-derivable" zeroes it. Only with `critic = "global"`, the MLP
-    /// critic, and teammates' actions "replayed" or "unread"; the options that read a
-    /// teammate's columns ("own-derivable" and the offsets) also need the teammates observed,
-    /// no advice and the bystanders nearest the VIP. (default: "whole")
+    /// teammate's place, as "own-derivable" zeroes it. Measured with "unread" (thirty seeds):
+    /// each protects like the copies (within 0.005 by the point estimate) and worse than
+    /// "own-derivable" with "unread" (+0.022 to +0.029 of residual threat). Only with
+    /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
+    /// the options that read a teammate's columns ("own-derivable" and the offsets) also need
+    /// the teammates observed, no advice and the bystanders nearest the VIP.
+    /// (default: "whole")
     pub teammate_observations: TeammateObservations,
     /// Adam learning rate of actors and critics. (default: 0.01)
     pub lr: f64,
