@@ -272,8 +272,8 @@ pub struct MaddpgConfig {
     /// "copies-with-team-offsets" are the copies with one part of its rearrangement each,
     /// and "copies-without-velocities" the copies with the velocity zeroed in every
     /// teammate's place, as "own-derivable" zeroes it. Measured with "unread" (thirty seeds):
-    /// each protects like the copies (within 0.005 by the point estimate) and worse than
-    /// "own-derivable" with "unread" (+0.022 to +0.029 of residual threat). Only with
+    /// each is within 0.005 of the copies' residual threat by the point estimate, and worse
+    /// than "own-derivable" with "unread" (+0.022 to +0.029). Only with
     /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
     /// the options that read a teammate's columns ("own-derivable" and the offsets) also need
     /// the teammates observed, no advice and the bystanders nearest the VIP.
