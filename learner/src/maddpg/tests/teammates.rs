@@ -95,6 +95,11 @@ fn taken_by(scenario: &Scenario, which: TeammateObservations) -> Vec<usize> {
             .flat_map(|b| [crowd_at + 4 * b, crowd_at + 4 * b + 1])
             .collect(),
         TeammateObservations::CopiesWithTeamOffsets => (2..4).chain(8..crowd_at).collect(),
+        TeammateObservations::CopiesWithOffsets => [
+            taken_by(scenario, TeammateObservations::CopiesWithBystanderOffsets),
+            taken_by(scenario, TeammateObservations::CopiesWithTeamOffsets),
+        ]
+        .concat(),
         _ => unreachable!("only the blends take columns"),
     }
 }
@@ -119,10 +124,11 @@ fn zeroed_in(scenario: &Scenario, which: TeammateObservations, i: usize, j: usiz
     }
 }
 
-const READING_TEAMMATES: [TeammateObservations; 3] = [
+const READING_TEAMMATES: [TeammateObservations; 4] = [
     TeammateObservations::OwnDerivable,
     TeammateObservations::CopiesWithBystanderOffsets,
     TeammateObservations::CopiesWithTeamOffsets,
+    TeammateObservations::CopiesWithOffsets,
 ];
 
 /// Under each option that reads part of the teammates' observations (and the copies without
