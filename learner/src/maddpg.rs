@@ -282,9 +282,9 @@ pub struct MaddpgConfig {
     /// it. Measured with "unread" (thirty seeds), the three one-part arms are each within
     /// 0.005 of the copies' residual threat by the point estimate, and worse than
     /// "own-derivable" with "unread" (+0.022 to +0.029). "copies-with-offsets" with
-    /// "unread" (hypothesis 73, forty seeds) is below the copies by −0.018 ± 0.015, about
-    /// three fifths of "own-derivable"'s −0.029 ± 0.017, and not resolved from it
-    /// (+0.011 ± 0.013) nor from DDPG (−0.015 ± 0.016). Only with
+    /// "unread" (hypothesis 73, forty seeds) is below the copies by −0.018 ± 0.015, three
+    /// fifths of "own-derivable"'s −0.029 ± 0.017 by the point estimate, and not resolved
+    /// from it (+0.011 ± 0.013) nor from DDPG (−0.015 ± 0.016). Only with
     /// `critic = "global"`, the MLP critic, and teammates' actions "replayed" or "unread";
     /// the options that read a teammate's columns ("own-derivable" and the offsets) also need
     /// the teammates observed, no advice and the bystanders nearest the VIP.
