@@ -1,7 +1,9 @@
 //! What a global or local critic reads of the team: which agents' observations and actions go
 //! into its first layer, in which order (`TeamView`), and what `teammate_observations` does to
-//! the teammates' blocks (`TeammateBlocks`). Every critic read of the team's observations goes
-//! through `TeamView::observations`, so each option here changes every critic pass alike.
+//! the teammates' blocks (`TeammateBlocks`). Every read of the team's observations by an MLP
+//! critic goes through `TeamView::observations`, so each option here changes every such pass
+//! alike. (The deep-sets critic, `crowd.rs`, builds its own inputs and reads the teammates'
+//! velocities itself; `teammate_observations` is validated for the MLP critic only.)
 
 use proto::config::Scenario;
 use tch::{Device, Tensor};
