@@ -1,13 +1,15 @@
 //! Across namespace hosts (a learner host and two actor hosts on a bridge, direct layout): one
 //! actor host's link is cut for 20 s while training goes on. The learner's reports keep coming
-//! (never silent for 3 s) and its rounds/s stay above half their rate before the cut; the cut
-//! actor is declared gone within 15 s of the cut and is back within 15 s of the link's return;
-//! the run finishes. Needs root and `ip`; elsewhere it prints `SKIPPED` and checks nothing.
+//! (never silent for 3 s); the uncut actor keeps at least half its own rate of transitions,
+//! and the learner at least half its rounds per transition received, so nothing waits on the
+//! cut link; the cut actor is declared gone within 15 s of the cut and is back within 15 s of
+//! the link's return; the run finishes. Needs root and `ip`; elsewhere it prints `SKIPPED` and
+//! checks nothing.
 
 use crate::{Setup, CREDENTIALS, RUN, SHORT};
 use bodyguard_tests::hosts::{reports, wait_learner, Hosts};
 use bodyguard_tests::*;
-use proto::metrics::LearnerMetrics;
+use proto::metrics::{ActorMetrics, LearnerMetrics};
 use std::time::Duration;
 
 const EPISODES: u64 = 40_000;
@@ -30,16 +32,29 @@ fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
         .zip(&ids)
         .map(|(host, id)| setup.start_actor_on(&hosts, host, id, &ep, &[], &CREDENTIALS))
         .collect();
-    let warm = wait_learner(&tap, "both actors training", RUN, |m| m.actors_alive == 2 && m.rounds >= 100);
-    // The rate before the cut, over three seconds of training with both actors.
+    // The uncut actor's latest report, taken with each learner report the rates are measured
+    // between. Actors report less often than the learner, so the first may come after it.
+    let uncut = || reports(&tap).1.into_iter().rev().find(|m| m.actor == ids[0]);
+    wait_learner(&tap, "both actors training", RUN, |m| m.actors_alive == 2 && m.rounds >= 100);
+    let deadline = std::time::Instant::now() + SHORT;
+    let uncut_warm = loop {
+        if let Some(report) = uncut() {
+            break report;
+        }
+        assert!(std::time::Instant::now() < deadline, "no report of actor a within {SHORT:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let warm = reports(&tap).0.last().cloned().expect("a report");
+    // The rates before the cut, over three seconds of training with both actors.
     std::thread::sleep(Duration::from_secs(3));
     let before = reports(&tap).0.last().cloned().expect("a report");
-    let rate_before = (before.rounds - warm.rounds) as f64 / (before.elapsed_s - warm.elapsed_s);
+    let uncut_before = uncut().expect("a report of actor a");
 
     hosts.set_link("b", false);
     let cut_at = reports(&tap).0.last().expect("a report").elapsed_s;
     std::thread::sleep(CUT);
     let restored_at = reports(&tap).0.last().expect("a report").elapsed_s;
+    let uncut_restored = uncut().expect("a report of actor a");
     hosts.set_link("b", true);
     let back = wait_learner(&tap, "actor b back", Duration::from_secs(40), |m| {
         assert!(m.state != "done", "the run finished before b could rejoin: raise EPISODES");
@@ -67,11 +82,30 @@ fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
         .find(|m| m.elapsed_s > cut_at && m.actors_alive == 1)
         .expect("b declared gone");
     let at_restore = learner_reports.iter().rev().find(|m| m.elapsed_s <= restored_at).expect("a report");
-    let rate_during = (at_restore.rounds - before.rounds) as f64 / (at_restore.elapsed_s - before.elapsed_s);
+    // Rounds per second follow the data (the learner keeps its replay ratio), so with one of two
+    // actors cut they may fairly halve. What a stall would show is the uncut actor held back
+    // (its credit comes from the learner) or the learner training less on what still arrives.
+    let per_second = |from: &LearnerMetrics, to: &LearnerMetrics| {
+        (to.rounds - from.rounds) as f64 / (to.elapsed_s - from.elapsed_s)
+    };
+    let per_transition = |from: &LearnerMetrics, to: &LearnerMetrics| {
+        let received = to.transitions_accepted - from.transitions_accepted;
+        assert!(received > 0, "no transition arrived between {from:?} and {to:?}");
+        (to.rounds - from.rounds) as f64 / received as f64
+    };
+    let sent_per_second = |from: &ActorMetrics, to: &ActorMetrics| {
+        (to.transitions_sent - from.transitions_sent) as f64 / (to.elapsed_s - from.elapsed_s)
+    };
+    let (uncut_sent_before, uncut_sent_during) =
+        (sent_per_second(&uncut_warm, &uncut_before), sent_per_second(&uncut_before, &uncut_restored));
+    let (rounds_per_transition_before, rounds_per_transition_during) =
+        (per_transition(&warm, &before), per_transition(&before, at_restore));
     eprintln!(
-        "cut_link: longest silence {longest_silence:.2} s; b declared gone {:.1} s after the cut, back {:.1} s after the link returned; rounds/s {rate_before:.1} before, {rate_during:.1} during",
+        "cut_link: longest silence {longest_silence:.2} s; b declared gone {:.1} s after the cut, back {:.1} s after the link returned; rounds/s {:.1} before, {:.1} during; actor a sent {uncut_sent_before:.0}/s before, {uncut_sent_during:.0}/s during; rounds per transition {rounds_per_transition_before:.4} before, {rounds_per_transition_during:.4} during",
         gone.elapsed_s - cut_at,
-        back.elapsed_s - restored_at
+        back.elapsed_s - restored_at,
+        per_second(&warm, &before),
+        per_second(&before, at_restore),
     );
     assert!(longest_silence <= SILENT_AT_MOST, "the learner was silent for {longest_silence:.2} s");
     assert!(
@@ -86,8 +120,12 @@ fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
         back.elapsed_s - restored_at
     );
     assert!(
-        rate_during > rate_before / 2.0,
-        "rounds/s fell from {rate_before:.1} to {rate_during:.1} during the cut"
+        uncut_sent_during > uncut_sent_before / 2.0,
+        "the uncut actor's transitions/s fell from {uncut_sent_before:.0} to {uncut_sent_during:.0} during the cut"
+    );
+    assert!(
+        rounds_per_transition_during > rounds_per_transition_before / 2.0,
+        "the learner's rounds per transition fell from {rounds_per_transition_before:.4} to {rounds_per_transition_during:.4} during the cut"
     );
     let last = learner_reports.last().expect("a report");
     assert_eq!(last.state, "done", "{last:?}");
