@@ -113,14 +113,37 @@ pub fn wait_learner(
     timeout: Duration,
     ok: impl Fn(&LearnerMetrics) -> bool,
 ) -> LearnerMetrics {
+    wait_report(tap, "learner", what, timeout, |(learner, _)| learner.into_iter().find(|m| ok(m)))
+}
+
+/// Waits for the first report of actor `id` on `tap` that satisfies `ok`.
+pub fn wait_actor(
+    tap: &Proc,
+    id: &str,
+    what: &str,
+    timeout: Duration,
+    ok: impl Fn(&ActorMetrics) -> bool,
+) -> ActorMetrics {
+    wait_report(tap, "actor", what, timeout, |(_, actors)| {
+        actors.into_iter().find(|m| m.actor == id && ok(m))
+    })
+}
+
+fn wait_report<T>(
+    tap: &Proc,
+    whose: &str,
+    what: &str,
+    timeout: Duration,
+    found: impl Fn((Vec<LearnerMetrics>, Vec<ActorMetrics>)) -> Option<T>,
+) -> T {
     let deadline = Instant::now() + timeout;
     loop {
-        if let Some(m) = reports(tap).0.into_iter().find(|m| ok(m)) {
+        if let Some(m) = found(reports(tap)) {
             return m;
         }
         assert!(
             Instant::now() < deadline,
-            "no learner report with {what} within {timeout:?}\n{}",
+            "no {whose} report with {what} within {timeout:?}\n{}",
             tap.tail(5)
         );
         std::thread::sleep(Duration::from_millis(100));

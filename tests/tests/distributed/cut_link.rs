@@ -7,7 +7,7 @@
 //! checks nothing.
 
 use crate::{Setup, CREDENTIALS, RUN, SHORT};
-use bodyguard_tests::hosts::{reports, wait_learner, Hosts};
+use bodyguard_tests::hosts::{reports, wait_actor, wait_learner, Hosts};
 use bodyguard_tests::*;
 use proto::metrics::{ActorMetrics, LearnerMetrics};
 use std::time::Duration;
@@ -36,14 +36,8 @@ fn a_cut_actor_link_neither_stalls_the_learner_nor_keeps_the_actor_out() {
     // between. Actors report less often than the learner, so the first may come after it.
     let uncut = || reports(&tap).1.into_iter().rev().find(|m| m.actor == ids[0]);
     wait_learner(&tap, "both actors training", RUN, |m| m.actors_alive == 2 && m.rounds >= 100);
-    let deadline = std::time::Instant::now() + SHORT;
-    let uncut_warm = loop {
-        if let Some(report) = uncut() {
-            break report;
-        }
-        assert!(std::time::Instant::now() < deadline, "no report of actor a within {SHORT:?}");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    wait_actor(&tap, &ids[0], "any figures", SHORT, |_| true);
+    let uncut_warm = uncut().expect("a report of actor a");
     let warm = reports(&tap).0.last().cloned().expect("a report");
     // The rates before the cut, over three seconds of training with both actors.
     std::thread::sleep(Duration::from_secs(3));
